@@ -1,0 +1,70 @@
+"""What every demonstration source gives the `ingest` stage.
+
+A source owns all file I/O of a dataset: it scans the files once (episode
+lengths, shapes, problems) and then reads any range of global frames. Frames
+are numbered 0..F-1 over the kept episodes in order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+class SourceError(ValueError):
+    """Bad input: the message names the file, topic or episode and the frame."""
+
+
+@dataclass(frozen=True)
+class EpisodeInfo:
+    index: int  # episode id as the source names it
+    length: int  # frames kept
+    task: str = ""
+
+
+@dataclass(frozen=True)
+class SourceIndex:
+    """Result of a scan: what the store's frames/ and episodes/ will hold."""
+
+    episodes: tuple[EpisodeInfo, ...]
+    fps: float
+    image_shape: tuple[int, int, int]  # (H, W, 3) as stored in the source
+    action_dim: int
+    state_dim: int
+    has_ground_truth: bool = False
+    ground_truth_names: dict[int, str] = field(default_factory=dict)
+    skipped: tuple[str, ...] = ()  # human-readable: what --on-error skip left out, and why
+    dropped_frames: int = 0  # e.g. MCAP frames with no action/state within tolerance
+
+    @property
+    def n_frames(self) -> int:
+        return sum(e.length for e in self.episodes)
+
+    def episode_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
+        to = np.cumsum(lengths)
+        return to - lengths, to
+
+
+class Source(Protocol):
+    """A demonstration source. `read` is called from Dask workers, possibly in
+    other processes, so a source must be picklable and open files lazily."""
+
+    def describe(self) -> dict:
+        """JSON-able description (kind, path, keys, options, file signatures) for the fingerprint."""
+        ...
+
+    def scan(self) -> SourceIndex:
+        """Validate the files and index episodes; raise SourceError on bad input
+        (or, when the source was made with on_error="skip", leave the bad
+        episodes out and list them in `SourceIndex.skipped`)."""
+        ...
+
+    def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        """Global frames [start, stop): ``image`` (n,H,W,3) u8, ``episode_index``,
+        ``frame_index`` (n,) i64, ``timestamp`` (n,) f64, ``action`` (n,A) f32,
+        ``state`` (n,S) f32, and ``gt_masks`` (n,H,W) u8 when the source has
+        ground truth. Raises SourceError naming file/episode/frame."""
+        ...

@@ -1,0 +1,7 @@
+"""Pipeline stages: pure compute over chunks of frames (contract: pipeline/stage.py).
+
+Each module exposes `STAGE` (or `STAGES`). The runner orders them by the
+arrays they read, so the order here is only the order of listings.
+"""
+
+STAGE_MODULES = ["ingest"]
