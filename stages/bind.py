@@ -1,0 +1,163 @@
+"""`bind`: a fixed slot order for behaviour cloning (paper section 3.4).
+
+Slots of a frame are an unordered set of varying size; a policy needs a fixed
+vector. `fit` takes one reference demonstration (all its frames, in time
+order), tracks its objects through the demo by Hungarian matching each frame's
+slots to a running mean per object, and keeps the k* mean slots. `compute`
+matches every frame's slots to those reference slots by Hungarian matching on
+Euclidean distance: each reference slot gets at most one frame slot, extra frame
+slots (distractors, spurious clusters) are discarded, and a reference slot with
+no match is zero-filled with present=False. As in the paper there is no
+distance limit by default, so when an object is missing a distractor may take
+its place; `max_distance` > 0 rejects matches farther than that.
+
+k*: the `k_star` parameter, or (0, the default) the most common non-zero object
+count over the reference demo's frames, ties broken towards more objects. The
+running means start from the first reference frame holding at least k* objects
+(its k* largest by area when it has more).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from pipeline.stage import Arrays, FitContext, Stage, param
+
+
+@dataclass(frozen=True)
+class BindParams:
+    enabled: bool = param(True, help="bind slots to a reference demonstration")
+    episode: int = param(-1, help="reference episode id; -1 picks one at random with `seed`")
+    seed: int = param(0, help="seed of the random reference-episode pick")
+    k_star: int = param(0, help="bound slots k*; 0 = most common object count in the reference demo")
+    max_distance: float = param(
+        0.0, help="compute: a match farther than this counts as missing; 0 = no limit (the paper)"
+    )
+
+    def __post_init__(self) -> None:
+        if self.max_distance < 0:
+            raise ValueError(f"bind.max_distance must be >= 0 (0 = no limit), got {self.max_distance}")
+        if self.k_star < 0:
+            raise ValueError(f"bind.k_star must be >= 0 (0 = from the data), got {self.k_star}")
+
+
+def select_fit_frames(params: BindParams, ctx: FitContext) -> np.ndarray:
+    """All frames of the reference episode: the explicit one, or a seeded random pick."""
+    ids = np.asarray(ctx.episode_index)
+    if ids.size == 0:
+        raise ValueError("bind: the dataset has no episodes to pick a reference demonstration from")
+    if params.episode >= 0:
+        where = np.nonzero(ids == params.episode)[0]
+        if where.size == 0:
+            raise ValueError(
+                f"bind.episode={params.episode} is not in the dataset; episodes are "
+                f"{ids.min()}..{ids.max()} ({ids.size} in all)"
+            )
+        e = int(where[0])
+    else:
+        e = int(np.random.default_rng(params.seed).integers(ids.size))
+    return np.arange(int(ctx.episode_from[e]), int(ctx.episode_to[e]), dtype=np.int64)
+
+
+def _match(reference: np.ndarray, slots: np.ndarray, max_distance: float = 0.0) -> tuple[np.ndarray, ...]:
+    """(reference rows, slot rows) of the minimum-total-distance one-to-one matching.
+
+    With `max_distance` > 0, pairs farther apart are dropped after the matching
+    (so a missing object is not filled by a far-away distractor).
+    """
+    if len(reference) == 0 or len(slots) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    cost = cdist(reference, slots)
+    r, c = linear_sum_assignment(cost)
+    if max_distance > 0:
+        near = cost[r, c] <= max_distance
+        r, c = r[near], c[near]
+    return r, c
+
+
+def _k_star(params: BindParams, counts: np.ndarray, episode: str) -> int:
+    if params.k_star > 0:
+        if counts.max(initial=0) < params.k_star:
+            raise ValueError(
+                f"bind.k_star={params.k_star} but reference episode {episode} has at most "
+                f"{counts.max(initial=0)} objects in a frame; lower k_star or pick another episode"
+            )
+        return params.k_star
+    nonzero = counts[counts > 0]
+    if nonzero.size == 0:
+        raise ValueError(
+            f"bind: reference episode {episode} has no objects in any of its {counts.size} frames; "
+            "pick another episode (bind.episode) or check the cluster stage"
+        )
+    values, freq = np.unique(nonzero, return_counts=True)
+    return int(values[freq == freq.max()].max())
+
+
+def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
+    slots = inputs["describe/slots"].astype(np.float32)
+    valid = inputs["describe/valid"].astype(bool)
+    area = inputs["describe/area"]
+    episodes = np.unique(inputs["frames/episode_index"])
+    episode = ",".join(str(e) for e in episodes)
+    counts = valid.sum(axis=1)
+    k = _k_star(params, counts, episode)
+    start = int(np.argmax(counts >= k))
+    first = np.nonzero(valid[start])[0]
+    first = np.sort(first[np.argsort(-area[start, first], kind="stable")[:k]])
+    mean = slots[start, first].astype(np.float64)
+    n = np.ones(k, np.int64)
+    for t in range(len(slots)):
+        if t == start:
+            continue
+        x = slots[t, valid[t]].astype(np.float64)
+        r, c = _match(mean, x)
+        n[r] += 1
+        mean[r] += (x[c] - mean[r]) / n[r, None]
+    return {
+        "reference": mean.astype(np.float32),
+        "matched_frames": n,
+        "episode": episodes.astype(np.int64),
+    }
+
+
+def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    if "reference" not in state:
+        raise ValueError("bind: no fitted reference slots in the state; run bind's fit first")
+    reference = np.asarray(state["reference"], np.float32)
+    slots = inputs["describe/slots"]
+    valid = inputs["describe/valid"].astype(bool)
+    f, _, d = slots.shape
+    k = reference.shape[0]
+    if reference.shape[1] != d:
+        raise ValueError(f"bind: reference slots are {reference.shape[1]} wide but describe/slots are {d}")
+    bound = np.zeros((f, k, d), np.float32)
+    assignment = np.full((f, k), -1, np.int16)
+    for i in range(f):
+        idx = np.nonzero(valid[i])[0]
+        r, c = _match(reference, slots[i, idx].astype(np.float32), params.max_distance)
+        assignment[i, r] = idx[c]
+        bound[i, r] = slots[i, idx[c]]
+    return {
+        "bind/slots": bound,
+        "bind/vector": bound.reshape(f, k * d),
+        "bind/assignment": assignment,
+        "bind/present": assignment >= 0,
+    }
+
+
+STAGE = Stage(
+    name="bind",
+    params=BindParams,
+    reads=("describe/slots", "describe/valid"),
+    writes=("bind/slots", "bind/vector", "bind/assignment", "bind/present"),
+    compute=compute,
+    version="1",
+    fit=fit,
+    fit_reads=("describe/slots", "describe/valid", "describe/area", "frames/episode_index"),
+    select_fit_frames=select_fit_frames,
+    doc="Hungarian binding of slots to a reference demo's mean slots; fixed k*·D vector",
+)

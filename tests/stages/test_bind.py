@@ -1,0 +1,157 @@
+import numpy as np
+import pytest
+
+from pipeline.stage import FitContext
+from schemas.specs import spec
+from stages.bind import STAGE, BindParams, compute, fit, select_fit_frames
+
+D, K = 16, 5
+
+
+def _objects(n: int, seed: int = 0) -> np.ndarray:
+    """n well-separated object prototypes."""
+    return np.random.default_rng(seed).normal(scale=5.0, size=(n, D)).astype(np.float32)
+
+
+def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, distractor: bool = False):
+    """Describe-like arrays: each frame holds noisy prototypes in a random slot order.
+
+    Returns the inputs and `ident`: (F, K) prototype id held by each slot (-1 empty, -2 distractor).
+    """
+    rng = np.random.default_rng(seed)
+    slots = np.zeros((n_frames, K, D), np.float32)
+    valid = np.zeros((n_frames, K), bool)
+    ident = np.full((n_frames, K), -1)
+    for t in range(n_frames):
+        ids = [j for j in range(len(protos)) if rng.random() >= drop]
+        if distractor:
+            ids.append(-2)
+        order = rng.permutation(len(ids))
+        for s, o in enumerate(order):
+            j = ids[o]
+            base = protos[j] if j >= 0 else rng.normal(scale=30.0, size=D)
+            slots[t, s] = base + rng.normal(scale=0.1, size=D)
+            valid[t, s] = True
+            ident[t, s] = j
+    area = valid.astype(np.float32) / K
+    inputs = {
+        "describe/slots": slots,
+        "describe/valid": valid,
+        "describe/area": area,
+        "frames/episode_index": np.full(n_frames, 7, np.int64),
+    }
+    return inputs, ident
+
+
+def test_fit_recovers_object_means_and_k_star():
+    protos = _objects(3)
+    inputs, ident = _frames(protos, 20, seed=1)
+    state = fit(BindParams(), inputs)
+    ref = state["reference"]
+    assert ref.shape == (3, D) and ref.dtype == np.float32
+    # each reference slot is the mean of one prototype's noisy copies
+    dist = np.linalg.norm(ref[:, None] - protos[None], axis=-1)
+    assert sorted(dist.argmin(1).tolist()) == [0, 1, 2]
+    for b, j in enumerate(dist.argmin(1)):
+        np.testing.assert_allclose(ref[b], inputs["describe/slots"][ident == j].mean(0), atol=1e-4)
+    assert state["matched_frames"].tolist() == [20, 20, 20]
+    assert state["episode"].tolist() == [7]
+
+
+def _check_bound(out, inputs, ident, ref_proto):
+    n_frames = len(ident)
+    for t in range(n_frames):
+        present = set(ident[t][ident[t] >= 0].tolist())
+        for b, j in enumerate(ref_proto):
+            if j in present:  # the slot holding prototype j is bound to reference slot b
+                s = out["bind/assignment"][t, b]
+                assert ident[t, s] == j
+                assert out["bind/present"][t, b]
+                np.testing.assert_array_equal(out["bind/slots"][t, b], inputs["describe/slots"][t, s])
+            else:  # missing objects are zero-filled and flagged
+                assert not out["bind/present"][t, b]
+                assert out["bind/assignment"][t, b] == -1
+                assert np.all(out["bind/slots"][t, b] == 0)
+    np.testing.assert_array_equal(out["bind/vector"], out["bind/slots"].reshape(n_frames, -1))
+
+
+def _fitted(protos):
+    state = fit(BindParams(), _frames(protos, 10, seed=2)[0])
+    ref_proto = np.linalg.norm(state["reference"][:, None] - protos[None], axis=-1).argmin(1)
+    assert sorted(ref_proto.tolist()) == list(range(len(protos)))
+    return state, ref_proto
+
+
+def test_permuted_slots_are_bound_in_reference_order():
+    protos = _objects(3)
+    state, ref_proto = _fitted(protos)
+    inputs, ident = _frames(protos, 30, seed=3, drop=0.3)
+    out = compute(BindParams(), inputs, state)
+    for name, arr in out.items():
+        spec(name).check(arr)
+    assert out["bind/vector"].shape == (30, 3 * D)
+    assert not out["bind/present"].all()  # some objects really were missing
+    _check_bound(out, inputs, ident, ref_proto)
+
+
+def test_distractors_are_discarded():
+    protos = _objects(3)
+    state, ref_proto = _fitted(protos)
+    inputs, ident = _frames(protos, 20, seed=4, distractor=True)
+    out = compute(BindParams(), inputs, state)
+    assert out["bind/present"].all()
+    _check_bound(out, inputs, ident, ref_proto)
+
+
+def test_max_distance_keeps_a_distractor_out_of_a_missing_slot():
+    protos = _objects(3)
+    state, ref_proto = _fitted(protos)
+    inputs, ident = _frames(protos, 30, seed=5, drop=0.3, distractor=True)
+    # without a limit (the paper) the distractor fills some missing object's slot
+    loose = compute(BindParams(), inputs, state)
+    bound_ids = np.take_along_axis(ident, loose["bind/assignment"].astype(np.int64).clip(0), axis=1)
+    assert np.any(loose["bind/present"] & (bound_ids == -2))
+    _check_bound(compute(BindParams(max_distance=5.0), inputs, state), inputs, ident, ref_proto)
+
+
+def test_empty_frame_binds_nothing():
+    protos = _objects(2)
+    state = fit(BindParams(), _frames(protos, 5, seed=4)[0])
+    inputs = {"describe/slots": np.zeros((1, K, D), np.float32), "describe/valid": np.zeros((1, K), bool)}
+    out = compute(BindParams(), inputs, state)
+    assert not out["bind/present"].any()
+    assert np.all(out["bind/vector"] == 0)
+
+
+def test_explicit_k_star_and_errors():
+    protos = _objects(3)
+    inputs, _ = _frames(protos, 6, seed=5)
+    assert fit(BindParams(k_star=2), inputs)["reference"].shape == (2, D)
+    with pytest.raises(ValueError, match="episode 7 has at most 3"):
+        fit(BindParams(k_star=4), inputs)
+    empty = dict(inputs, **{"describe/valid": np.zeros_like(inputs["describe/valid"])})
+    with pytest.raises(ValueError, match="episode 7 has no objects"):
+        fit(BindParams(), empty)
+    with pytest.raises(ValueError, match="fit"):
+        compute(BindParams(), inputs, {})
+
+
+def test_select_fit_frames_returns_one_whole_episode():
+    ctx = FitContext(
+        episode_index=np.array([3, 4, 5]),
+        episode_from=np.array([0, 10, 25]),
+        episode_to=np.array([10, 25, 30]),
+        n_frames=30,
+    )
+    np.testing.assert_array_equal(select_fit_frames(BindParams(episode=4), ctx), np.arange(10, 25))
+    picks = [tuple(select_fit_frames(BindParams(seed=s), ctx)[[0, -1]]) for s in range(20)]
+    assert set(picks) <= {(0, 9), (10, 24), (25, 29)} and len(set(picks)) > 1
+    assert picks == [tuple(select_fit_frames(BindParams(seed=s), ctx)[[0, -1]]) for s in range(20)]
+    with pytest.raises(ValueError, match="bind.episode=9"):
+        select_fit_frames(BindParams(episode=9), ctx)
+
+
+def test_stage_declaration():
+    assert STAGE.fit is fit and STAGE.select_fit_frames is select_fit_frames
+    for name in STAGE.writes:
+        assert spec(name).stage == "bind"
