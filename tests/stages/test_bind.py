@@ -147,7 +147,7 @@ def test_select_fit_frames_returns_one_whole_episode():
     picks = [tuple(select_fit_frames(BindParams(seed=s), ctx)[[0, -1]]) for s in range(20)]
     assert set(picks) <= {(0, 9), (10, 24), (25, 29)} and len(set(picks)) > 1
     assert picks == [tuple(select_fit_frames(BindParams(seed=s), ctx)[[0, -1]]) for s in range(20)]
-    with pytest.raises(ValueError, match="bind.episode=9"):
+    with pytest.raises(ValueError, match=r"bind\.episode=9"):
         select_fit_frames(BindParams(episode=9), ctx)
 
 
