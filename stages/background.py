@@ -1,0 +1,239 @@
+"""`background`: drop recurring, unchanging background patches using reference frames (paper 3.2).
+
+Following Amir et al. (dino-vit-features co-segmentation), salient patches by CLS
+attention are foreground and the rest background, pooled over m reference frames
+drawn from the dataset's own demonstrations. A frame's patch then gets
+
+    score = mean top-k cos(key, reference bg keys) - mean top-k cos(key, reference fg keys)
+
+and is kept when score <= threshold. Cosine on L2-normalised last-layer keys is what
+Amir et al. compare ("key" facet, normalised descriptors); taking the difference to the
+nearest fg keys, rather than bg similarity alone, makes the score scale-free across
+datasets: 0 means "equally like the reference background and foreground". The
+top-k mean (k small) is a nearest-neighbour vote that one odd reference patch cannot flip.
+
+Saliency: mean CLS-to-patch attention over the chosen heads (all by default). With
+``saliency="mass"`` (default) the foreground is the smallest set of patches holding
+`saliency_threshold` of the attention mass, DINO's own visualisation rule, which needs
+no per-backbone scale; ``saliency="minmax"`` thresholds the min-max-scaled map as
+Amir et al. do. DINOv2's high-norm artifact tokens (attend/artifact) take CLS
+attention regardless of content, so they are excluded from the saliency scaling and
+from both reference sets, and are never kept in a frame.
+
+Backbones without CLS attention (SOFT*, e.g. ConvNeXt) skip this stage, as the paper does.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from pipeline.config import ConfigError
+from pipeline.stage import Arrays, FitContext, Stage, param
+
+
+@dataclass(frozen=True)
+class Params:
+    n_reference: int = param(30, help="m, reference frames drawn from the demonstrations")
+    seed: int = param(0, help="seed for the reference frames and the key subsample")
+    heads: tuple[int, ...] = param((), help="CLS-attention heads averaged for saliency; empty = all")
+    saliency: Literal["mass", "minmax"] = param("mass", help="how a saliency map becomes fg/bg")
+    saliency_threshold: float = param(
+        0.6, help="mass: fraction of attention mass that is fg; minmax: fg above this scaled value"
+    )
+    max_keys: int = param(4096, help="at most this many reference keys per set (fg, bg), subsampled")
+    top_k: int = param(3, help="nearest reference keys averaged per set")
+    threshold: float = param(0.0, help="keep patches with score <= threshold (score in [-2, 2])")
+
+    def __post_init__(self) -> None:
+        if self.n_reference < 1:
+            raise ConfigError(f"background.n_reference must be >= 1, got {self.n_reference}")
+        if self.saliency not in ("mass", "minmax"):
+            raise ConfigError(f"background.saliency must be 'mass' or 'minmax', got {self.saliency!r}")
+        if not 0 < self.saliency_threshold < 1:
+            raise ConfigError(
+                f"background.saliency_threshold must be in (0, 1), got {self.saliency_threshold}"
+            )
+        if self.max_keys < 1 or self.top_k < 1:
+            raise ConfigError("background.max_keys and background.top_k must be >= 1")
+
+
+# --- reference frames -------------------------------------------------------------------------
+
+
+def select_fit_frames(p: Params, ctx: FitContext) -> np.ndarray:
+    """m global frame indices spread over episodes: episodes get m/E frames each (stratified in time).
+
+    With more episodes than m, m episodes are drawn (seeded) and one frame taken from each.
+    """
+    rng = np.random.default_rng(p.seed)
+    starts = np.asarray(ctx.episode_from, dtype=np.int64)
+    stops = np.asarray(ctx.episode_to, dtype=np.int64)
+    lengths = stops - starts
+    eps = np.flatnonzero(lengths > 0)
+    if eps.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    m = min(p.n_reference, int(lengths.sum()))
+    if eps.size > m:
+        eps = np.sort(rng.choice(eps, size=m, replace=False))
+    quota = np.full(eps.size, m // eps.size)
+    quota[: m % eps.size] += 1
+    # Episodes too short for their quota hand the rest to longer ones.
+    quota = np.minimum(quota, lengths[eps])
+    while quota.sum() < m:
+        room = np.flatnonzero(quota < lengths[eps])
+        quota[room[0]] += 1
+    picks = []
+    for e, q in zip(eps, quota):
+        if q == 0:
+            continue
+        # One frame from each of q equal segments of the episode: spread over the demonstration.
+        edges = np.linspace(0, lengths[e], q + 1)
+        lo, hi = np.floor(edges[:-1]).astype(np.int64), np.floor(edges[1:]).astype(np.int64)
+        hi = np.maximum(hi, lo + 1)
+        picks.append(starts[e] + lo + (rng.random(q) * (hi - lo)).astype(np.int64))
+    return np.unique(np.concatenate(picks))
+
+
+# --- saliency and fit -------------------------------------------------------------------------
+
+
+def saliency_foreground(cls_attn: np.ndarray, artifact: np.ndarray, p: Params) -> np.ndarray:
+    """(N,) bool foreground of one frame from its CLS attention (h, N); artifacts never fg."""
+    attn = np.asarray(cls_attn, dtype=np.float32)
+    if p.heads:
+        bad = [h for h in p.heads if not -attn.shape[0] <= h < attn.shape[0]]
+        if bad:
+            raise ConfigError(f"background.heads {bad} out of range for {attn.shape[0]} heads")
+        attn = attn[list(p.heads)]
+    sal = attn.mean(axis=0)
+    valid = ~np.asarray(artifact, dtype=bool) & np.isfinite(sal)
+    fg = np.zeros(sal.shape, dtype=bool)
+    if not valid.any():
+        return fg
+    v = np.clip(sal[valid], 0.0, None)
+    if p.saliency == "mass":
+        total = v.sum()
+        if total <= 0:
+            return fg
+        order = np.argsort(-v, kind="stable")
+        cum = np.cumsum(v[order]) / total
+        n_fg = int(np.searchsorted(cum, p.saliency_threshold) + 1)
+        chosen = np.zeros(v.size, dtype=bool)
+        chosen[order[:n_fg]] = True
+    else:
+        lo, hi = v.min(), v.max()
+        chosen = (v - lo) / (hi - lo) > p.saliency_threshold if hi > lo else np.zeros(v.size, dtype=bool)
+    fg[valid] = chosen
+    return fg
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float32)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-6)
+
+
+def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
+    keys = inputs["attend/keys"]
+    cls_attn = inputs["attend/cls_attn"]
+    artifact = inputs["attend/artifact"]
+    fg_keys, bg_keys = [], []
+    for i in range(keys.shape[0]):
+        k = _unit(keys[i])
+        fg = saliency_foreground(cls_attn[i], artifact[i], p)
+        bg = ~fg & ~np.asarray(artifact[i], dtype=bool)
+        fg_keys.append(k[fg])
+        bg_keys.append(k[bg])
+    rng = np.random.default_rng(p.seed)
+    state = {}
+    for name, parts in (("fg_keys", fg_keys), ("bg_keys", bg_keys)):
+        allk = np.concatenate(parts) if parts else np.zeros((0, keys.shape[-1]), np.float32)
+        if allk.shape[0] == 0:
+            raise ValueError(
+                f"background: the {keys.shape[0]} reference frames have no "
+                f"{'foreground' if name == 'fg_keys' else 'background'} patches; "
+                f"check background.saliency_threshold ({p.saliency_threshold}) and background.heads"
+            )
+        if allk.shape[0] > p.max_keys:
+            allk = allk[np.sort(rng.choice(allk.shape[0], size=p.max_keys, replace=False))]
+        state[name] = allk.astype(np.float16)
+    return state
+
+
+# --- compute ----------------------------------------------------------------------------------
+
+
+def _topk_mean(sim: np.ndarray, k: int) -> np.ndarray:
+    k = min(k, sim.shape[1])
+    return np.partition(sim, sim.shape[1] - k, axis=1)[:, -k:].mean(axis=1)
+
+
+def backgroundness(keys: np.ndarray, fg_keys: np.ndarray, bg_keys: np.ndarray, top_k: int) -> np.ndarray:
+    """(N,) score of one frame's keys (N, Dk): top-k cos to bg minus top-k cos to fg."""
+    q = _unit(keys)
+    s_bg = _topk_mean(q @ bg_keys.T, top_k)
+    s_fg = _topk_mean(q @ fg_keys.T, top_k)
+    return (s_bg - s_fg).astype(np.float32)
+
+
+def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    keys = inputs["attend/keys"]
+    artifact = inputs.get("attend/artifact")
+    fg_keys = _unit(state["fg_keys"])
+    bg_keys = _unit(state["bg_keys"])
+    if fg_keys.shape[1] != keys.shape[-1] or bg_keys.shape[1] != keys.shape[-1]:
+        raise ValueError(
+            f"background: reference keys are {fg_keys.shape[1]} wide but attend/keys are {keys.shape[-1]}; "
+            "the fit state is from another backbone, rerun the stage"
+        )
+    n_frames, n = keys.shape[:2]
+    score = np.zeros((n_frames, n), dtype=np.float32)
+    for i in range(n_frames):
+        score[i] = backgroundness(keys[i], fg_keys, bg_keys, p.top_k)
+    keep = score <= p.threshold
+    if artifact is not None:
+        keep &= ~np.asarray(artifact, dtype=bool)
+    return {"background/score": score, "background/keep": keep}
+
+
+# --- enabled ----------------------------------------------------------------------------------
+
+# Fallback when the backbone registry cannot say: convolutional backbones have no CLS attention.
+_NO_CLS_ATTENTION = re.compile(r"convnext|resnet|regnet|efficientnet|mobilenet|conv", re.IGNORECASE)
+
+
+def backbone_has_cls_attention(name: str) -> bool:
+    """Whether backbone `name` exposes CLS attention; asks pipeline.backbones when it can."""
+    try:
+        from pipeline import backbones  # written alongside; optional here
+    except ImportError:
+        backbones = None
+    ask = getattr(backbones, "has_attention", None) if backbones is not None else None
+    if callable(ask):
+        return bool(ask(name))
+    return _NO_CLS_ATTENTION.search(name) is None
+
+
+def enabled(config: Any) -> bool:
+    backbone = getattr(config.params("attend"), "backbone", None)
+    name = getattr(backbone, "name", backbone)
+    return True if name is None else backbone_has_cls_attention(str(name))
+
+
+STAGE = Stage(
+    name="background",
+    params=Params,
+    reads=("attend/keys",),
+    optional_reads=("attend/artifact",),
+    writes=("background/score", "background/keep"),
+    compute=compute,
+    version="1",
+    fit=fit,
+    fit_reads=("attend/keys", "attend/cls_attn", "attend/artifact"),
+    select_fit_frames=select_fit_frames,
+    enabled=enabled,
+    doc="Backgroundness of each patch vs CLS-saliency fg/bg keys of m reference frames.",
+)

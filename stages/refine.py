@@ -1,0 +1,110 @@
+"""`refine`: pixel masks from patch labels by a multi-label dense CRF (paper 3.2 and appendix).
+
+The paper adopts Amir et al.'s refinement; we follow the dense-CRF recipe CutLER's
+MaskCut uses on DINO patch masks (maskcut/crf.py), generalised from fg/bg to n labels:
+each label's one-hot patch map is upsampled bilinearly to pixels (soft near patch
+borders) and turned into per-pixel probabilities by a softmax whose logit scale gives
+an interior pixel probability `confidence` for its own label. MaskCut's softmax of 0/1
+logits gives 0.73 with two labels; a fixed logit scale would make the unary weaker as
+labels are added (e/(e+L-1)), so we hold that probability fixed instead. The unary is -log p. Pairwise terms (Krähenbühl & Koltun 2011, pydensecrf2):
+
+    Gaussian  (smoothness):  sxy = gauss_sxy  = 3,  compat = gauss_compat = 7
+    bilateral (appearance):  sxy = bilat_sxy  = 50, srgb = bilat_srgb = 5, compat = bilat_compat = 10
+    mean-field iterations:   n_iter = 10
+
+(all MaskCut's values; sxy in pixels, srgb in 0..255 intensity units). Amir et al.'s
+co-segmentation itself refines with GrabCut, which has no multi-label form.
+Label 0 (background) takes part like any other label. Frames with no object stay 0.
+`enabled=false` skips the stage (downstream stages then use the patch labels).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pydensecrf.densecrf as dcrf
+import torch
+import torch.nn.functional as F
+from pydensecrf.utils import unary_from_softmax
+
+from pipeline.config import ConfigError
+from pipeline.stage import Arrays, Stage, param
+
+
+@dataclass(frozen=True)
+class Params:
+    enabled: bool = param(True, help="run the CRF; off: downstream stages use patch labels")
+    n_iter: int = param(10, help="mean-field iterations")
+    confidence: float = param(0.73, help="unary probability of a patch's own label inside the patch")
+    gauss_sxy: float = param(3.0, help="Gaussian kernel spatial std, pixels")
+    gauss_compat: float = param(7.0, help="Gaussian kernel weight")
+    bilat_sxy: float = param(50.0, help="bilateral kernel spatial std, pixels")
+    bilat_srgb: float = param(5.0, help="bilateral kernel colour std, 0..255 units")
+    bilat_compat: float = param(10.0, help="bilateral kernel weight")
+
+    def __post_init__(self) -> None:
+        if self.n_iter < 1:
+            raise ConfigError(f"refine.n_iter must be >= 1, got {self.n_iter}")
+        if min(self.gauss_sxy, self.bilat_sxy, self.bilat_srgb) <= 0:
+            raise ConfigError("refine: gauss_sxy, bilat_sxy and bilat_srgb must be > 0")
+        if not 0.5 < self.confidence < 1:
+            raise ConfigError(f"refine.confidence must be in (0.5, 1), got {self.confidence}")
+
+
+def soft_assignments(
+    labels: np.ndarray, n_labels: int, height: int, width: int, confidence: float
+) -> np.ndarray:
+    """(L, H, W) float32 per-pixel label probabilities from (gh, gw) patch labels.
+
+    Inside a patch its own label gets `confidence`, the others share the rest equally.
+    """
+    scale = float(np.log(confidence * (n_labels - 1) / (1.0 - confidence)))
+    onehot = torch.from_numpy(np.eye(n_labels, dtype=np.float32)[labels.astype(np.int64)]).permute(2, 0, 1)
+    up = F.interpolate(onehot[None], size=(height, width), mode="bilinear", align_corners=False)[0]
+    return torch.softmax(up * scale, dim=0).numpy()
+
+
+def crf_frame(image: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
+    """(H, W) uint8 refined labels of one frame: image (H, W, 3) uint8, labels (gh, gw) int."""
+    height, width = image.shape[:2]
+    n_labels = int(labels.max()) + 1
+    if n_labels <= 1:
+        return np.zeros((height, width), dtype=np.uint8)
+    probs = soft_assignments(labels, n_labels, height, width, p.confidence)
+    crf = dcrf.DenseCRF2D(width, height, n_labels)
+    crf.setUnaryEnergy(np.ascontiguousarray(unary_from_softmax(probs)))
+    crf.addPairwiseGaussian(sxy=p.gauss_sxy, compat=p.gauss_compat)
+    crf.addPairwiseBilateral(
+        sxy=p.bilat_sxy, srgb=p.bilat_srgb, rgbim=np.ascontiguousarray(image), compat=p.bilat_compat
+    )
+    q = np.asarray(crf.inference(p.n_iter)).reshape(n_labels, height, width)
+    return q.argmax(axis=0).astype(np.uint8)
+
+
+def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    images = inputs["frames/image"]
+    labels = inputs["cluster/labels"]
+    if images.shape[0] != labels.shape[0]:
+        raise ValueError(
+            f"refine: {images.shape[0]} frames of frames/image but {labels.shape[0]} of cluster/labels"
+        )
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"refine: frames/image must be (F, H, W, 3) RGB, got {images.shape}")
+    if (labels < 0).any():
+        raise ValueError("refine: cluster/labels has negative labels")
+    masks = np.zeros(images.shape[:3], dtype=np.uint8)
+    for i in range(images.shape[0]):
+        masks[i] = crf_frame(np.asarray(images[i], dtype=np.uint8), np.asarray(labels[i]), p)
+    return {"refine/masks": masks}
+
+
+STAGE = Stage(
+    name="refine",
+    params=Params,
+    reads=("frames/image", "cluster/labels"),
+    writes=("refine/masks",),
+    compute=compute,
+    version="1",
+    doc="Multi-label dense CRF from upsampled patch labels to pixel masks.",
+)

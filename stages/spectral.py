@@ -1,0 +1,99 @@
+"""Spectral-clustering math shared by `cluster` and the baselines (maskcut, odin).
+
+Pure numpy/scipy on one affinity matrix at a time; no stage contract here.
+The normalised Laplacian is L = I - D^-1/2 W D^-1/2 (von Luxburg 2007, "L_sym");
+its smallest eigenpairs are the largest of M = D^-1/2 W D^-1/2, which
+`scipy.linalg.eigh(subset_by_index=...)` computes without a full decomposition.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+from sklearn.cluster import KMeans
+
+
+def minmax(a: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """Scale `a` to [0, 1] by its min and max (over `mask` where given); a constant array maps to 0."""
+    vals = a[mask] if mask is not None else a
+    if vals.size == 0:
+        return np.zeros_like(a)
+    lo, hi = float(vals.min()), float(vals.max())
+    if hi - lo <= 0:
+        return np.zeros_like(a)
+    return (a - lo) / (hi - lo)
+
+
+def spectral_embedding(affinity: np.ndarray, k_max: int) -> tuple[np.ndarray, np.ndarray]:
+    """Smallest k_max+1 eigenpairs of the normalised Laplacian of a symmetric non-negative affinity.
+
+    Returns (eigvals ascending, shape (m,), eigvecs (n, m)) with m = min(k_max + 1, n); eigvals
+    lie in [0, 2]. The eigenvectors are those of L_sym (the NJW embedding before row
+    normalisation). One more eigenpair than k_max is returned so the eigengap at k_max exists.
+    """
+    w = np.asarray(affinity, dtype=np.float64)
+    n = w.shape[0]
+    if w.ndim != 2 or w.shape[1] != n:
+        raise ValueError(f"affinity must be square, got shape {w.shape}")
+    if not np.isfinite(w).all():
+        raise ValueError("affinity has non-finite values")
+    if n == 0:
+        return np.zeros(0), np.zeros((0, 0))
+    m = min(k_max + 1, n)
+    deg = w.sum(axis=1)
+    # An isolated node (degree 0) has no edges to normalise; a tiny degree keeps it its own component.
+    inv_sqrt = 1.0 / np.sqrt(np.maximum(deg, 1e-12))
+    sym = w * inv_sqrt[:, None] * inv_sqrt[None, :]
+    sym = 0.5 * (sym + sym.T)
+    vals, vecs = scipy.linalg.eigh(sym, subset_by_index=[n - m, n - 1], driver="evr")
+    # Largest of M, descending -> smallest of L = I - M, ascending.
+    vals = np.clip(1.0 - vals[::-1], 0.0, 2.0)
+    return vals, vecs[:, ::-1]
+
+
+def eigengap_k(eigvals: np.ndarray, k_min: int, k_max: int) -> int:
+    """Number of clusters by the eigengap heuristic: argmax_k (λ_{k+1} - λ_k) over k in [k_min, k_max].
+
+    `eigvals` ascending (λ_1 = eigvals[0]). k is capped by what the spectrum supports
+    (len(eigvals) - 1 gaps); ties go to the smaller k.
+    """
+    if k_min < 1 or k_min > k_max:
+        raise ValueError(f"need 1 <= k_min <= k_max, got k_min={k_min}, k_max={k_max}")
+    ev = np.asarray(eigvals, dtype=np.float64)
+    if ev.size == 0:
+        return 0
+    hi = min(k_max, ev.size - 1)
+    if hi < k_min:
+        return min(k_min, ev.size)
+    ks = np.arange(k_min, hi + 1)
+    gaps = ev[ks] - ev[ks - 1]
+    return int(ks[int(np.argmax(gaps))])
+
+
+def embed_rows(eigvecs: np.ndarray, k: int) -> np.ndarray:
+    """NJW embedding: the first k eigenvectors, each row scaled to unit length."""
+    u = eigvecs[:, :k]
+    norms = np.linalg.norm(u, axis=1, keepdims=True)
+    return u / np.maximum(norms, 1e-12)
+
+
+def kmeans_labels(x: np.ndarray, k: int, seed: int, n_init: int = 4) -> np.ndarray:
+    """Deterministic k-means labels (0..k-1) for the rows of `x`."""
+    if k <= 1 or x.shape[0] <= 1:
+        return np.zeros(x.shape[0], dtype=np.int64)
+    k = min(k, x.shape[0])
+    km = KMeans(n_clusters=k, n_init=n_init, random_state=seed)
+    return km.fit_predict(x).astype(np.int64)
+
+
+def spectral_clusters(
+    affinity: np.ndarray, k_min: int, k_max: int, seed: int = 0, n_init: int = 4
+) -> tuple[np.ndarray, int]:
+    """Spectral clustering with k from the eigengap: labels (n,) in 0..k-1 and k."""
+    n = affinity.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), 0
+    vals, vecs = spectral_embedding(affinity, k_max)
+    k = eigengap_k(vals, k_min, k_max)
+    labels = kmeans_labels(embed_rows(vecs, k), k, seed, n_init)
+    return labels, int(labels.max()) + 1
