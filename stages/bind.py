@@ -25,6 +25,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.distance import cdist
 
+from pipeline.config import ConfigError
 from pipeline.stage import Arrays, FitContext, Stage, param
 
 
@@ -40,9 +41,9 @@ class BindParams:
 
     def __post_init__(self) -> None:
         if self.max_distance < 0:
-            raise ValueError(f"bind.max_distance must be >= 0 (0 = no limit), got {self.max_distance}")
+            raise ConfigError(f"bind.max_distance must be >= 0 (0 = no limit), got {self.max_distance}")
         if self.k_star < 0:
-            raise ValueError(f"bind.k_star must be >= 0 (0 = from the data), got {self.k_star}")
+            raise ConfigError(f"bind.k_star must be >= 0 (0 = from the data), got {self.k_star}")
 
 
 def select_fit_frames(params: BindParams, ctx: FitContext) -> np.ndarray:

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.config import ConfigError
 from pipeline.stage import Arrays, Stage, param
 
 
@@ -26,7 +27,7 @@ class DescribeParams:
 
     def __post_init__(self) -> None:
         if self.max_slots < 1:
-            raise ValueError(f"describe.max_slots must be >= 1, got {self.max_slots}")
+            raise ConfigError(f"describe.max_slots must be >= 1, got {self.max_slots}")
 
 
 def _geometry(label_map: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -1,0 +1,125 @@
+"""`maskcut`: MaskCut baseline (CutLER, Wang et al. 2023) — iterative normalised cut on keys.
+
+Per frame, up to `max_objects` times, following CutLER's `maskcut_forward`:
+
+1. affinity W_ij = 1 if cos(key_i, key_j) > tau else eps (1e-5), over all patches,
+   with the keys of patches already taken by earlier objects set to zero;
+2. the second-smallest generalised eigenvector x of (D - W) x = λ D x (Ncut's
+   relaxation; from stages/spectral.py as D^-1/2 times the L_sym eigenvector);
+3. bipartition x > mean(x); seed = argmax |x|; the partition is reversed when the
+   seed is not in it or when it holds >= 3 of the 4 grid corners (object-centric
+   prior), the seed then being the patch with the largest value on the new side;
+4. the object is the connected component (scipy.ndimage.label, 4-connectivity)
+   of the foreground that contains the seed (CutLER's rule; `component="largest"`
+   takes the largest one instead), minus patches of earlier objects.
+
+An empty object (entirely covered by earlier ones) is skipped. Labels are 1..n in
+order of discovery, 0 = background.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy import ndimage
+
+from pipeline.config import ConfigError
+from pipeline.stage import Arrays, Stage, param
+from stages.odin import unit_rows
+from stages.spectral import spectral_embedding
+
+EPS = 1e-5  # CutLER's weight of a below-threshold edge
+
+
+@dataclass(frozen=True)
+class MaskCutParams:
+    enabled: bool = param(True, help="compute the MaskCut baseline")
+    tau: float = param(0.15, help="cosine threshold of the binary affinity (CutLER: 0.15)")
+    max_objects: int = param(3, help="normalised cuts per frame (CutLER: 3)")
+    component: Literal["seed", "largest"] = param(
+        "seed", help="connected component kept: the one with the seed (CutLER) or the largest"
+    )
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.max_objects <= 127:
+            raise ConfigError(f"maskcut.max_objects must be in [1, 127], got {self.max_objects}")
+        if self.component not in ("seed", "largest"):
+            raise ConfigError(f"maskcut.component must be 'seed' or 'largest', got {self.component!r}")
+
+
+def fiedler_vector(affinity: np.ndarray) -> np.ndarray:
+    """Second-smallest generalised eigenvector of (D - W) x = λ D x."""
+    _, vecs = spectral_embedding(affinity, 1)
+    return vecs[:, 1] / np.sqrt(np.maximum(affinity.sum(axis=1), 1e-12))
+
+
+def _corners(mask: np.ndarray) -> int:
+    return int(mask[0, 0]) + int(mask[0, -1]) + int(mask[-1, 0]) + int(mask[-1, -1])
+
+
+def cut_once(u: np.ndarray, grid: tuple[int, int], tau: float, component: str) -> np.ndarray:
+    """One MaskCut step on unit keys u (N, Dk): the object's patch mask (gh, gw)."""
+    w = np.where(u @ u.T > tau, 1.0, EPS)
+    x = fiedler_vector(w)
+    fg = x > x.mean()
+    seed = int(np.argmax(np.abs(x)))
+    if _corners(fg.reshape(grid)) >= 3 or not fg[seed]:
+        fg = ~fg
+        seed = int(np.argmin(x))
+    else:
+        seed = int(np.argmax(x))
+    comps, n = ndimage.label(fg.reshape(grid))
+    if n == 0:
+        return np.zeros(grid, bool)
+    if component == "seed":
+        keep = comps.reshape(-1)[seed]
+    else:
+        keep = int(np.argmax(np.bincount(comps.reshape(-1))[1:])) + 1
+    return comps == keep
+
+
+def frame_labels(params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """Labels (gh, gw), 0 = background, 1..n objects, for one frame's keys (N, Dk)."""
+    u = unit_rows(keys.astype(np.float32)).astype(np.float64)
+    labels = np.zeros(grid, np.int8)
+    taken = np.zeros(grid, bool)
+    n = 0
+    for _ in range(params.max_objects):
+        obj = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, params.tau, params.component) & ~taken
+        taken |= obj
+        if obj.any():
+            n += 1
+            labels[obj] = n
+    return labels
+
+
+def compute(params: MaskCutParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
+    f = keys.shape[0]
+    gh, gw = (int(v) for v in grid[0]) if f else (0, 0)
+    labels = np.zeros((f, gh, gw), np.int8)
+    n_objects = np.zeros(f, np.int16)
+    for i in range(f):
+        if tuple(int(v) for v in grid[i]) != (gh, gw) or keys.shape[1] != gh * gw:
+            raise ValueError(
+                f"maskcut: chunk frame {i}: attend/grid_shape {tuple(grid[i])} does not fit "
+                f"{keys.shape[1]} key patches (first frame's grid {gh}x{gw})"
+            )
+        if not np.isfinite(keys[i]).all():
+            raise ValueError(f"maskcut: chunk frame {i}: attend/keys has non-finite values")
+        labels[i] = frame_labels(params, keys[i], (gh, gw))
+        n_objects[i] = labels[i].max()
+    return {"maskcut/labels": labels, "maskcut/n_objects": n_objects}
+
+
+STAGE = Stage(
+    name="maskcut",
+    params=MaskCutParams,
+    reads=("attend/keys", "attend/grid_shape"),
+    writes=("maskcut/labels", "maskcut/n_objects"),
+    compute=compute,
+    version="1",
+    doc="baseline: CutLER's MaskCut (iterative normalised cut on last-layer keys)",
+)

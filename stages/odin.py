@@ -1,0 +1,85 @@
+"""`odin`: ODIN-style baseline (Hénaff et al. 2022) — k-means on last-layer keys.
+
+The paper's "ODIN-feature" row in Table I: every patch is clustered by its
+last-layer key, no attention rollout, no background removal, so the result is a
+full partition of the image (labels 1..k, no 0 = background). k is fixed
+(`k` > 0) or chosen per frame by the same eigengap heuristic SOFT's `cluster`
+uses (stages/spectral.py), applied to the keys' cosine affinity clipped at 0.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.config import ConfigError
+from pipeline.stage import Arrays, Stage, param
+from stages.spectral import eigengap_k, kmeans_labels, spectral_embedding
+
+
+@dataclass(frozen=True)
+class OdinParams:
+    enabled: bool = param(True, help="compute the ODIN k-means baseline")
+    k: int = param(0, help="clusters per frame; 0 = eigengap within [k_min, k_max]")
+    k_min: int = param(2, help="fewest clusters the eigengap may choose")
+    k_max: int = param(8, help="most clusters the eigengap may choose (<= 127, labels are int8)")
+    normalize: bool = param(True, help="L2-normalise keys before k-means (cosine geometry, as the affinity)")
+    seed: int = param(0, help="k-means seed")
+    n_init: int = param(4, help="k-means restarts")
+
+    def __post_init__(self) -> None:
+        if self.k < 0 or self.k > 127:
+            raise ConfigError(f"odin.k must be in [0, 127] (0 = eigengap), got {self.k}")
+        if self.k_min < 1 or self.k_min > self.k_max:
+            raise ConfigError(f"odin: need 1 <= k_min <= k_max, got k_min={self.k_min}, k_max={self.k_max}")
+        if self.k_max > 127:
+            raise ConfigError(f"odin.k_max must be <= 127 (labels are int8), got {self.k_max}")
+
+
+def unit_rows(x: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length; zero rows stay zero."""
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def frame_labels(params: OdinParams, keys: np.ndarray) -> np.ndarray:
+    """Labels 1..k for the N patches of one frame (keys (N, Dk) float32)."""
+    u = unit_rows(keys)
+    k = params.k
+    if k == 0:
+        vals, _ = spectral_embedding(np.clip(u @ u.T, 0.0, None), params.k_max)
+        k = eigengap_k(vals, params.k_min, params.k_max)
+    labels = kmeans_labels(u if params.normalize else keys, k, params.seed, params.n_init)
+    return labels + 1
+
+
+def compute(params: OdinParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
+    f = keys.shape[0]
+    gh, gw = (int(v) for v in grid[0]) if f else (0, 0)
+    labels = np.zeros((f, gh, gw), np.int8)
+    n_objects = np.zeros(f, np.int16)
+    for i in range(f):
+        if tuple(int(v) for v in grid[i]) != (gh, gw) or keys.shape[1] != gh * gw:
+            raise ValueError(
+                f"odin: chunk frame {i}: attend/grid_shape {tuple(grid[i])} does not fit {keys.shape[1]} "
+                f"key patches (first frame's grid {gh}x{gw})"
+            )
+        x = keys[i].astype(np.float32)
+        if not np.isfinite(x).all():
+            raise ValueError(f"odin: chunk frame {i}: attend/keys has non-finite values")
+        lab = frame_labels(params, x)
+        labels[i] = lab.reshape(gh, gw)
+        n_objects[i] = lab.max()
+    return {"odin/labels": labels, "odin/n_objects": n_objects}
+
+
+STAGE = Stage(
+    name="odin",
+    params=OdinParams,
+    reads=("attend/keys", "attend/grid_shape"),
+    writes=("odin/labels", "odin/n_objects"),
+    compute=compute,
+    version="1",
+    doc="baseline: k-means of last-layer keys (k fixed or by eigengap)",
+)

@@ -1,0 +1,87 @@
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from pipeline.config import ConfigError
+from schemas.specs import spec
+from stages.maskcut import STAGE, MaskCutParams, compute, cut_once, fiedler_vector
+
+
+def scene_keys(truth: np.ndarray, dk: int = 12, noise: float = 0.05, seed: int = 0) -> np.ndarray:
+    """Keys (N, dk): each label of `truth` gets its own orthogonal key direction plus noise."""
+    rng = np.random.default_rng(seed)
+    dirs = np.linalg.qr(rng.normal(size=(dk, dk)))[0][: truth.max() + 1] * 4.0
+    return dirs[truth.reshape(-1)] + rng.normal(scale=noise, size=(truth.size, dk))
+
+
+def two_objects() -> np.ndarray:
+    truth = np.zeros((10, 10), np.int64)
+    truth[1:4, 1:5] = 1
+    truth[6:9, 5:9] = 2
+    return truth
+
+
+def _inputs(*frames: np.ndarray, grid=(10, 10)) -> dict[str, np.ndarray]:
+    keys = np.stack(frames).astype(np.float16)
+    return {"attend/keys": keys, "attend/grid_shape": np.tile(np.array(grid, np.int16), (len(frames), 1))}
+
+
+def test_fiedler_vector_splits_two_blocks():
+    w = np.full((6, 6), 1e-3)
+    w[:3, :3] = w[3:, 3:] = 1.0
+    x = fiedler_vector(w)
+    assert np.all(np.sign(x[:3]) == np.sign(x[0])) and np.all(np.sign(x[3:]) == -np.sign(x[0]))
+
+
+def test_finds_both_objects_and_leaves_background():
+    truth = two_objects()
+    out = compute(MaskCutParams(), _inputs(scene_keys(truth), scene_keys(truth, seed=1)), {})
+    for name, arr in out.items():
+        spec(name).check(arr)
+    for i in range(2):
+        labels = out["maskcut/labels"][i]
+        assert out["maskcut/n_objects"][i] == labels.max() <= 3
+        # each object is found exactly, background stays 0
+        assert adjusted_rand_score(truth.reshape(-1), labels.reshape(-1)) == 1.0
+        assert np.all(labels[truth == 0] == 0)
+
+
+def test_same_key_objects_are_separated_by_connected_components():
+    truth = two_objects()
+    same = np.minimum(truth, 1)  # both rectangles share one key direction
+    keys = scene_keys(same)
+    first = cut_once(keys / np.linalg.norm(keys, axis=1, keepdims=True), truth.shape, 0.15, "seed")
+    # one cut selects the shared direction, the component step keeps only one rectangle
+    assert first.sum() == 12 and (np.all(truth[first] == 1) or np.all(truth[first] == 2))
+    out = compute(MaskCutParams(), _inputs(keys), {})
+    labels = out["maskcut/labels"][0]
+    assert adjusted_rand_score(truth.reshape(-1), labels.reshape(-1)) == 1.0
+
+
+def test_largest_component_rule():
+    truth = np.zeros((10, 10), np.int64)
+    truth[1:3, 1:3] = 1  # small, 4 patches
+    truth[5:9, 4:9] = 1  # large, 20 patches, same key direction
+    keys = scene_keys(truth)
+    u = keys / np.linalg.norm(keys, axis=1, keepdims=True)
+    assert cut_once(u, truth.shape, 0.15, "largest").sum() == 20
+
+
+def test_max_objects_caps_the_count():
+    truth = np.zeros((10, 10), np.int64)
+    for j, c in enumerate(range(0, 10, 3)):
+        truth[c : c + 2, 1:3] = j + 1  # four separate objects
+    inputs = _inputs(scene_keys(truth))
+    assert compute(MaskCutParams(max_objects=2), inputs, {})["maskcut/n_objects"][0] == 2
+    assert compute(MaskCutParams(max_objects=4), inputs, {})["maskcut/n_objects"][0] > 2
+
+
+def test_bad_input_and_params():
+    keys = scene_keys(two_objects())
+    bad = keys.copy()
+    bad[0, 0] = np.inf
+    with pytest.raises(ValueError, match=r"chunk frame 1.*non-finite"):
+        compute(MaskCutParams(), _inputs(keys, bad), {})
+    with pytest.raises(ConfigError):
+        MaskCutParams(component="biggest")
+    assert STAGE.reads == ("attend/keys", "attend/grid_shape")

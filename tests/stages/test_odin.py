@@ -1,0 +1,62 @@
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from pipeline.config import ConfigError
+from schemas.specs import spec
+from stages.odin import STAGE, OdinParams, compute
+
+
+def blob_keys(gh: int = 8, gw: int = 8, dk: int = 12, noise: float = 0.05, seed: int = 0):
+    """Keys of a scene: background + two rectangular objects, each group its own key direction."""
+    rng = np.random.default_rng(seed)
+    truth = np.zeros((gh, gw), np.int64)
+    truth[1:4, 1:4] = 1
+    truth[5:8, 4:7] = 2
+    dirs = np.linalg.qr(rng.normal(size=(dk, dk)))[0][:3] * 4.0
+    keys = dirs[truth.reshape(-1)] + rng.normal(scale=noise, size=(gh * gw, dk))
+    return keys, truth
+
+
+def _inputs(*frames: np.ndarray, gh: int = 8, gw: int = 8) -> dict[str, np.ndarray]:
+    keys = np.stack(frames).astype(np.float16)
+    return {"attend/keys": keys, "attend/grid_shape": np.tile(np.array([gh, gw], np.int16), (len(frames), 1))}
+
+
+def test_eigengap_finds_three_groups_and_labels_them_exactly():
+    k0, truth = blob_keys(seed=0)
+    k1, _ = blob_keys(seed=1)
+    out = compute(OdinParams(), _inputs(k0, k1), {})
+    for name, arr in out.items():
+        spec(name).check(arr)
+    assert out["odin/n_objects"].tolist() == [3, 3]
+    for i in range(2):
+        assert out["odin/labels"][i].min() == 1  # a full partition: no background label
+        assert adjusted_rand_score(truth.reshape(-1), out["odin/labels"][i].reshape(-1)) == 1.0
+
+
+def test_fixed_k_is_used():
+    keys, _ = blob_keys()
+    out = compute(OdinParams(k=2), _inputs(keys), {})
+    assert out["odin/n_objects"].tolist() == [2]
+    assert set(np.unique(out["odin/labels"])) == {1, 2}
+
+
+def test_deterministic_given_seed():
+    keys, _ = blob_keys(noise=0.5)
+    a = compute(OdinParams(k=4, seed=3), _inputs(keys), {})
+    b = compute(OdinParams(k=4, seed=3), _inputs(keys), {})
+    np.testing.assert_array_equal(a["odin/labels"], b["odin/labels"])
+
+
+def test_bad_input_and_params():
+    keys, _ = blob_keys()
+    bad = keys.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match=r"chunk frame 1.*non-finite"):
+        compute(OdinParams(), _inputs(keys, bad), {})
+    with pytest.raises(ValueError, match="chunk frame 0"):
+        compute(OdinParams(), _inputs(keys, gh=4, gw=4), {})
+    with pytest.raises(ConfigError):
+        OdinParams(k_min=5, k_max=3)
+    assert STAGE.writes == ("odin/labels", "odin/n_objects")
