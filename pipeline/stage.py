@@ -28,7 +28,9 @@ def param(default: Any, *, help: str = "", fingerprint: bool = True) -> Any:
     """
     kw: dict[str, Any] = {"metadata": {"help": help, "fingerprint": fingerprint}}
     if isinstance(default, (list, dict, set)) or dataclasses.is_dataclass(default):
-        kw["default_factory"] = (lambda d=default: d) if not dataclasses.is_dataclass(default) else type(default)
+        kw["default_factory"] = (
+            (lambda d=default: d) if not dataclasses.is_dataclass(default) else type(default)
+        )
     else:
         kw["default"] = default
     return field(**kw)
@@ -58,6 +60,8 @@ class Stage:
               stores built by older code recompute this stage.
     optional_reads: arrays passed when their producing stage is enabled (e.g.
               CRF masks when refinement is on), absent from `inputs` otherwise.
+    optional_writes: arrays a stage may or may not produce (ground truth
+              exists only for some sources).
     fit:      optional ``fit(params, inputs) -> state`` over the frames chosen
               by ``select_fit_frames(params, ctx) -> global frame indices``;
               `fit_reads` names the arrays it receives for those frames. The
@@ -75,6 +79,7 @@ class Stage:
     compute: Callable[[Any, Arrays, Arrays], dict[str, np.ndarray]]
     version: str = "1"
     optional_reads: tuple[str, ...] = ()
+    optional_writes: tuple[str, ...] = ()
     fit: Callable[[Any, Arrays], dict[str, np.ndarray]] | None = None
     fit_reads: tuple[str, ...] = ()
     select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None

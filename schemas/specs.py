@@ -39,7 +39,9 @@ class ArraySpec:
         if np.dtype(array.dtype) != np.dtype(self.dtype):
             raise ValueError(f"{self.name}: dtype {array.dtype}, expected {self.dtype}")
         if array.ndim != len(self.dims):
-            raise ValueError(f"{self.name}: {array.ndim} dims {array.shape}, expected {len(self.dims)} {self.dims}")
+            raise ValueError(
+                f"{self.name}: {array.ndim} dims {array.shape}, expected {len(self.dims)} {self.dims}"
+            )
 
 
 def _specs(stage: str, *rows: tuple[str, str, tuple[str, ...], str]) -> list[ArraySpec]:

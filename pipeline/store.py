@@ -1,0 +1,173 @@
+"""The feature store on disk: a zarr v3 directory plus a sidecar work folder.
+
+    <name>.zarr/          published arrays, one group per store group (frames/, attend/, ...)
+    <name>.zarr.soft/     lock, building/<stage>-<fingerprint>/ (a zarr hierarchy being
+                          written, with chunks/<i> completion markers), trash/
+
+A stage being (re)computed writes into its building folder; only when every
+chunk is done does the runner swap it in for the published groups. So an
+interrupted or failed run never destroys what an earlier run produced, and a
+re-run resumes from the markers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from schemas import SCHEMA_VERSION, SPECS, SchemaError, validate_arrays
+
+MANIFEST_ATTR = "soft_manifest"
+
+
+def compressors_for(dtype: str):
+    if dtype == "str":
+        return "auto"
+    return BloscCodec(
+        cname="zstd", clevel=3, shuffle="shuffle" if np.dtype(dtype).itemsize > 1 else "bitshuffle"
+    )
+
+
+def open_root(path: Path | str, mode: str = "r") -> zarr.Group:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return zarr.open_group(str(path), mode=mode, zarr_format=3)
+
+
+def create_frame_array(root: Path, name: str, n_frames: int, row_shape: tuple[int, ...], chunk_frames: int):
+    """Create (or reopen, when it already has this shape) a frame-chunked array under `root`."""
+    s = SPECS[name]
+    shape = (n_frames, *row_shape)
+    chunks = (chunk_frames, *(max(1, d) for d in row_shape))
+    g = open_root(root, "a")
+    if name in g:
+        a = g[name]
+        if a.shape == shape and str(a.dtype) == s.dtype:
+            return a
+    return g.create_array(
+        name,
+        shape=shape,
+        chunks=chunks,
+        dtype=s.dtype,
+        compressors=compressors_for(s.dtype),
+        dimension_names=s.dims,
+        overwrite=True,
+    )
+
+
+def write_small_array(root: Path, name: str, values: np.ndarray) -> None:
+    """Whole (unchunked) arrays: episode tables and fit state."""
+    g = open_root(root, "a")
+    dtype = "str" if values.dtype.kind in "UO" else values.dtype
+    a = g.create_array(
+        name,
+        shape=values.shape,
+        dtype=dtype,
+        compressors=compressors_for("str" if dtype == "str" else str(values.dtype)),
+        overwrite=True,
+    )
+    if values.size:
+        a[...] = values
+
+
+class Store:
+    """Paths and bookkeeping of one store; array data is read and written with zarr directly."""
+
+    def __init__(self, path: Path | str):
+        self.path = Path(path)
+        self.work = self.path.with_name(self.path.name + ".soft")
+
+    # ---- published state -------------------------------------------------
+    def exists(self) -> bool:
+        return (self.path / "zarr.json").exists()
+
+    def attrs(self) -> dict[str, Any]:
+        return dict(open_root(self.path).attrs) if self.exists() else {}
+
+    def check_schema(self) -> None:
+        """Refuse stores written under another schema version; validate array shapes."""
+        if not self.exists():
+            return
+        version = self.attrs().get("schema_version")
+        if version != SCHEMA_VERSION:
+            raise SchemaError(
+                f"store {self.path} has schema version {version}, this code writes {SCHEMA_VERSION}; "
+                f"rebuild it: delete {self.path} (and {self.work}) and run `soft features` again, "
+                f"or pass --store to write a new one"
+            )
+        validate_arrays(self.published_arrays(), str(self.path))
+
+    def published_arrays(self) -> dict[str, tuple[tuple[int, ...], str]]:
+        out = {}
+        root = open_root(self.path)
+        for group_name, group in root.groups():
+            for arr_name, arr in group.arrays():
+                out[f"{group_name}/{arr_name}"] = (arr.shape, str(arr.dtype))
+        return out
+
+    def manifest(self, group: str) -> dict[str, Any] | None:
+        if not (self.path / group / "zarr.json").exists():
+            return None
+        return (
+            json.loads(json.dumps(dict(open_root(self.path / group).attrs).get(MANIFEST_ATTR) or {})) or None
+        )
+
+    def set_root_attrs(self, **attrs: Any) -> None:
+        root = open_root(self.path, "a")
+        root.attrs.update(json.loads(json.dumps(attrs, default=str)))
+
+    # ---- building ----------------------------------------------------------
+    def building(self, stage: str, fingerprint: str) -> Path:
+        return self.work / "building" / f"{stage}-{fingerprint[:16]}"
+
+    def completed_chunks(self, stage: str, fingerprint: str) -> set[int]:
+        d = self.building(stage, fingerprint) / "chunks"
+        return {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
+
+    def fit_done(self, stage: str, fingerprint: str) -> bool:
+        return (self.building(stage, fingerprint) / "chunks" / "fit").exists()
+
+    def discard_building(self, stage: str, keep: str | None = None) -> None:
+        """Remove a stage's unfinished builds (all but fingerprint `keep`)."""
+        base = self.work / "building"
+        if not base.is_dir():
+            return
+        for d in base.glob(f"{stage}-*"):
+            if keep is None or d.name != f"{stage}-{keep[:16]}":
+                shutil.rmtree(d, ignore_errors=True)
+
+    def publish(self, stage: str, fingerprint: str, groups: Iterable[str], manifest: dict[str, Any]) -> None:
+        """Swap a finished build in for the stage's published groups."""
+        src = self.building(stage, fingerprint)
+        trash = self.work / "trash" / f"{stage}-{time.time_ns()}"
+        trash.mkdir(parents=True, exist_ok=True)
+        if not self.exists():
+            open_root(self.path, "a")
+        for g in groups:
+            if not (src / g).exists():
+                continue
+            g_attrs = open_root(src / g, "a").attrs
+            g_attrs[MANIFEST_ATTR] = json.loads(json.dumps(manifest, default=str))
+            if (self.path / g).exists():
+                os.replace(self.path / g, trash / g)
+            os.replace(src / g, self.path / g)
+        shutil.rmtree(src, ignore_errors=True)
+        shutil.rmtree(trash, ignore_errors=True)
+
+
+def mark_chunk_done(building: Path, chunk: int | str) -> None:
+    d = building / "chunks"
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{chunk}.tmp{os.getpid()}"
+    tmp.write_text(str(time.time()))
+    os.replace(tmp, d / str(chunk))
