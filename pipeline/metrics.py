@@ -1,0 +1,106 @@
+"""Segmentation metrics of the paper's Table I, on integer label maps.
+
+- ARI (adjusted Rand index, scikit-learn's `adjusted_rand_score`) over all pixels
+  (`ari`) and over ground-truth foreground pixels only (`fg_ari`, the object-centric
+  literature's FG-ARI: whatever a method does with the background does not count).
+- Segmentation covering (Arbeláez et al. 2010; Engelcke et al. 2019): each
+  ground-truth segment is matched to the predicted segment of highest IoU. The
+  paper's appendix defines MSC as the *unweighted* mean of those IoUs (Genesis'
+  "mSC"); `weighted=True` gives the size-weighted "SC" instead. As for ARI,
+  `foreground=True` drops ground-truth background pixels (label 0) from both maps
+  first, so background is neither a segment to cover nor part of any predicted one.
+
+All functions take one frame; `frame_scores` computes every variant at once and
+upsamples patch-level predictions to the ground truth's resolution. Each metric
+is in [0, 1] (ARI can go below 0 for worse-than-chance); NaN where undefined (no
+foreground pixels).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sklearn.metrics import adjusted_rand_score
+from sklearn.metrics.cluster import contingency_matrix
+
+
+def upsample_labels(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour upsampling of label maps (..., gh, gw) to (..., H, W).
+
+    Pixel (y, x) takes the label of the patch containing its centre, so a grid
+    that does not divide the image evenly is still covered without gaps.
+    """
+    gh, gw = labels.shape[-2:]
+    h, w = shape
+    rows = np.minimum(((np.arange(h) + 0.5) * gh / h).astype(np.int64), gh - 1)
+    cols = np.minimum(((np.arange(w) + 0.5) * gw / w).astype(np.int64), gw - 1)
+    return labels[..., rows[:, None], cols[None, :]]
+
+
+def _pair(gt: np.ndarray, pred: np.ndarray, foreground: bool) -> tuple[np.ndarray, np.ndarray]:
+    if gt.shape != pred.shape:
+        raise ValueError(f"ground truth {gt.shape} and prediction {pred.shape} differ in shape")
+    g, p = gt.reshape(-1), pred.reshape(-1)
+    if foreground:
+        fg = g != 0
+        g, p = g[fg], p[fg]
+    return g, p
+
+
+def ari(gt: np.ndarray, pred: np.ndarray, foreground: bool = False) -> float:
+    """Adjusted Rand index of two label maps; `foreground` ignores ground-truth background (0)."""
+    g, p = _pair(gt, pred, foreground)
+    if g.size == 0:
+        return float("nan")
+    return float(adjusted_rand_score(g, p))
+
+
+def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighted: bool = False) -> float:
+    """Segmentation covering of `gt` by `pred`: mean over GT segments of the best IoU.
+
+    Unweighted (MSC, the paper's metric) by default; `weighted` weights each GT
+    segment by its pixel count (SC).
+    """
+    g, p = _pair(gt, pred, foreground)
+    if g.size == 0:
+        return float("nan")
+    c = contingency_matrix(g, p).astype(np.float64)  # (GT segments, predicted segments)
+    gt_size, pred_size = c.sum(axis=1), c.sum(axis=0)
+    best = (c / (gt_size[:, None] + pred_size[None, :] - c)).max(axis=1)
+    if weighted:
+        return float((best * gt_size).sum() / gt_size.sum())
+    return float(best.mean())
+
+
+def msc(gt: np.ndarray, pred: np.ndarray, foreground: bool = False) -> float:
+    """Mean segmentation covering (unweighted), as in the paper's appendix."""
+    return covering(gt, pred, foreground=foreground, weighted=False)
+
+
+def frame_scores(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
+    """All metric variants for one frame; `pred` may be patch labels (gh, gw), upsampled to gt's size."""
+    if pred.shape != gt.shape:
+        if pred.ndim != 2 or gt.ndim != 2:
+            raise ValueError(f"need 2-D label maps, got ground truth {gt.shape} and prediction {pred.shape}")
+        pred = upsample_labels(pred, gt.shape)
+    return {
+        "ari": ari(gt, pred),
+        "fg_ari": ari(gt, pred, foreground=True),
+        "msc": covering(gt, pred),
+        "fg_msc": covering(gt, pred, foreground=True),
+        "sc": covering(gt, pred, weighted=True),
+    }
+
+
+def mean_scores(gts: np.ndarray, preds: np.ndarray) -> dict[str, float]:
+    """Per-metric mean over frames (F, H, W) vs (F, H, W) or (F, gh, gw); NaN frames are skipped."""
+    if len(gts) != len(preds):
+        raise ValueError(f"{len(gts)} ground-truth frames but {len(preds)} predictions")
+    rows = [frame_scores(g, p) for g, p in zip(gts, preds, strict=True)]
+    if not rows:
+        raise ValueError("no frames to score")
+    keys = rows[0].keys()
+    out = {}
+    for k in keys:
+        vals = np.array([r[k] for r in rows])
+        out[k] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+    return out
