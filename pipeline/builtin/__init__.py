@@ -1,0 +1,55 @@
+"""Built-in simulated demonstration datasets (MuJoCo, offline, seeded) with GT instance masks.
+
+`generate(name, root, seed=..., episodes=... | images=...)` writes a LeRobot v3.0
+dataset (or MCAP files) plus ``<root>/soft_ground_truth.zarr`` and a contact sheet;
+see pipeline/builtin/writer.py for the layout and resumption.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+from pathlib import Path
+from typing import Any
+
+# MuJoCo fixes its GL backend at import; every generator module is imported through this package.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+# dataset name -> generator module (pipeline.builtin.<module>)
+GENERATORS: dict[str, str] = {
+    "mw_hammer": "mw_hammer",
+    "mw_hammer_mcap": "mw_hammer_mcap",
+    "sim_pickupcup": "sim_pickupcup",
+    "shapestacks_sim": "shapestacks",
+}
+
+
+class UnknownDatasetError(KeyError):
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0])
+
+
+def known() -> list[str]:
+    return sorted(GENERATORS)
+
+
+def module_for(name: str) -> Any:
+    """The generator module of a built-in dataset (or generator) name."""
+    mod = GENERATORS.get(name, name if name in GENERATORS.values() else None)
+    if mod is None:
+        raise UnknownDatasetError(f"unknown built-in dataset {name!r}; known: {', '.join(known())}")
+    return importlib.import_module(f"pipeline.builtin.{mod}")
+
+
+def generate(name: str, root: Path, *, progress: bool = True, force: bool = False, **options: Any) -> Path:
+    """Generate (or reuse, when already complete with the same options) dataset `name` at `root`.
+
+    Options are the generator's keyword arguments: ``seed`` and ``episodes`` (or ``images``
+    for shapestacks_sim). Unknown options are an error naming the accepted ones.
+    """
+    mod = module_for(name)
+    accepted = set(mod.DEFAULTS)
+    bad = sorted(set(options) - accepted)
+    if bad:
+        raise TypeError(f"{name}: unknown option(s) {bad}; accepted: {sorted(accepted)}")
+    return mod.generate(Path(root), progress=progress, force=force, **{**mod.DEFAULTS, **options})
