@@ -16,7 +16,12 @@ Saliency: mean CLS-to-patch attention over the chosen heads (all by default). Wi
 ``saliency="mass"`` (default) the foreground is the smallest set of patches holding
 `saliency_threshold` of the attention mass, DINO's own visualisation rule, which needs
 no per-backbone scale; ``saliency="minmax"`` thresholds the min-max-scaled map as
-Amir et al. do. DINOv2's high-norm artifact tokens (attend/artifact) take CLS
+Amir et al. do. Per-patch saliency is noisy (the weaker half of an object falls
+outside the mass, a bright background corner inside), so, as Amir et al. vote salient
+k-means clusters of descriptors rather than single patches, the pooled reference keys
+are clustered (`vote_clusters`, seeded k-means) and every patch of a cluster takes the
+cluster's label: fg when at least `vote` of its patches are salient (``vote_clusters=0``
+uses the per-patch labels as they are). DINOv2's high-norm artifact tokens (attend/artifact) take CLS
 attention regardless of content, so they are excluded from the saliency scaling and
 from both reference sets, and are never kept in a frame.
 
@@ -30,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
+from sklearn.cluster import KMeans
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, FitContext, Stage, param
@@ -44,6 +50,8 @@ class Params:
     saliency_threshold: float = param(
         0.6, help="mass: fraction of attention mass that is fg; minmax: fg above this scaled value"
     )
+    vote_clusters: int = param(20, help="k-means clusters of reference keys voted fg/bg; 0 = per patch")
+    vote: float = param(0.5, help="a key cluster is fg when at least this fraction of it is salient")
     max_keys: int = param(4096, help="at most this many reference keys per set (fg, bg), subsampled")
     top_k: int = param(3, help="nearest reference keys averaged per set")
     threshold: float = param(0.0, help="keep patches with score <= threshold (score in [-2, 2])")
@@ -57,6 +65,8 @@ class Params:
             raise ConfigError(
                 f"background.saliency_threshold must be in (0, 1), got {self.saliency_threshold}"
             )
+        if self.vote_clusters < 0 or not 0 < self.vote <= 1:
+            raise ConfigError("background.vote_clusters must be >= 0 and background.vote in (0, 1]")
         if self.max_keys < 1 or self.top_k < 1:
             raise ConfigError("background.max_keys and background.top_k must be >= 1")
 
@@ -136,30 +146,45 @@ def _unit(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-6)
 
 
+def vote_foreground(keys: np.ndarray, salient: np.ndarray, p: Params) -> np.ndarray:
+    """Per-patch fg after voting within k-means clusters of the (unit) keys."""
+    if p.vote_clusters == 0 or keys.shape[0] <= p.vote_clusters:
+        return salient
+    rng = np.random.default_rng(p.seed)
+    train = keys if keys.shape[0] <= 8192 else keys[rng.choice(keys.shape[0], size=8192, replace=False)]
+    km = KMeans(n_clusters=p.vote_clusters, n_init=2, random_state=p.seed).fit(train)
+    labels = km.predict(keys)
+    counts = np.bincount(labels, minlength=p.vote_clusters)
+    frac = np.bincount(labels, weights=salient.astype(np.float64), minlength=p.vote_clusters) / np.maximum(
+        counts, 1
+    )
+    return frac[labels] >= p.vote
+
+
 def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     keys = inputs["attend/keys"]
     cls_attn = inputs["attend/cls_attn"]
-    artifact = inputs["attend/artifact"]
-    fg_keys, bg_keys = [], []
+    artifact = np.asarray(inputs["attend/artifact"], dtype=bool)
+    pooled, salient = [], []
     for i in range(keys.shape[0]):
-        k = _unit(keys[i])
-        fg = saliency_foreground(cls_attn[i], artifact[i], p)
-        bg = ~fg & ~np.asarray(artifact[i], dtype=bool)
-        fg_keys.append(k[fg])
-        bg_keys.append(k[bg])
+        ok = ~artifact[i]
+        pooled.append(_unit(keys[i])[ok])
+        salient.append(saliency_foreground(cls_attn[i], artifact[i], p)[ok])
+    allk = np.concatenate(pooled) if pooled else np.zeros((0, keys.shape[-1]), np.float32)
+    fg = vote_foreground(allk, np.concatenate(salient) if salient else np.zeros(0, bool), p)
     rng = np.random.default_rng(p.seed)
     state = {}
-    for name, parts in (("fg_keys", fg_keys), ("bg_keys", bg_keys)):
-        allk = np.concatenate(parts) if parts else np.zeros((0, keys.shape[-1]), np.float32)
-        if allk.shape[0] == 0:
+    for name, sel in (("fg_keys", fg), ("bg_keys", ~fg)):
+        chosen = allk[sel]
+        if chosen.shape[0] == 0:
             raise ValueError(
                 f"background: the {keys.shape[0]} reference frames have no "
                 f"{'foreground' if name == 'fg_keys' else 'background'} patches; "
-                f"check background.saliency_threshold ({p.saliency_threshold}) and background.heads"
+                f"check background.saliency_threshold ({p.saliency_threshold}), heads and vote"
             )
-        if allk.shape[0] > p.max_keys:
-            allk = allk[np.sort(rng.choice(allk.shape[0], size=p.max_keys, replace=False))]
-        state[name] = allk.astype(np.float16)
+        if chosen.shape[0] > p.max_keys:
+            chosen = chosen[np.sort(rng.choice(chosen.shape[0], size=p.max_keys, replace=False))]
+        state[name] = chosen.astype(np.float16)
     return state
 
 

@@ -1,0 +1,198 @@
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.config import Config, ConfigError, DatasetEntry
+from pipeline.stage import FitContext
+from schemas.specs import spec
+from stages.background import (
+    STAGE,
+    Params,
+    backbone_has_cls_attention,
+    compute,
+    fit,
+    saliency_foreground,
+    select_fit_frames,
+)
+
+GH = GW = 8
+N, DK, HEADS = GH * GW, 32, 4
+
+
+def _unit(x):
+    return x / np.linalg.norm(x, axis=-1, keepdims=True)
+
+
+PROTOS = _unit(
+    np.random.default_rng(100).normal(size=(6, DK))
+)  # 0 wall, 1 table, 2 base, 3-4 objects, 5 artifact
+BG_LAYOUT = np.ones((GH, GW), np.int64)
+BG_LAYOUT[:2] = 0
+BG_LAYOUT[6:, :2] = 2
+
+
+def _frames(n: int, seed: int, n_artifacts: int = 2) -> tuple[dict, np.ndarray]:
+    """Reference-like frames: fixed background layout, two objects at random places.
+
+    CLS attention is high but uneven on objects (so the mass rule misses part of them) and
+    highest of all on artifact tokens, whose keys point elsewhere. Returns inputs, object mask.
+    """
+    rng = np.random.default_rng(seed)
+    keys = np.zeros((n, N, DK), np.float32)
+    attn = np.zeros((n, HEADS, N), np.float32)
+    artifact = np.zeros((n, N), bool)
+    objects = np.zeros((n, N), bool)
+    for i in range(n):
+        ids = BG_LAYOUT.copy()
+        for proto, (h, w) in ((3, (2, 2)), (4, (2, 3))):
+            r, c = rng.integers(2, GH - h), rng.integers(2, GW - w)
+            ids[r : r + h, c : c + w] = proto
+        ids = ids.ravel()
+        obj = ids >= 3
+        art = np.zeros(N, bool)
+        art[rng.choice(np.flatnonzero(~obj), size=n_artifacts, replace=False)] = True
+        ids = np.where(art, 5, ids)
+        keys[i] = 3.0 * (PROTOS[ids] + rng.normal(scale=0.12, size=(N, DK)))
+        a = np.where(obj, rng.uniform(0.2, 1.0, (HEADS, N)), rng.uniform(0.0, 0.06, (HEADS, N)))
+        a = np.where(art, 4.0, a)
+        attn[i] = a / a.sum(axis=1, keepdims=True)
+        artifact[i], objects[i] = art, obj
+    inputs = {
+        "attend/keys": keys.astype(np.float16),
+        "attend/cls_attn": attn.astype(np.float16),
+        "attend/artifact": artifact,
+    }
+    return inputs, objects
+
+
+def _nearest_proto(keys):
+    return np.argmax(_unit(keys.astype(np.float32)) @ PROTOS.T, axis=1)
+
+
+def test_keeps_objects_drops_background_and_artifacts():
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    frames, objects = _frames(6, seed=1)
+    out = compute(
+        Params(), {"attend/keys": frames["attend/keys"], "attend/artifact": frames["attend/artifact"]}, state
+    )
+    for name, arr in out.items():
+        spec(name).check(arr)
+    assert out["background/score"].shape == (6, N)
+    np.testing.assert_array_equal(out["background/keep"], objects)
+    assert (out["background/score"][objects] < 0).all()
+    assert (out["background/score"][~objects & ~frames["attend/artifact"]] > 0).all()
+
+
+def test_reference_sets_exclude_artifacts_and_follow_the_vote():
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    assert set(_nearest_proto(state["fg_keys"])) == {3, 4}
+    assert set(_nearest_proto(state["bg_keys"])) == {0, 1, 2}
+    # Per-patch labels alone put the less salient object patches into the background set.
+    per_patch = fit(Params(vote_clusters=0), ref)
+    assert np.isin(_nearest_proto(per_patch["bg_keys"]), [3, 4]).any()
+    assert 5 not in set(_nearest_proto(per_patch["bg_keys"])) | set(_nearest_proto(per_patch["fg_keys"]))
+
+
+def test_state_is_bounded_and_seeded():
+    ref, _ = _frames(30, seed=0)
+    a = fit(Params(max_keys=50), ref)
+    b = fit(Params(max_keys=50), ref)
+    assert a["fg_keys"].shape == (50, DK) and a["bg_keys"].shape == (50, DK)
+    np.testing.assert_array_equal(a["bg_keys"], b["bg_keys"])
+
+
+def test_saliency_heads_and_rules():
+    attn = np.zeros((2, 10), np.float32)
+    attn[0, :2] = 1.0  # head 0 looks at patches 0-1
+    attn[1, 8:] = 1.0  # head 1 at 8-9
+    none = np.zeros(10, bool)
+    assert set(np.flatnonzero(saliency_foreground(attn, none, Params(heads=(0,))))) == {0, 1}
+    assert set(np.flatnonzero(saliency_foreground(attn, none, Params()))) <= {0, 1, 8, 9}
+    art = none.copy()
+    art[0] = True
+    assert not saliency_foreground(attn, art, Params(heads=(0,)))[0]
+    mm = saliency_foreground(attn, none, Params(saliency="minmax", saliency_threshold=0.5))
+    assert set(np.flatnonzero(mm)) == {0, 1, 8, 9}
+    with pytest.raises(ConfigError, match="heads"):
+        saliency_foreground(attn, none, Params(heads=(5,)))
+
+
+def test_fit_without_foreground_is_a_clear_error():
+    ref, _ = _frames(3, seed=0, n_artifacts=0)
+    ref["attend/cls_attn"] = np.ones_like(ref["attend/cls_attn"])  # a flat map has no salient patch
+    with pytest.raises(ValueError, match="no foreground"):
+        fit(Params(saliency="minmax"), ref)
+
+
+def test_wrong_key_width_names_the_cause():
+    ref, _ = _frames(5, seed=0)
+    state = fit(Params(vote_clusters=0), ref)
+    with pytest.raises(ValueError, match="another backbone"):
+        compute(Params(), {"attend/keys": np.zeros((1, N, DK + 1), np.float16)}, state)
+
+
+def _ctx(lengths):
+    to = np.cumsum(lengths)
+    return FitContext(
+        episode_index=np.arange(len(lengths)),
+        episode_from=to - np.asarray(lengths),
+        episode_to=to,
+        n_frames=int(to[-1]),
+    )
+
+
+def test_reference_frames_spread_over_episodes():
+    ctx = _ctx([40, 0, 25, 60, 3, 50])
+    picks = select_fit_frames(Params(), ctx)
+    assert picks.size == 30 and np.unique(picks).size == 30
+    ep = np.searchsorted(ctx.episode_to, picks, side="right")
+    counts = np.bincount(ep, minlength=6)
+    assert counts[1] == 0 and counts[4] == 3  # empty episode none, short episode all it has
+    assert counts[[0, 2, 3, 5]].min() >= 6
+    # spread in time within an episode, not bunched at its start
+    first = picks[ep == 3] - ctx.episode_from[3]
+    assert first.min() < 15 and first.max() >= 45
+    np.testing.assert_array_equal(picks, select_fit_frames(Params(), ctx))
+    assert not np.array_equal(picks, select_fit_frames(Params(seed=1), ctx))
+
+
+def test_reference_frames_many_episodes_and_few_frames():
+    many = _ctx([10] * 100)
+    picks = select_fit_frames(Params(), many)
+    assert np.unique(np.searchsorted(many.episode_to, picks, side="right")).size == 30
+    few = _ctx([4, 5])
+    np.testing.assert_array_equal(select_fit_frames(Params(), few), np.arange(9))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Backbone:
+    name: str
+
+
+@dataclasses.dataclass(frozen=True)
+class _AttendParams:
+    backbone: _Backbone = _Backbone("vit_small_patch14_dinov2")
+
+
+def _config(backbone: str) -> Config:
+    entry = DatasetEntry(name="t", kind="builtin", settings={}, options={}, file=Path("t.toml"))
+    return Config(dataset=entry, stage_params={"attend": _AttendParams(_Backbone(backbone))})
+
+
+def test_enabled_only_with_cls_attention():
+    assert backbone_has_cls_attention("vit_small_patch14_dinov2")
+    assert not backbone_has_cls_attention("convnext_tiny")
+    assert STAGE.enabled(_config("vit_small_patch8_224.dino"))
+    assert not STAGE.enabled(_config("convnext_small"))
+
+
+def test_stage_declaration():
+    assert STAGE.name == "background"
+    assert STAGE.fit is fit and STAGE.select_fit_frames is select_fit_frames
+    assert set(STAGE.fit_reads) == {"attend/keys", "attend/cls_attn", "attend/artifact"}
+    for name in STAGE.writes:
+        assert spec(name).stage == "background"

@@ -1,0 +1,152 @@
+import dataclasses
+
+import numpy as np
+import pytest
+from sklearn.metrics import adjusted_rand_score
+
+from pipeline.config import ConfigError
+from schemas.specs import spec
+from stages.cluster import STAGE, Params, compute
+
+GH = GW = 16
+N = GH * GW
+
+
+def _scene(seed: int = 0) -> np.ndarray:
+    """(GH, GW) ground-truth ids: three rectangles on background 0."""
+    gt = np.zeros((GH, GW), np.int64)
+    gt[2:6, 2:7] = 1
+    gt[9:14, 3:8] = 2
+    gt[4:12, 10:14] = 3
+    return gt
+
+
+def _rollout(gt: np.ndarray, seed: int) -> np.ndarray:
+    """Rollout-like (N, N): strong within objects, weak noise elsewhere, heavy diagonal."""
+    rng = np.random.default_rng(seed)
+    g = gt.ravel()
+    r = (g[:, None] == g[None, :]) * rng.uniform(0.5, 1.0, (N, N)) + 0.1 * rng.random((N, N))
+    r = r / r.sum(1, keepdims=True) + 2.0 * np.eye(N)  # (A + I)-like self mass
+    return r.astype(np.float16)
+
+
+def _inputs(rollouts, keep=None, episode=4, first_frame=10):
+    f = len(rollouts)
+    out = {
+        "attend/rollout": np.stack(rollouts),
+        "attend/grid_shape": np.tile(np.array([GH, GW], np.int16), (f, 1)),
+        "frames/episode_index": np.full(f, episode, np.int64),
+        "frames/frame_index": np.arange(first_frame, first_frame + f, dtype=np.int64),
+    }
+    if keep is not None:
+        out["background/keep"] = np.stack(keep)
+    return out
+
+
+def test_recovers_objects_over_kept_patches():
+    gt = _scene()
+    keep = gt.ravel() > 0
+    out = compute(Params(), _inputs([_rollout(gt, 0), _rollout(gt, 1)], [keep, keep]), {})
+    for name, arr in out.items():
+        spec(name).check(arr)
+    labels = out["cluster/labels"]
+    assert labels.shape == (2, GH, GW)
+    np.testing.assert_array_equal(out["cluster/n_objects"], [3, 3])
+    for lab in labels:
+        assert (lab[gt == 0] == 0).all()  # dropped patches are background
+        assert adjusted_rand_score(gt.ravel(), lab.ravel()) == 1.0
+        sizes = [(lab == k).sum() for k in (1, 2, 3)]
+        assert sizes == sorted(sizes, reverse=True)  # labels ordered by area
+
+
+def test_without_background_stage_every_patch_is_labelled():
+    gt = _scene()
+    # weight=0: the large, diffuse background block is only separable by its rollout (see docs)
+    out = compute(Params(weight=0.0), _inputs([_rollout(gt, 2)]), {})
+    lab = out["cluster/labels"][0]
+    assert (lab > 0).all()
+    assert out["cluster/n_objects"][0] == 4  # background is a cluster of its own (SOFT*)
+    assert adjusted_rand_score(gt.ravel(), lab.ravel()) == 1.0
+
+
+def test_position_term_separates_distant_patches():
+    gt = _scene()
+    keep = gt.ravel() > 0
+    flat = (np.full((N, N), 0.05) + 2.0 * np.eye(N)).astype(np.float16)  # rollout with no structure
+    inp = _inputs([flat], [keep])
+    alone = compute(Params(weight=0.0), inp, {})
+    assert alone["cluster/n_objects"][0] == 1
+    spatial = compute(Params(weight=1.0, bandwidth=0.2), inp, {})
+    assert spatial["cluster/n_objects"][0] == 3
+    assert adjusted_rand_score(gt.ravel(), spatial["cluster/labels"][0].ravel()) == 1.0
+
+
+def test_all_background_gives_zero_objects():
+    gt = _scene()
+    out = compute(Params(), _inputs([_rollout(gt, 0)], [np.zeros(N, bool)]), {})
+    assert out["cluster/n_objects"][0] == 0
+    assert not out["cluster/labels"].any()
+
+
+def test_small_cluster_merged_or_dropped():
+    gt = _scene()
+    gt[14, 14:16] = 4  # a two-patch object, below min_area
+    keep = gt.ravel() > 0
+    inp = _inputs([_rollout(gt, 5)], [keep])
+    # tiny sets are not separable by the eigengap itself (nor next to S), so force k and drop S
+    p = Params(min_area=3 / N, k_min=4, k_max=4, weight=0.0)
+    merged = compute(p, inp, {})
+    assert merged["cluster/n_objects"][0] == 3
+    assert merged["cluster/labels"][0][14, 14] > 0
+    dropped = compute(dataclasses.replace(p, small="drop"), inp, {})
+    assert dropped["cluster/n_objects"][0] == 3
+    assert dropped["cluster/labels"][0][14, 14] == 0
+    # without the threshold the single patch is its own object
+    assert compute(dataclasses.replace(p, min_area=0.0), inp, {})["cluster/n_objects"][0] == 4
+
+
+def test_single_kept_patch():
+    gt = _scene()
+    keep = np.zeros(N, bool)
+    keep[40] = True
+    out = compute(Params(min_area=0.0), _inputs([_rollout(gt, 0)], [keep]), {})
+    assert out["cluster/n_objects"][0] == 1
+    assert out["cluster/labels"][0].ravel()[40] == 1
+
+
+def test_nan_rollout_names_episode_and_frame():
+    gt = _scene()
+    bad = _rollout(gt, 1)
+    bad[3, 7] = np.nan
+    with pytest.raises(ValueError, match=r"episode 4 frame 11"):
+        compute(Params(), _inputs([_rollout(gt, 0), bad]), {})
+
+
+def test_grid_mismatch_is_an_error():
+    inp = _inputs([_rollout(_scene(), 0)])
+    inp["attend/grid_shape"] = np.array([[8, 8]], np.int16)
+    with pytest.raises(ValueError, match="grid_shape"):
+        compute(Params(), inp, {})
+
+
+def test_k_bounds_validated_early():
+    with pytest.raises(ConfigError, match="k_min"):
+        Params(k_min=5, k_max=3)
+    with pytest.raises(ConfigError, match="int8"):
+        Params(k_max=200)
+
+
+def test_deterministic_given_seed():
+    gt = _scene()
+    inp = _inputs([_rollout(gt, 9)], [np.ones(N, bool)])
+    a = compute(Params(seed=3), inp, {})["cluster/labels"]
+    b = compute(Params(seed=3), inp, {})["cluster/labels"]
+    np.testing.assert_array_equal(a, b)
+
+
+def test_stage_declaration():
+    assert STAGE.name == "cluster"
+    assert "background/keep" in STAGE.optional_reads
+    assert {"frames/frame_index", "frames/episode_index"} <= set(STAGE.reads)
+    for name in STAGE.writes:
+        assert spec(name).stage == "cluster"
