@@ -26,23 +26,26 @@ attention regardless of content, so they are excluded from the saliency scaling 
 from both reference sets, and are never kept in a frame.
 
 Backbones without CLS attention (SOFT*, e.g. ConvNeXt) skip this stage, as the paper does.
+The paper also skips it for supervised ViTs (DeiT); those have CLS attention, so here
+that is the user's choice: ``--set background.enabled=false``.
 """
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
 from sklearn.cluster import KMeans
 
+from pipeline.backbones import backbone_info
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, FitContext, Stage, param
 
 
 @dataclass(frozen=True)
 class Params:
+    enabled: bool = param(True, help="run background removal (off: cluster sees every patch)")
     n_reference: int = param(30, help="m, reference frames drawn from the demonstrations")
     seed: int = param(0, help="seed for the reference frames and the key subsample")
     heads: tuple[int, ...] = param((), help="CLS-attention heads averaged for saliency; empty = all")
@@ -226,26 +229,15 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
 
 # --- enabled ----------------------------------------------------------------------------------
 
-# Fallback when the backbone registry cannot say: convolutional backbones have no CLS attention.
-_NO_CLS_ATTENTION = re.compile(r"convnext|resnet|regnet|efficientnet|mobilenet|conv", re.IGNORECASE)
-
 
 def backbone_has_cls_attention(name: str) -> bool:
-    """Whether backbone `name` exposes CLS attention; asks pipeline.backbones when it can."""
-    try:
-        from pipeline import backbones  # written alongside; optional here
-    except ImportError:
-        backbones = None
-    ask = getattr(backbones, "has_attention", None) if backbones is not None else None
-    if callable(ask):
-        return bool(ask(name))
-    return _NO_CLS_ATTENTION.search(name) is None
+    """Whether registry backbone `name` has a CLS token and attention (ConvNeXt has neither)."""
+    info = backbone_info(name)
+    return info.has_attention and info.has_cls
 
 
 def enabled(config: Any) -> bool:
-    backbone = getattr(config.params("attend"), "backbone", None)
-    name = getattr(backbone, "name", backbone)
-    return True if name is None else backbone_has_cls_attention(str(name))
+    return backbone_has_cls_attention(config.params("attend").backbone.name)
 
 
 STAGE = Stage(

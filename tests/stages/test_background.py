@@ -1,4 +1,3 @@
-import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +6,8 @@ import pytest
 from pipeline.config import Config, ConfigError, DatasetEntry
 from pipeline.stage import FitContext
 from schemas.specs import spec
+from stages.attend import BackboneParams
+from stages.attend import Params as AttendParams
 from stages.background import (
     STAGE,
     Params,
@@ -168,26 +169,18 @@ def test_reference_frames_many_episodes_and_few_frames():
     np.testing.assert_array_equal(select_fit_frames(Params(), few), np.arange(9))
 
 
-@dataclasses.dataclass(frozen=True)
-class _Backbone:
-    name: str
-
-
-@dataclasses.dataclass(frozen=True)
-class _AttendParams:
-    backbone: _Backbone = _Backbone("vit_small_patch14_dinov2")
-
-
 def _config(backbone: str) -> Config:
     entry = DatasetEntry(name="t", kind="builtin", settings={}, options={}, file=Path("t.toml"))
-    return Config(dataset=entry, stage_params={"attend": _AttendParams(_Backbone(backbone))})
+    attend = AttendParams(backbone=BackboneParams(name=backbone))
+    return Config(dataset=entry, stage_params={"attend": attend, "background": Params()})
 
 
 def test_enabled_only_with_cls_attention():
-    assert backbone_has_cls_attention("vit_small_patch14_dinov2")
-    assert not backbone_has_cls_attention("convnext_tiny")
-    assert STAGE.enabled(_config("vit_small_patch8_224.dino"))
-    assert not STAGE.enabled(_config("convnext_small"))
+    assert backbone_has_cls_attention("dinov2_vits14")
+    assert backbone_has_cls_attention("dino_vits8")
+    assert not backbone_has_cls_attention("convnext_t")
+    assert STAGE.enabled(_config("dinov2_vits14"))
+    assert not STAGE.enabled(_config("convnext_t"))
 
 
 def test_stage_declaration():
