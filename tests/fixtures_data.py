@@ -102,3 +102,321 @@ def make_lerobot_dataset(
         ds.save_episode()
     ds.finalize()
     return root
+
+
+# ---- MCAP ------------------------------------------------------------------------------------
+
+T0_NS = 1_700_000_000_000_000_000  # a realistic unix epoch start for log times
+
+
+def _jpeg(img: np.ndarray, fmt: str = "jpeg") -> bytes:
+    import io
+
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(img).save(buf, format="JPEG" if fmt == "jpeg" else fmt.upper(), quality=95)
+    return buf.getvalue()
+
+
+def make_protobuf_mcap(
+    path: str | Path,
+    frames: int = 8,
+    size: tuple[int, int] = (32, 32),
+    *,
+    fps: float = 10.0,
+    episode: int = 0,
+    image: str = "compressed",
+    fmt: str = "jpeg",
+    raw_encoding: str = "rgb8",
+    image_topic: str = "/camera/image",
+    action_topic: str | None = "/action",
+    state_topic: str | None = "/state",
+    signal_lag_s: float = 0.01,
+    action_nan_at: int | None = None,
+    sizes: dict[int, tuple[int, int]] | None = None,
+    indexed: bool = True,
+    extra_topics: bool = True,
+) -> Path:
+    """An MCAP of foxglove protobuf messages: CompressedImage (or RawImage) frames at `fps`, action and
+    state as foxglove.JointStates logged `signal_lag_s` before each frame, plus an unrelated Log topic.
+
+    `indexed=False` writes an unchunked file without chunk indexes (readers must scan linearly);
+    `sizes[k]` gives frame k another resolution; `action_nan_at=k` writes a NaN into action k.
+    """
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.JointState_pb2 import JointState
+    from foxglove_schemas_protobuf.JointStates_pb2 import JointStates
+    from foxglove_schemas_protobuf.Log_pb2 import Log
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+
+    def joints(values: np.ndarray) -> JointStates:
+        return JointStates(joints=[JointState(name=f"j{i}", position=float(v)) for i, v in enumerate(values)])
+
+    def image_msg(k: int):
+        hw = (sizes or {}).get(k, size)
+        img = expected_frame(episode, k, hw)
+        if image == "compressed":
+            return CompressedImage(
+                frame_id="cam", format=fmt, data=_jpeg(img, "png" if fmt == "png" else "jpeg")
+            )
+        enc = raw_encoding
+        data = {"rgb8": img, "bgr8": img[..., ::-1], "mono8": img[..., :1]}.get(enc, img)
+        data = np.ascontiguousarray(data)
+        return RawImage(
+            frame_id="cam",
+            width=hw[1],
+            height=hw[0],
+            encoding=enc,
+            step=data.shape[1] * data.shape[2],
+            data=data.tobytes(),
+        )
+
+    events: list[tuple[int, str, object]] = []
+    for k in range(frames):
+        t = T0_NS + round(k / fps * 1e9)
+        lag = int(signal_lag_s * 1e9)
+        events.append((t, image_topic, image_msg(k)))
+        if action_topic:
+            a = expected_action(episode, k).astype(np.float64)
+            if action_nan_at == k:
+                a[1] = np.nan
+            events.append((t - lag, action_topic, joints(a)))
+        if state_topic:
+            events.append((t - lag, state_topic, joints(expected_state(episode, k).astype(np.float64))))
+        if extra_topics and k % 3 == 0:
+            events.append((t, "/log", Log(message=f"frame {k}", level=1)))
+    events.sort(key=lambda e: e[0])
+    if indexed:
+        from mcap_protobuf.writer import Writer
+
+        with open(path, "wb") as fh:
+            w = Writer(fh)
+            for t, topic, msg in events:
+                w.write_message(topic, msg, log_time=t, publish_time=t)
+            w.finish()
+    else:
+        from mcap.writer import IndexType
+        from mcap.writer import Writer as McapWriter
+        from mcap_protobuf.schema import register_schema
+
+        with open(path, "wb") as fh:
+            w = McapWriter(fh, use_chunking=False, index_types=IndexType.NONE, use_summary_offsets=False)
+            w.start(profile="", library="soft-tests")
+            channels: dict[str, int] = {}
+            for t, topic, msg in events:
+                if topic not in channels:
+                    sid = register_schema(w, type(msg))
+                    channels[topic] = w.register_channel(
+                        topic=topic, message_encoding="protobuf", schema_id=sid
+                    )
+                w.add_message(channels[topic], log_time=t, data=msg.SerializeToString(), publish_time=t)
+            w.finish()
+    return path
+
+
+def make_json_mcap(
+    path: str | Path, frames: int = 6, size: tuple[int, int] = (24, 24), fps: float = 10.0
+) -> Path:
+    """Protobuf CompressedImage frames with JSON-encoded action ({"action": [...]}) and state (a list) topics."""
+    import json
+
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.writer import Writer as McapWriter
+    from mcap_protobuf.schema import register_schema
+
+    path = Path(path)
+    with open(path, "wb") as fh:
+        w = McapWriter(fh)
+        w.start(profile="", library="soft-tests")
+        img_ch = w.register_channel("/cam", "protobuf", register_schema(w, CompressedImage))
+        js = w.register_schema("soft.Vector", "jsonschema", b'{"type": "object"}')
+        act_ch = w.register_channel("/act", "json", js)
+        st_ch = w.register_channel(
+            "/st", "json", w.register_schema("soft.List", "jsonschema", b'{"type": "array"}')
+        )
+        for k in range(frames):
+            t = T0_NS + round(k / fps * 1e9)
+            w.add_message(
+                act_ch, t - 1000, json.dumps({"action": expected_action(0, k).tolist()}).encode(), t
+            )
+            w.add_message(st_ch, t - 1000, json.dumps(expected_state(0, k).tolist()).encode(), t)
+            msg = CompressedImage(format="jpeg", data=_jpeg(expected_frame(0, k, size)))
+            w.add_message(img_ch, t, msg.SerializeToString(), t)
+        w.finish()
+    return path
+
+
+_SEP = "\n" + "=" * 80 + "\n"
+_HEADER = (
+    "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id"
+    + _SEP
+    + ("MSG: builtin_interfaces/Time\nint32 sec\nuint32 nanosec")
+)
+ROS2_MSGDEFS = {
+    "sensor_msgs/msg/Image": "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+    "uint8 is_bigendian\nuint32 step\nuint8[] data" + _SEP + _HEADER,
+    "sensor_msgs/msg/CompressedImage": "std_msgs/Header header\nstring format\nuint8[] data" + _SEP + _HEADER,
+    "sensor_msgs/msg/JointState": "std_msgs/Header header\nstring[] name\nfloat64[] position\n"
+    "float64[] velocity\nfloat64[] effort" + _SEP + _HEADER,
+    "std_msgs/msg/Float64MultiArray": "std_msgs/MultiArrayLayout layout\nfloat64[] data"
+    + _SEP
+    + "MSG: std_msgs/MultiArrayLayout\nMultiArrayDimension[] dim\nuint32 data_offset"
+    + _SEP
+    + "MSG: std_msgs/MultiArrayDimension\nstring label\nuint32 size\nuint32 stride",
+    "geometry_msgs/msg/Twist": "Vector3 linear\nVector3 angular"
+    + _SEP
+    + "MSG: geometry_msgs/Vector3\nfloat64 x\nfloat64 y\nfloat64 z",
+    "std_msgs/msg/String": "string data",
+}
+
+
+def _stamp(t: int) -> dict:
+    return {"stamp": {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}, "frame_id": "base"}
+
+
+def ros2_image(img: np.ndarray, t: int, encoding: str = "rgb8") -> dict:
+    data = {"rgb8": img, "bgr8": img[..., ::-1], "mono8": img[..., :1]}.get(encoding, img)
+    data = np.ascontiguousarray(data)
+    h, w = img.shape[:2]
+    return {
+        "header": _stamp(t),
+        "height": h,
+        "width": w,
+        "encoding": encoding,
+        "is_bigendian": 0,
+        "step": w * data.shape[2],
+        "data": data.tobytes(),
+    }
+
+
+def make_ros2_mcap(
+    path: str | Path,
+    frames: int = 8,
+    size: tuple[int, int] = (32, 32),
+    *,
+    episode: int = 0,
+    camera_hz: float = 10.0,
+    joint_hz: float = 50.0,
+    command_hz: float = 20.0,
+    image: str = "raw",
+    encoding: str = "rgb8",
+    compressed_format: str = "jpeg",
+    t_start: int = T0_NS,
+    chunk_size: int = 1024 * 1024,
+    window: tuple[int, int] | None = None,
+) -> Path:
+    """A ROS 2 MCAP (cdr) written with mcap-ros2-support's Writer: topics at different rates.
+
+    /camera/image_raw (sensor_msgs/msg/Image, or /camera/image/compressed CompressedImage) at camera_hz;
+    /joint_states (JointState, position = expected_state of the latest camera frame) at joint_hz;
+    /arm/command (Float64MultiArray, data = expected_action) at command_hz; /cmd_vel (Twist) at 5 Hz;
+    /rosout-like /status (String) at 1 Hz. Signals sampled at a time t take the values of the frame
+    k = floor(t * camera_hz), so a frame's latest signal carries that frame's values.
+    `window=(k0, k1)` keeps only the messages logged while frames k0..k1-1 were current (a bag split).
+    """
+    from mcap_ros2.writer import Writer
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    duration = frames / camera_hz
+    events: list[tuple[int, str, str, dict]] = []
+
+    def times(hz: float):
+        n = int(np.floor(duration * hz - 1e-9)) + 1
+        return [t_start + round(i / hz * 1e9) for i in range(n)]
+
+    def frame_at(t: int) -> int:
+        return min(int(np.floor((t - t_start) / 1e9 * camera_hz + 1e-6)), frames - 1)
+
+    for k, t in enumerate(times(camera_hz)[:frames]):
+        img = expected_frame(episode, k, size)
+        if image == "raw":
+            events.append((t, "/camera/image_raw", "sensor_msgs/msg/Image", ros2_image(img, t, encoding)))
+        else:
+            data = _jpeg(img, "png" if compressed_format == "png" else "jpeg")
+            msg = {"header": _stamp(t), "format": compressed_format, "data": data}
+            events.append((t, "/camera/image/compressed", "sensor_msgs/msg/CompressedImage", msg))
+    for t in times(joint_hz):
+        st = expected_state(episode, frame_at(t)).astype(float).tolist()
+        msg = {
+            "header": _stamp(t),
+            "name": [f"j{i}" for i in range(len(st))],
+            "position": st,
+            "velocity": [0.0] * len(st),
+            "effort": [],
+        }
+        events.append((t, "/joint_states", "sensor_msgs/msg/JointState", msg))
+    for t in times(command_hz):
+        a = expected_action(episode, frame_at(t)).astype(float).tolist()
+        msg = {"layout": {"dim": [], "data_offset": 0}, "data": a}
+        events.append((t, "/arm/command", "std_msgs/msg/Float64MultiArray", msg))
+    for t in times(5.0):
+        v = float(frame_at(t))
+        events.append(
+            (
+                t,
+                "/cmd_vel",
+                "geometry_msgs/msg/Twist",
+                {"linear": {"x": v, "y": 0.0, "z": 0.0}, "angular": {"x": 0.0, "y": 0.0, "z": -v}},
+            )
+        )
+    for t in times(1.0):
+        events.append((t, "/status", "std_msgs/msg/String", {"data": "ok"}))
+    events.sort(key=lambda e: e[0])
+    if window is not None:
+        lo, hi = (t_start + round(k / camera_hz * 1e9) for k in window)
+        events = [e for e in events if lo <= e[0] < hi]
+    with open(path, "wb") as fh:
+        w = Writer(fh, chunk_size=chunk_size)
+        schemas = {}
+        for t, topic, dtype, msg in events:
+            if dtype not in schemas:
+                schemas[dtype] = w.register_msgdef(dtype, ROS2_MSGDEFS[dtype])
+            w.write_message(topic, schemas[dtype], msg, log_time=t, publish_time=t)
+        w.finish()
+    return path
+
+
+def make_ros2_bag(
+    bag_dir: str | Path,
+    frames: int = 12,
+    size: tuple[int, int] = (32, 32),
+    *,
+    splits: int = 2,
+    episode: int = 0,
+    **kw,
+) -> Path:
+    """A ROS 2 bag directory (metadata.yaml + `<name>_<i>.mcap` split files), as `ros2 bag record -s mcap` writes."""
+    import yaml
+
+    bag_dir = Path(bag_dir)
+    bag_dir.mkdir(parents=True, exist_ok=True)
+    camera_hz = kw.get("camera_hz", 10.0)
+    per = int(np.ceil(frames / splits))
+    rel = []
+    for i in range(splits):
+        k0, k1 = i * per, min((i + 1) * per, frames)
+        if k0 >= k1:
+            break
+        name = f"{bag_dir.name}_{i}.mcap"
+        make_ros2_mcap(bag_dir / name, frames=frames, size=size, episode=episode, window=(k0, k1), **kw)
+        rel.append(name)
+    meta = {
+        "rosbag2_bagfile_information": {
+            "version": 8,
+            "storage_identifier": "mcap",
+            "relative_file_paths": rel,
+            "duration": {"nanoseconds": int(frames / camera_hz * 1e9)},
+            "starting_time": {"nanoseconds_since_epoch": T0_NS},
+            "message_count": 0,
+            "topics_with_message_count": [],
+            "compression_format": "",
+            "compression_mode": "",
+        }
+    }
+    (bag_dir / "metadata.yaml").write_text(yaml.safe_dump(meta))
+    return bag_dir

@@ -1,0 +1,535 @@
+"""MCAP logs (ROS 2 bags recorded with `ros2 bag record -s mcap`, Foxglove tooling).
+
+Episodes: a single .mcap file is one episode; a ROS 2 bag directory (holding
+metadata.yaml) is one episode made of its split files in order; any other
+directory holds episodes: its .mcap files and its bag sub-directories, sorted
+by name.
+
+Each image message on the image topic is a frame. It gets the latest action
+and state message logged at or before its log time and no more than
+`tolerance_s` earlier; frames without both are dropped and counted in
+`SourceIndex.dropped_frames`. Frame timestamps are seconds since the
+episode's first image message.
+
+Files are read through the summary and chunk indexes when they have them
+(mcap's SeekingReader: reads of a time range touch only their chunks), with a
+linear scan otherwise; a linear read continues where the previous read of
+the same file stopped, so a full pass stays linear.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex
+from pipeline.sources.mcap_decode import (
+    IMAGE_SCHEMAS,
+    MessageDecoder,
+    check_image_format,
+    decode_image,
+    image_format,
+    image_size,
+    is_image_schema,
+    schema_name,
+    to_vector,
+)
+
+_MAX_OPEN_FILES = 8  # per thread
+
+
+def episode_files(path: Path) -> list[tuple[str, tuple[Path, ...]]]:
+    """[(episode name, its files in order)] for a file, a bag directory or a directory of episodes."""
+    path = Path(path).expanduser()
+    if path.is_file():
+        return [(path.name, (path,))]
+    if not path.is_dir():
+        raise SourceError(f"{path}: no such MCAP file or directory")
+    if (path / "metadata.yaml").is_file():
+        files = _bag_files(path)
+        return [(path.name, files)] if files else []
+    eps = []
+    for child in sorted(path.iterdir()):
+        if child.is_file() and child.suffix == ".mcap":
+            eps.append((child.name, (child,)))
+        elif child.is_dir() and (child / "metadata.yaml").is_file():
+            files = _bag_files(child)
+            if files:
+                eps.append((child.name, files))
+    return eps
+
+
+def _bag_files(bag: Path) -> tuple[Path, ...]:
+    """A bag's files in recording order: metadata.yaml's relative_file_paths, else sorted *.mcap."""
+    try:
+        import yaml
+
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text()) or {}
+        rel = meta.get("rosbag2_bagfile_information", {}).get("relative_file_paths") or []
+        files = tuple(bag / r for r in rel if (bag / r).suffix == ".mcap" and (bag / r).is_file())
+        if files:
+            return files
+    except Exception:
+        pass
+    return tuple(sorted(bag.glob("*.mcap"), key=lambda p: (len(p.name), p.name)))
+
+
+class _File:
+    """One open MCAP file: its reader, its summary (None when it has no usable index)."""
+
+    def __init__(self, path: Path):
+        from mcap.reader import SeekingReader
+
+        self.path = path
+        self.fh = open(path, "rb")  # noqa: SIM115 - closed by close()
+        try:
+            self.reader = SeekingReader(self.fh)
+        except Exception as e:
+            self.fh.close()
+            raise SourceError(f"{path}: not an MCAP file ({type(e).__name__}: {e})") from e
+        try:
+            summary = self.reader.get_summary()
+        except Exception:
+            summary = None  # truncated or unfinished file: no footer, read linearly
+        self.summary = summary if summary is not None and summary.chunk_indexes else None
+        self._linear = None  # (generator, last log time) of a linear read in progress
+
+    def close(self) -> None:
+        self.fh.close()
+
+    def __enter__(self) -> _File:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def messages(self, topics: list[str], start: int | None = None, end: int | None = None):
+        """(schema, channel, message) on `topics` with start <= log_time <= end, in log time order."""
+        if self.summary is not None:
+            kw = {}
+            if start is not None:
+                kw["starting_at"] = start
+            if end is not None:
+                kw["ending_at"] = end
+            yield from self.reader.iter_messages(topics=topics, **kw)
+            return
+        yield from self._linear_messages(topics, start, end)
+
+    def _linear_messages(self, topics, start, end):
+        from mcap.reader import NonSeekingReader
+
+        key = tuple(topics)
+        state = self._linear
+        if state is None or state[0] != key or start is None or state[2] is None or start <= state[2]:
+            self.fh.seek(0)
+            gen = NonSeekingReader(self.fh).iter_messages(topics=topics)
+            state = [key, gen, None, None]  # topics, generator, last log time, a message read ahead
+        self._linear = state
+        pending = state[3]
+        state[3] = None
+        while True:
+            if pending is not None:
+                item, pending = pending, None
+            else:
+                try:
+                    item = next(state[1])
+                except StopIteration:
+                    self._linear = None
+                    return
+            t = item[2].log_time
+            if start is not None and t < start:
+                state[2] = t
+                continue
+            if end is not None and t > end:
+                state[3] = item  # keep it for the next read
+                return
+            state[2] = t
+            yield item
+
+
+@dataclass
+class _Episode:
+    index: int
+    name: str
+    files: tuple[str, ...]
+    log_times: np.ndarray  # (n,) i64 ns of the kept image messages
+    action: np.ndarray  # (n, A) f32
+    state: np.ndarray  # (n, S) f32
+    t0: int  # first image log time of the episode (ns)
+
+
+class McapSource:
+    """Frames, actions and states from MCAP files."""
+
+    kind = "mcap"
+
+    def __init__(
+        self,
+        path: str | Path,
+        image_topic: str | None = None,
+        action_topic: str | None = None,
+        state_topic: str | None = None,
+        tolerance_s: float = 0.1,
+        action_field: str | None = None,
+        state_field: str | None = None,
+        on_error: str = "raise",
+    ):
+        if on_error not in ("raise", "skip"):
+            raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+        self.path = Path(path).expanduser()
+        self.image_topic = image_topic
+        self.action_topic = action_topic
+        self.state_topic = state_topic
+        self.tolerance_s = float(tolerance_s)
+        self.action_field = action_field
+        self.state_field = state_field
+        self.on_error = on_error
+        self._scanned: tuple[SourceIndex, tuple[_Episode, ...], dict] | None = None
+        self._local = threading.local()
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_local", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
+
+    # ---- Source protocol
+    def describe(self) -> dict:
+        eps = episode_files(self.path)
+        sig = hashlib.sha256()
+        for _, files in eps:
+            for f in files:
+                size = f.stat().st_size
+                sig.update(f"{f.name}:{size};".encode())
+                with open(f, "rb") as fh:
+                    fh.seek(max(size - 4096, 0))
+                    sig.update(fh.read())
+        return {
+            "kind": self.kind,
+            "path": str(self.path.resolve()),
+            "image_topic": self.image_topic,
+            "action_topic": self.action_topic,
+            "state_topic": self.state_topic,
+            "tolerance_s": self.tolerance_s,
+            "action_field": self.action_field,
+            "state_field": self.state_field,
+            "on_error": self.on_error,
+            "files_signature": sig.hexdigest()[:20],
+        }
+
+    def scan(self) -> SourceIndex:
+        if self._scanned is not None:
+            return self._scanned[0]
+        eps = episode_files(self.path)
+        if not eps:
+            raise SourceError(f"{self.path}: no .mcap files (nor ROS 2 bag directories) found")
+        kept: list[_Episode] = []
+        skipped: list[str] = []
+        dropped = 0
+        ref: dict[str, Any] = {}
+        for i, (name, files) in enumerate(eps):
+            try:
+                ep, n_dropped = self._scan_episode(i, name, files, ref)
+            except SourceError as e:
+                if self.on_error == "raise":
+                    raise
+                skipped.append(f"episode {i} ({name}): {e}")
+                continue
+            dropped += n_dropped
+            if len(ep.log_times) == 0:
+                msg = f"episode {i} ({name}): no frame has an action/state within {self.tolerance_s} s"
+                if self.on_error == "raise":
+                    raise SourceError(f"{files[0]}: {msg}; {n_dropped} frames dropped")
+                skipped.append(msg)
+                continue
+            kept.append(ep)
+        if not kept:
+            raise SourceError(f"{self.path}: every episode was skipped: " + " | ".join(skipped))
+        dts = np.concatenate([np.diff(e.log_times) for e in kept])
+        dts = dts[dts > 0]
+        fps = float(1e9 / np.median(dts)) if dts.size else 0.0
+        h, w = ref["size"]
+        index = SourceIndex(
+            episodes=tuple(EpisodeInfo(e.index, len(e.log_times), "") for e in kept),
+            fps=fps,
+            image_shape=(h, w, 3),
+            action_dim=ref.get("action_dim", 0),
+            state_dim=ref.get("state_dim", 0),
+            skipped=tuple(skipped),
+            dropped_frames=int(dropped),
+        )
+        self._scanned = (index, tuple(kept), {"image_topic": ref["image_topic"], "schema": ref["schema"]})
+        return index
+
+    def _open(self, path: Path) -> _File:
+        cache: OrderedDict | None = getattr(self._local, "files", None)
+        if cache is None:
+            cache = self._local.files = OrderedDict()
+        f = cache.get(path)
+        if f is None:
+            f = cache[path] = _File(path)
+            while len(cache) > _MAX_OPEN_FILES:
+                cache.popitem(last=False)[1].close()
+        cache.move_to_end(path)
+        return f
+
+    def _topics(self, files: tuple[Path, ...]) -> dict[str, tuple[str, str]]:
+        """topic -> (schema name, message encoding) over the episode's files (summary, else a linear pass)."""
+        topics: dict[str, tuple[str, str]] = {}
+        for p in files:
+            f = _File(p)
+            try:
+                if f.summary is not None:
+                    for ch in f.summary.channels.values():
+                        sch = f.summary.schemas.get(ch.schema_id)
+                        topics.setdefault(ch.topic, (schema_name(sch), ch.message_encoding))
+                else:
+                    topics.update(_linear_topics(p))
+            finally:
+                f.close()
+        return topics
+
+    def _scan_episode(self, i: int, name: str, files: tuple[Path, ...], ref: dict) -> tuple[_Episode, int]:
+        where = files[0] if len(files) == 1 else files[0].parent
+        topics = self._topics(files)
+        listing = ", ".join(f"{t} ({s or enc})" for t, (s, enc) in sorted(topics.items())) or "(none)"
+        image_topic = self.image_topic
+        if image_topic is None:
+            cands = sorted(t for t, (s, _) in topics.items() if is_image_schema(s))
+            if not cands:
+                raise SourceError(
+                    f"{where}: no image topic (types {', '.join(IMAGE_SCHEMAS)}); topics present: {listing}"
+                )
+            image_topic = cands[0]
+        for what, t in (
+            ("image_topic", image_topic),
+            ("action_topic", self.action_topic),
+            ("state_topic", self.state_topic),
+        ):
+            if t is not None and t not in topics:
+                raise SourceError(f"{where}: {what} {t!r} does not exist; topics present: {listing}")
+        sname = topics[image_topic][0]
+        if not is_image_schema(sname):
+            raise SourceError(
+                f"{where}: topic {image_topic!r} has type {sname!r}, not an image type ({', '.join(IMAGE_SCHEMAS)})"
+            )
+        if ref.setdefault("image_topic", image_topic) != image_topic:
+            raise SourceError(
+                f"{where}: default image topic {image_topic!r} differs from the first episode's "
+                f"{ref['image_topic']!r}; set image_topic"
+            )
+        ref.setdefault("schema", sname)
+
+        decoder = MessageDecoder()
+        times: list[int] = []
+        seen: set[int] = set()
+        n_dup = 0
+        for p in files:
+            count = 0
+            try:
+                for schema, channel, message in _messages_of(p, [image_topic]):
+                    k = len(times) + n_dup
+                    msg = decoder.decode(schema, channel, message)
+                    s = schema_name(schema)
+                    problem = check_image_format(image_format(msg, s), s)
+                    if problem:
+                        raise SourceError(f"{p}: topic {image_topic!r} frame {k}: {problem}")
+                    try:
+                        size = image_size(msg, s)
+                    except Exception as e:
+                        raise SourceError(
+                            f"{p}: topic {image_topic!r} frame {k}: image unreadable ({e})"
+                        ) from e
+                    if ref.setdefault("size", size) != size:
+                        raise SourceError(
+                            f"{p}: topic {image_topic!r} frame {k}: image is {size[0]}x{size[1]} but earlier "
+                            f"frames are {ref['size'][0]}x{ref['size'][1]}; all frames of a dataset must share "
+                            "one resolution"
+                        )
+                    if message.log_time in seen:
+                        n_dup += 1
+                        continue
+                    seen.add(message.log_time)
+                    times.append(message.log_time)
+                    count += 1
+            except SourceError:
+                raise
+            except Exception as e:
+                raise SourceError(
+                    f"{p}: truncated or corrupt MCAP: reading stopped after frame {len(times) - 1} of topic "
+                    f"{image_topic!r} ({type(e).__name__}: {e})"
+                ) from e
+        if not times:
+            raise SourceError(f"{where}: topic {image_topic!r} has zero frames")
+        img_t = np.sort(np.asarray(times, np.int64))
+
+        keep = np.ones(len(img_t), bool)
+        vectors = {}
+        tol = round(self.tolerance_s * 1e9)
+        for what, topic, field in (
+            ("action", self.action_topic, self.action_field),
+            ("state", self.state_topic, self.state_field),
+        ):
+            if topic is None:
+                vectors[what] = np.zeros((len(img_t), 0), np.float32)
+                ref.setdefault(f"{what}_dim", 0)
+                continue
+            sig_t, sig_v = self._read_signal(files, topic, field, decoder, what)
+            dim = sig_v.shape[1]
+            if ref.setdefault(f"{what}_dim", dim) != dim:
+                raise SourceError(
+                    f"{where}: topic {topic!r}: {what} has {dim} values, the first episode's has "
+                    f"{ref[f'{what}_dim']}"
+                )
+            j = np.searchsorted(sig_t, img_t, side="right") - 1
+            ok = (j >= 0) & (img_t - sig_t[np.maximum(j, 0)] <= tol)
+            keep &= ok
+            vectors[what] = sig_v[np.maximum(j, 0)].astype(np.float32)
+        ep = _Episode(
+            index=i,
+            name=name,
+            files=tuple(str(p) for p in files),
+            log_times=img_t[keep],
+            action=vectors["action"][keep],
+            state=vectors["state"][keep],
+            t0=int(img_t[0]),
+        )
+        return ep, int((~keep).sum()) + n_dup
+
+    def _read_signal(self, files, topic: str, field: str | None, decoder: MessageDecoder, what: str):
+        ts, vs = [], []
+        for p in files:
+            try:
+                for schema, channel, message in _messages_of(p, [topic]):
+                    k = len(ts)
+                    try:
+                        v = to_vector(decoder.decode(schema, channel, message), field)
+                    except SourceError as e:
+                        raise SourceError(f"{p}: topic {topic!r} message {k}: {e}") from e
+                    except Exception as e:
+                        raise SourceError(f"{p}: topic {topic!r} message {k}: cannot decode ({e})") from e
+                    if vs and v.shape != vs[0].shape:
+                        raise SourceError(
+                            f"{p}: topic {topic!r} message {k}: {v.size} values, earlier messages have {vs[0].size}"
+                        )
+                    if not np.isfinite(v).all():
+                        raise SourceError(
+                            f"{p}: topic {topic!r} message {k} (log time {message.log_time} ns): {what} is not "
+                            f"finite ({v.tolist()})"
+                        )
+                    ts.append(message.log_time)
+                    vs.append(v)
+            except SourceError:
+                raise
+            except Exception as e:
+                raise SourceError(
+                    f"{p}: truncated or corrupt MCAP: reading topic {topic!r} stopped after message {len(ts) - 1} "
+                    f"({type(e).__name__}: {e})"
+                ) from e
+        if not ts:
+            raise SourceError(f"{files[0]}: topic {topic!r} has no messages")
+        t = np.asarray(ts, np.int64)
+        order = np.argsort(t, kind="stable")
+        return t[order], np.stack(vs)[order]
+
+    def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
+        index = self.scan()
+        _, kept, info = self._scanned
+        if not (0 <= start <= stop <= index.n_frames):
+            raise IndexError(f"frames [{start}, {stop}) outside 0..{index.n_frames}")
+        lo_b, hi_b = index.episode_bounds()
+        parts: dict[str, list[np.ndarray]] = {}
+        for i, ep in enumerate(kept):
+            a, b = max(start, int(lo_b[i])), min(stop, int(hi_b[i]))
+            if a >= b:
+                continue
+            a, b = a - int(lo_b[i]), b - int(lo_b[i])
+            seg = {
+                "image": self._images(ep, a, b, info),
+                "episode_index": np.full(b - a, ep.index, np.int64),
+                "frame_index": np.arange(a, b, dtype=np.int64),
+                "timestamp": (ep.log_times[a:b] - ep.t0) / 1e9,
+                "action": ep.action[a:b],
+                "state": ep.state[a:b],
+            }
+            for k, v in seg.items():
+                parts.setdefault(k, []).append(v)
+        if not parts:
+            h, w, _ = index.image_shape
+            return {
+                "image": np.zeros((0, h, w, 3), np.uint8),
+                "episode_index": np.zeros(0, np.int64),
+                "frame_index": np.zeros(0, np.int64),
+                "timestamp": np.zeros(0, np.float64),
+                "action": np.zeros((0, index.action_dim), np.float32),
+                "state": np.zeros((0, index.state_dim), np.float32),
+            }
+        return {k: np.concatenate(v) for k, v in parts.items()}
+
+    def _images(self, ep: _Episode, a: int, b: int, info: dict) -> np.ndarray:
+        topic = info["image_topic"]
+        want = ep.log_times[a:b]
+        t_lo, t_hi = int(want[0]), int(want[-1])
+        decoder = getattr(self._local, "decoder", None)
+        if decoder is None:
+            decoder = self._local.decoder = MessageDecoder()
+        out: list[np.ndarray] = []
+        j = 0
+        for p in ep.files:
+            path = Path(p)
+            try:
+                f = self._open(path)
+                for schema, channel, message in f.messages([topic], t_lo, t_hi):
+                    if j >= len(want) or message.log_time != want[j]:
+                        continue  # dropped frame (no action/state) or a duplicate log time
+                    msg = decoder.decode(schema, channel, message)
+                    out.append(decode_image(msg, schema_name(schema)))
+                    j += 1
+            except SourceError as e:
+                raise SourceError(f"{p}: topic {topic!r} episode {ep.index} frame {a + j}: {e}") from e
+            except Exception as e:
+                raise SourceError(
+                    f"{p}: topic {topic!r} episode {ep.index} frame {a + j}: cannot read ({type(e).__name__}: {e})"
+                ) from e
+            if j == len(want):
+                break
+        if j != len(want):
+            raise SourceError(
+                f"{ep.files[0]}: topic {topic!r} episode {ep.index}: found {j} of frames {a}..{b - 1}; "
+                "the file changed since the scan?"
+            )
+        return np.stack(out)
+
+
+def _linear_topics(path: Path) -> dict[str, tuple[str, str]]:
+    """Topics of a file without a usable summary, from its Channel records (stops at a truncation)."""
+    from mcap.records import Channel, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas: dict[int, str] = {}
+    topics: dict[str, tuple[str, str]] = {}
+    with open(path, "rb") as fh:
+        try:
+            for rec in StreamReader(fh).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec.name
+                elif isinstance(rec, Channel):
+                    topics.setdefault(rec.topic, (schemas.get(rec.schema_id, ""), rec.message_encoding))
+        except Exception:
+            pass  # a truncated file: the topics seen so far; reading its messages reports the truncation
+    return topics
+
+
+def _messages_of(path: Path, topics: list[str]):
+    """Messages of one file on `topics`, the file closed when the iteration ends."""
+    with _File(path) as f:
+        yield from f.messages(topics)
