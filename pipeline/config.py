@@ -18,7 +18,7 @@ from typing import Any
 from pipeline.stage import Stage
 
 
-class ConfigError(ValueError):
+class ConfigError(ValueError):  
     """Bad configuration; raised before anything touches a store."""
 
 

@@ -24,7 +24,7 @@ import pipeline
 from pipeline.config import Config, ConfigError, fingerprint_params
 from pipeline.lock import StoreLock
 from pipeline.registry import all_stages, downstream_of, producers
-from pipeline.scheduling import execute_graph
+from pipeline.scheduling import check_scheduler, execute_graph
 from pipeline.sources.base import Source, SourceIndex
 from pipeline.stage import FitContext, Stage
 from pipeline.store import Store, write_small_array
@@ -242,6 +242,7 @@ def run(
 ) -> RunReport:
     """Bring the store at `store_path` up to date with `config`."""
     t0 = time.perf_counter()
+    check_scheduler(scheduler)
     store = Store(store_path)
     index = source.scan()
     if index.n_frames == 0:

@@ -10,7 +10,14 @@ import dask
 from dask.callbacks import Callback
 from tqdm.auto import tqdm
 
+from pipeline.config import ConfigError
+
 SCHEDULERS = ("threads", "processes", "distributed")
+
+
+def check_scheduler(scheduler: str) -> None:
+    if scheduler not in SCHEDULERS and "://" not in scheduler:
+        raise ConfigError(f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT")
 
 
 class _Progress:

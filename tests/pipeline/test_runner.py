@@ -182,3 +182,21 @@ def test_threads_and_distributed_give_identical_arrays(registry, tmp_path):
     assert xa.keys() == xb.keys()
     for k in xa:
         np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+def test_existing_cluster_address(registry, tmp_path):
+    from distributed import LocalCluster
+
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    features("tiny", a, scheduler="processes")
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        features("tiny", b, scheduler=cluster.scheduler_address)
+    xa, xb = arrays(a), arrays(b)
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+def test_unknown_scheduler(registry, tmp_path):
+    with pytest.raises(ConfigError, match="unknown scheduler"):
+        features("tiny", tmp_path / "s.zarr", scheduler="gpu-farm")
+    assert not (tmp_path / "s.zarr").exists()
