@@ -109,6 +109,19 @@ def make_lerobot_dataset(
 T0_NS = 1_700_000_000_000_000_000  # a realistic unix epoch start for log times
 
 
+def _raw_pixels(img: np.ndarray, encoding: str) -> np.ndarray:
+    """`img` (RGB) laid out as a raw image of `encoding` (unknown encodings: the RGB bytes)."""
+    alpha = np.full((*img.shape[:2], 1), 255, np.uint8)
+    layouts = {
+        "rgb8": img,
+        "bgr8": img[..., ::-1],
+        "mono8": img[..., :1],
+        "rgba8": np.concatenate([img, alpha], 2),
+        "bgra8": np.concatenate([img[..., ::-1], alpha], 2),
+    }
+    return layouts.get(encoding, img)
+
+
 def _jpeg(img: np.ndarray, fmt: str = "jpeg") -> bytes:
     import io
 
@@ -164,7 +177,7 @@ def make_protobuf_mcap(
                 frame_id="cam", format=fmt, data=_jpeg(img, "png" if fmt == "png" else "jpeg")
             )
         enc = raw_encoding
-        data = {"rgb8": img, "bgr8": img[..., ::-1], "mono8": img[..., :1]}.get(enc, img)
+        data = _raw_pixels(img, enc)
         data = np.ascontiguousarray(data)
         return RawImage(
             frame_id="cam",
@@ -279,7 +292,7 @@ def _stamp(t: int) -> dict:
 
 
 def ros2_image(img: np.ndarray, t: int, encoding: str = "rgb8") -> dict:
-    data = {"rgb8": img, "bgr8": img[..., ::-1], "mono8": img[..., :1]}.get(encoding, img)
+    data = _raw_pixels(img, encoding)
     data = np.ascontiguousarray(data)
     h, w = img.shape[:2]
     return {

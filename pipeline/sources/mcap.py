@@ -293,7 +293,14 @@ class McapSource:
                         sch = f.summary.schemas.get(ch.schema_id)
                         topics.setdefault(ch.topic, (schema_name(sch), ch.message_encoding))
                 else:
-                    topics.update(_linear_topics(p))
+                    found, times, error = linear_survey(p)
+                    if error:
+                        counts = ", ".join(f"{t}: {len(v)}" for t, v in sorted(times.items())) or "none"
+                        raise SourceError(
+                            f"{p}: truncated or corrupt MCAP (no summary, and the linear read stopped: {error}); "
+                            f"messages readable before that, per topic: {counts}"
+                        )
+                    topics.update(found)
             finally:
                 f.close()
         return topics
@@ -510,23 +517,38 @@ class McapSource:
         return np.stack(out)
 
 
-def _linear_topics(path: Path) -> dict[str, tuple[str, str]]:
-    """Topics of a file without a usable summary, from its Channel records (stops at a truncation)."""
-    from mcap.records import Channel, Schema
-    from mcap.stream_reader import StreamReader
+def linear_survey(path: Path) -> tuple[dict[str, tuple[str, str]], dict[str, list[int]], str | None]:
+    """A linear pass over a file without a usable summary: topic -> (schema, encoding), topic -> log
+    times, and the error that stopped the pass early (None when the file reads to its end)."""
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
 
     schemas: dict[int, str] = {}
+    channels: dict[int, Channel] = {}
     topics: dict[str, tuple[str, str]] = {}
+    times: dict[str, list[int]] = {}
+
+    def visit(rec) -> None:
+        if isinstance(rec, Schema):
+            schemas[rec.id] = rec.name
+        elif isinstance(rec, Channel):
+            channels[rec.id] = rec
+            topics.setdefault(rec.topic, (schemas.get(rec.schema_id, ""), rec.message_encoding))
+            times.setdefault(rec.topic, [])
+        elif isinstance(rec, Message) and rec.channel_id in channels:
+            times[channels[rec.channel_id].topic].append(rec.log_time)
+
     with open(path, "rb") as fh:
         try:
             for rec in StreamReader(fh).records:
-                if isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
-                elif isinstance(rec, Channel):
-                    topics.setdefault(rec.topic, (schemas.get(rec.schema_id, ""), rec.message_encoding))
-        except Exception:
-            pass  # a truncated file: the topics seen so far; reading its messages reports the truncation
-    return topics
+                if isinstance(rec, Chunk):
+                    for inner in breakup_chunk(rec):
+                        visit(inner)
+                else:
+                    visit(rec)
+        except Exception as e:
+            return topics, times, f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
+    return topics, times, None
 
 
 def _messages_of(path: Path, topics: list[str]):
