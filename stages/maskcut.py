@@ -3,7 +3,9 @@
 Per frame, up to `max_objects` times, following CutLER's `maskcut_forward`:
 
 1. affinity W_ij = 1 if cos(key_i, key_j) > tau else eps (1e-5), over all patches,
-   with the keys of patches already taken by earlier objects set to zero;
+   with the keys of patches already taken by earlier objects set to zero (CutLER;
+   `mask_out="remove"` drops them from the graph instead, which stops a later cut
+   from selecting the already-taken region again and returning an empty object);
 2. the second-smallest generalised eigenvector x of (D - W) x = λ D x (Ncut's
    relaxation; from stages/spectral.py as D^-1/2 times the L_sym eigenvector);
 3. bipartition x > mean(x); seed = argmax |x|; the partition is reversed when the
@@ -15,6 +17,10 @@ Per frame, up to `max_objects` times, following CutLER's `maskcut_forward`:
 
 An empty object (entirely covered by earlier ones) is skipped. Labels are 1..n in
 order of discovery, 0 = background.
+
+tau = 0.15 is CutLER's value for DINO ViT-B/8 keys. It is backbone-specific: the
+raw last-layer keys of the embedded DINOv2-S/14 have pairwise cosines of 0.7-1.0,
+so at 0.15 the graph is complete and the cut is arbitrary; tau ~ 0.9 suits them.
 """
 
 from __future__ import annotations
@@ -41,12 +47,17 @@ class MaskCutParams:
     component: Literal["seed", "largest"] = param(
         "seed", help="connected component kept: the one with the seed (CutLER) or the largest"
     )
+    mask_out: Literal["zero", "remove"] = param(
+        "zero", help="earlier objects: keys zeroed but kept in the graph (CutLER), or removed from it"
+    )
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_objects <= 127:
             raise ConfigError(f"maskcut.max_objects must be in [1, 127], got {self.max_objects}")
         if self.component not in ("seed", "largest"):
             raise ConfigError(f"maskcut.component must be 'seed' or 'largest', got {self.component!r}")
+        if self.mask_out not in ("remove", "zero"):
+            raise ConfigError(f"maskcut.mask_out must be 'remove' or 'zero', got {self.mask_out!r}")
 
 
 def fiedler_vector(affinity: np.ndarray) -> np.ndarray:
@@ -59,19 +70,30 @@ def _corners(mask: np.ndarray) -> int:
     return int(mask[0, 0]) + int(mask[0, -1]) + int(mask[-1, 0]) + int(mask[-1, -1])
 
 
-def cut_once(u: np.ndarray, grid: tuple[int, int], tau: float, component: str) -> np.ndarray:
-    """One MaskCut step on unit keys u (N, Dk): the object's patch mask (gh, gw)."""
-    w = np.where(u @ u.T > tau, 1.0, EPS)
-    x = fiedler_vector(w)
-    fg = x > x.mean()
-    seed = int(np.argmax(np.abs(x)))
-    if _corners(fg.reshape(grid)) >= 3 or not fg[seed]:
-        fg = ~fg
-        seed = int(np.argmin(x))
+def cut_once(
+    u: np.ndarray, grid: tuple[int, int], tau: float, component: str, free: np.ndarray | None = None
+) -> np.ndarray:
+    """One MaskCut step on unit keys u (N, Dk): the object's patch mask (gh, gw).
+
+    `free` (N,) bool restricts the cut to patches not yet taken (all when None).
+    """
+    n = u.shape[0]
+    idx = np.arange(n) if free is None else np.nonzero(free)[0]
+    if idx.size < 2:
+        return np.zeros(grid, bool)
+    v = u[idx]
+    x = fiedler_vector(np.where(v @ v.T > tau, 1.0, EPS))
+    side = x > x.mean()
+    fg = np.zeros(n, bool)
+    fg[idx[side]] = True
+    if _corners(fg.reshape(grid)) >= 3 or not side[int(np.argmax(np.abs(x)))]:
+        fg[:] = False
+        fg[idx[~side]] = True
+        seed = int(idx[np.argmin(x)])
     else:
-        seed = int(np.argmax(x))
-    comps, n = ndimage.label(fg.reshape(grid))
-    if n == 0:
+        seed = int(idx[np.argmax(x)])
+    comps, n_comp = ndimage.label(fg.reshape(grid))
+    if n_comp == 0:
         return np.zeros(grid, bool)
     if component == "seed":
         keep = comps.reshape(-1)[seed]
@@ -82,12 +104,16 @@ def cut_once(u: np.ndarray, grid: tuple[int, int], tau: float, component: str) -
 
 def frame_labels(params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Labels (gh, gw), 0 = background, 1..n objects, for one frame's keys (N, Dk)."""
-    u = unit_rows(keys.astype(np.float32)).astype(np.float64)
+    u = unit_rows(keys.astype(np.float64))
     labels = np.zeros(grid, np.int8)
     taken = np.zeros(grid, bool)
     n = 0
     for _ in range(params.max_objects):
-        obj = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, params.tau, params.component) & ~taken
+        if params.mask_out == "remove":
+            obj = cut_once(u, grid, params.tau, params.component, free=~taken.reshape(-1))
+        else:  # CutLER: zero the taken patches' keys, keep them in the graph
+            obj = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, params.tau, params.component)
+        obj &= ~taken
         taken |= obj
         if obj.any():
             n += 1

@@ -33,15 +33,21 @@ def test_fiedler_vector_splits_two_blocks():
     assert np.all(np.sign(x[:3]) == np.sign(x[0])) and np.all(np.sign(x[3:]) == -np.sign(x[0]))
 
 
-def test_finds_both_objects_and_leaves_background():
+@pytest.mark.parametrize("mask_out", ["zero", "remove"])
+def test_finds_both_objects_and_leaves_background(mask_out):
     truth = two_objects()
-    out = compute(MaskCutParams(), _inputs(scene_keys(truth), scene_keys(truth, seed=1)), {})
+    params = MaskCutParams(mask_out=mask_out)
+    out = compute(params, _inputs(scene_keys(truth), scene_keys(truth, seed=1)), {})
     for name, arr in out.items():
         spec(name).check(arr)
     for i in range(2):
         labels = out["maskcut/labels"][i]
         assert out["maskcut/n_objects"][i] == labels.max() <= 3
-        # each object is found exactly, background stays 0
+        if mask_out == "remove":
+            # the third cut splits the uniform background arbitrarily: judge the first two objects
+            labels = np.where(labels <= 2, labels, 0)
+        else:  # zeroed keys: the third cut re-selects the taken region, leaving no third object
+            assert out["maskcut/n_objects"][i] == 2
         assert adjusted_rand_score(truth.reshape(-1), labels.reshape(-1)) == 1.0
         assert np.all(labels[truth == 0] == 0)
 
@@ -84,4 +90,6 @@ def test_bad_input_and_params():
         compute(MaskCutParams(), _inputs(keys, bad), {})
     with pytest.raises(ConfigError):
         MaskCutParams(component="biggest")
+    with pytest.raises(ConfigError):
+        MaskCutParams(mask_out="drop")
     assert STAGE.reads == ("attend/keys", "attend/grid_shape")
