@@ -53,3 +53,20 @@ def generate(name: str, root: Path, *, progress: bool = True, force: bool = Fals
     if bad:
         raise TypeError(f"{name}: unknown option(s) {bad}; accepted: {sorted(accepted)}")
     return mod.generate(Path(root), progress=progress, force=force, **{**mod.DEFAULTS, **options})
+
+
+def _coerce(value: Any) -> Any:
+    """Options from `--set key=value` arrive as strings; generators take ints."""
+    if isinstance(value, str) and value.lstrip("-").isdigit():
+        return int(value)
+    return value
+
+
+def ensure_generated(
+    generator: str, root: Path, *, options: dict[str, Any] | None = None, progress: bool = True
+) -> Path:
+    """Generate `generator`'s dataset at `root` unless it is already complete with these options
+    (an interrupted generation resumes). Used by `soft data` and by `soft features` on a miss."""
+    return generate(
+        generator, Path(root), progress=progress, **{k: _coerce(v) for k, v in (options or {}).items()}
+    )

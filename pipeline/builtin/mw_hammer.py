@@ -73,9 +73,7 @@ class Simulator:
 
     def __init__(self) -> None:
         self.env = _metaworld_env()
-        self.renderer = MaskedRenderer(
-            self.env.model, HEIGHT, WIDTH, geom_gt_ids(self.env.model, BODY_IDS)
-        )
+        self.renderer = MaskedRenderer(self.env.model, HEIGHT, WIDTH, geom_gt_ids(self.env.model, BODY_IDS))
         self.renderer.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = True
         self.fovy = float(self.env.model.vis.global_.fovy)
 
@@ -150,7 +148,9 @@ def spec(options: dict[str, Any], generator: str = NAME) -> writer.Spec:
     )
 
 
-def generate(root: Path, *, seed: int = 0, episodes: int = 10, progress: bool = True, force: bool = False) -> Path:
+def generate(
+    root: Path, *, seed: int = 0, episodes: int = 10, progress: bool = True, force: bool = False
+) -> Path:
     """Write `episodes` successful expert demonstrations to `root` (resumable; see writer)."""
     options = {"episodes": int(episodes), "seed": int(seed)}
     sim: Simulator | None = None
@@ -162,8 +162,13 @@ def generate(root: Path, *, seed: int = 0, episodes: int = 10, progress: bool = 
 
     try:
         return writer.build(
-            root, spec(options), make_item, int(episodes), max_attempts=2 * int(episodes) + 10,
-            progress=progress, force=force,
+            root,
+            spec(options),
+            make_item,
+            int(episodes),
+            max_attempts=2 * int(episodes) + 10,
+            progress=progress,
+            force=force,
         )
     finally:
         if sim is not None:

@@ -95,7 +95,7 @@ def _save_item(path: Path, item: Item) -> None:
     os.replace(tmp, path)
 
 
-def _load_item(path: Path) -> Item:
+def load_item(path: Path) -> Item:
     with np.load(path) as z:
         extra = {k[len("extra__") :]: z[k] for k in z.files if k.startswith("extra__")}
         return Item(
@@ -357,7 +357,7 @@ def write_lerobot(stage: Path, spec: Spec, paths: list[Path], progress: bool) ->
     gt = None
     sheet = SheetSampler(len(paths))
     for ep, path in enumerate(tqdm(paths, desc=f"{spec.generator}: write", unit="ep", disable=not progress)):
-        item = _load_item(path)
+        item = load_item(path)
         for f in range(len(item.images)):
             ds.add_frame(
                 {

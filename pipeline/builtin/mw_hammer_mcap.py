@@ -1,0 +1,147 @@
+"""The mw_hammer demonstrations (same seed -> the same episodes) written as MCAP files.
+
+One file per episode, ``<root>/episode_000000.mcap`` ..., each with three channels;
+every frame t logs, at log_time = publish_time = t / 80 s (ns):
+
+- ``/state``: JSON (schema encoding ``jsonschema``), ``{"data": [hand_x, hand_y, hand_z, gripper_open]}``
+- ``/action``: JSON, ``{"data": [dx, dy, dz, grip]}`` (the expert action taken at frame t)
+- ``/camera/image``: protobuf ``foxglove.CompressedImage`` (format ``jpeg``, quality 90,
+  frame_id ``camera``, timestamp = log time)
+
+State and action are logged just before the image of the same time stamp, so a
+reader that pairs each image with the latest action/state at or before it gets
+frame t's values. Channel metadata ``names`` lists the vector entries.
+The GT sidecar ``<root>/soft_ground_truth.zarr`` (as for mw_hammer) indexes
+frames by their position in the concatenation of the files in name order.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.builtin import mw_hammer, writer
+
+NAME = "mw_hammer_mcap"
+DEFAULTS = dict(mw_hammer.DEFAULTS)
+IMAGE_TOPIC, ACTION_TOPIC, STATE_TOPIC = "/camera/image", "/action", "/state"
+JPEG_QUALITY = 90
+_VECTOR_SCHEMA = json.dumps(
+    {
+        "type": "object",
+        "properties": {"data": {"type": "array", "items": {"type": "number"}}},
+        "required": ["data"],
+    }
+).encode()
+
+
+def _jpeg(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="JPEG", quality=JPEG_QUALITY)
+    return buf.getvalue()
+
+
+def write_episode(path: Path, item: writer.Item, fps: int = mw_hammer.FPS) -> None:
+    """One episode as an MCAP file (written to a temp name, then renamed)."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from mcap.writer import CompressionType, Writer
+    from mcap_protobuf.schema import build_file_descriptor_set
+
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile="", library="soft-features builtin")
+        img_schema = w.register_schema(
+            name=CompressedImage.DESCRIPTOR.full_name,
+            encoding="protobuf",
+            data=build_file_descriptor_set(CompressedImage).SerializeToString(),
+        )
+        vec_schema = w.register_schema(name="soft.Vector", encoding="jsonschema", data=_VECTOR_SCHEMA)
+        img_ch = w.register_channel(topic=IMAGE_TOPIC, message_encoding="protobuf", schema_id=img_schema)
+        act_ch = w.register_channel(
+            topic=ACTION_TOPIC,
+            message_encoding="json",
+            schema_id=vec_schema,
+            metadata={"names": json.dumps(list(mw_hammer.ACTION_NAMES))},
+        )
+        st_ch = w.register_channel(
+            topic=STATE_TOPIC,
+            message_encoding="json",
+            schema_id=vec_schema,
+            metadata={"names": json.dumps(list(mw_hammer.STATE_NAMES))},
+        )
+        for t in range(len(item.images)):
+            ns = round(t * 1e9 / fps)
+            for ch, vec in ((st_ch, item.states[t]), (act_ch, item.actions[t])):
+                data = json.dumps({"data": [float(v) for v in vec]}).encode()
+                w.add_message(ch, log_time=ns, data=data, publish_time=ns, sequence=t)
+            msg = CompressedImage(frame_id="camera", format="jpeg", data=_jpeg(item.images[t]))
+            msg.timestamp.FromNanoseconds(ns)
+            w.add_message(img_ch, log_time=ns, data=msg.SerializeToString(), publish_time=ns, sequence=t)
+        w.finish()
+    tmp.replace(path)
+
+
+def generate(
+    root: Path, *, seed: int = 0, episodes: int = 10, progress: bool = True, force: bool = False
+) -> Path:
+    """Simulate like mw_hammer (resumable cache), then write one MCAP file per successful episode."""
+    from tqdm.auto import tqdm
+
+    options = {"episodes": int(episodes), "seed": int(seed)}
+    spec = mw_hammer.spec(options, generator=NAME)
+    root, partial = writer.prepare(root, spec, force)
+    if partial is None:
+        return root
+    sim: mw_hammer.Simulator | None = None
+
+    def make_item(i: int) -> writer.Item:
+        nonlocal sim
+        sim = sim or mw_hammer.Simulator()
+        return mw_hammer.rollout(sim, seed, i)
+
+    t0 = time.perf_counter()
+    try:
+        paths, attempts = writer.simulate(
+            partial, spec, make_item, int(episodes), 2 * int(episodes) + 10, progress
+        )
+    finally:
+        if sim is not None:
+            sim.close()
+    t_sim = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    stage = partial / "dataset"
+    stage.mkdir(parents=True, exist_ok=True)
+    lengths = writer.item_lengths(paths)
+    gt = None
+    sheet = writer.SheetSampler(len(paths))
+    for ep, p in enumerate(tqdm(paths, desc=f"{NAME}: write", unit="ep", disable=not progress)):
+        item = writer.load_item(p)
+        write_episode(stage / f"episode_{ep:06d}.mcap", item)
+        gt = gt or writer.GroundTruthWriter(stage / writer.GT_STORE, spec, sum(lengths), item)
+        gt.append(ep, item)
+        sheet.add(item)
+    sheet.write(
+        stage / writer.CONTACT_SHEET,
+        spec.gt_names,
+        f"{NAME}: {len(paths)} MCAP episodes, {sum(lengths)} frames",
+    )
+    marker = {
+        "generator": NAME,
+        "options": options,
+        "episodes": len(paths),
+        "frames": sum(lengths),
+        "attempts": attempts,
+        "success_rate": len(paths) / attempts,
+        "seconds_simulate": round(t_sim, 2),
+        "seconds_write": round(time.perf_counter() - t1, 2),
+        "gt_names": {str(k): v for k, v in spec.gt_names.items()},
+        "topics": {"image": IMAGE_TOPIC, "action": ACTION_TOPIC, "state": STATE_TOPIC},
+    }
+    return writer.finish(root, partial, stage, marker)
