@@ -1,0 +1,175 @@
+"""What is in a recording: topics, types, message counts and rates (MCAP), or features and episodes (LeRobot).
+
+For MCAP files with a summary, log times come from the message index records
+next to each chunk, so no chunk is decompressed; files without a summary are
+read linearly.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.sources.base import SourceError
+from pipeline.sources.mcap import episode_files, linear_survey
+from pipeline.sources.mcap_decode import is_image_schema
+
+
+@dataclass
+class TopicInfo:
+    topic: str
+    schema: str
+    encoding: str
+    count: int
+    rate_hz: float | None  # None when there are fewer than two messages or no log times
+    first_s: float | None = None  # seconds after the file's first message
+    last_s: float | None = None
+    image: bool = False
+
+
+@dataclass
+class FileReport:
+    path: str
+    indexed: bool  # read through summary and message indexes
+    duration_s: float
+    topics: list[TopicInfo] = field(default_factory=list)
+    error: str | None = None  # truncation or corruption met while reading
+
+
+def _rate(times: np.ndarray) -> float | None:
+    if len(times) < 2 or times[-1] <= times[0]:
+        return None
+    return float((len(times) - 1) / ((times[-1] - times[0]) / 1e9))
+
+
+def inspect_mcap_file(path: Path) -> FileReport:
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    from pipeline.sources.mcap import _File
+
+    try:
+        f = _File(path)
+    except SourceError as e:
+        return FileReport(str(path), False, 0.0, [], str(e))
+    with f:
+        if f.summary is None:
+            found, times, error = linear_survey(path)
+            if error:
+                error = f"truncated or corrupt MCAP: linear read stopped ({error})"
+            per_topic = {t: np.sort(np.asarray(times.get(t, []), np.int64)) for t in found}
+            schema_enc = found
+            indexed = False
+        else:
+            summary = f.summary
+            per_channel: dict[int, list[int]] = {cid: [] for cid in summary.channels}
+            have_index = True
+            for ci in summary.chunk_indexes:
+                if not ci.message_index_offsets:
+                    have_index = False
+                    break
+                for cid, off in ci.message_index_offsets.items():
+                    f.fh.seek(off)
+                    rec = next(StreamReader(f.fh, skip_magic=True).records)
+                    if isinstance(rec, MessageIndex):
+                        per_channel.setdefault(cid, []).extend(t for t, _ in rec.records)
+            if not have_index:  # no message indexes: iterate (decompresses chunks, no decoding)
+                per_channel = {cid: [] for cid in summary.channels}
+                for _, channel, message in f.reader.iter_messages():
+                    per_channel[channel.id].append(message.log_time)
+            per_topic, schema_enc = {}, {}
+            for cid, ch in summary.channels.items():
+                sch = summary.schemas.get(ch.schema_id)
+                schema_enc[ch.topic] = (sch.name if sch else "", ch.message_encoding)
+                prev = per_topic.get(ch.topic, np.zeros(0, np.int64))
+                per_topic[ch.topic] = np.sort(
+                    np.concatenate([prev, np.asarray(per_channel.get(cid, []), np.int64)])
+                )
+            indexed, error = True, None
+    all_t = [t for t in per_topic.values() if len(t)]
+    t0 = min(int(t[0]) for t in all_t) if all_t else 0
+    t1 = max(int(t[-1]) for t in all_t) if all_t else 0
+    topics = []
+    for topic in sorted(schema_enc):
+        s, enc = schema_enc[topic]
+        t = per_topic.get(topic, np.zeros(0, np.int64))
+        topics.append(
+            TopicInfo(
+                topic=topic,
+                schema=s,
+                encoding=enc,
+                count=len(t),
+                rate_hz=_rate(t),
+                first_s=(int(t[0]) - t0) / 1e9 if len(t) else None,
+                last_s=(int(t[-1]) - t0) / 1e9 if len(t) else None,
+                image=is_image_schema(s),
+            )
+        )
+    return FileReport(str(path), indexed, (t1 - t0) / 1e9, topics, error)
+
+
+def inspect_lerobot(root: Path) -> dict:
+    info = json.loads((root / "meta" / "info.json").read_text())
+    feats = {
+        k: {"dtype": v.get("dtype"), "shape": v.get("shape")} for k, v in info.get("features", {}).items()
+    }
+    return {
+        "kind": "lerobot",
+        "path": str(root),
+        "codebase_version": info.get("codebase_version"),
+        "fps": info.get("fps"),
+        "episodes": info.get("total_episodes"),
+        "frames": info.get("total_frames"),
+        "features": feats,
+        "cameras": [k for k, v in feats.items() if v["dtype"] in ("video", "image")],
+    }
+
+
+def inspect_path(path: str | Path) -> dict:
+    """A JSON-able report of a LeRobot root, an MCAP file, a ROS 2 bag directory or a directory of them."""
+    path = Path(path).expanduser()
+    if (path / "meta" / "info.json").is_file():
+        return inspect_lerobot(path)
+    eps = episode_files(path)
+    if not eps:
+        raise SourceError(f"{path}: neither a LeRobot dataset (meta/info.json) nor MCAP files / ROS 2 bags")
+    return {
+        "kind": "mcap",
+        "path": str(path),
+        "episodes": [
+            {"name": name, "files": [asdict(inspect_mcap_file(f)) for f in files]} for name, files in eps
+        ],
+    }
+
+
+def format_report(report: dict) -> str:
+    """The report as text tables, one per file."""
+    if report["kind"] == "lerobot":
+        lines = [
+            f"{report['path']}: LeRobot {report['codebase_version']}, {report['episodes']} episodes, "
+            f"{report['frames']} frames at {report['fps']} fps",
+            f"  cameras: {', '.join(report['cameras']) or '(none)'}",
+        ]
+        for k, v in report["features"].items():
+            lines.append(f"  {k:<36} {v['dtype']:<8} {v['shape']}")
+        return "\n".join(lines)
+    lines = []
+    for ep in report["episodes"]:
+        for f in ep["files"]:
+            how = "indexed" if f["indexed"] else "no summary, read linearly"
+            lines.append(f"{f['path']}  ({how}, {f['duration_s']:.2f} s)")
+            if f["error"]:
+                lines.append(f"  ! {f['error']}")
+            w = max([len(t["topic"]) for t in f["topics"]] + [5])
+            ws = max([len(t["schema"]) for t in f["topics"]] + [4])
+            lines.append(f"  {'topic':<{w}}  {'type':<{ws}}  {'enc':<8} {'count':>7} {'rate Hz':>8}")
+            for t in f["topics"]:
+                rate = f"{t['rate_hz']:.2f}" if t["rate_hz"] else "-"
+                mark = "  [image]" if t["image"] else ""
+                lines.append(
+                    f"  {t['topic']:<{w}}  {t['schema']:<{ws}}  {t['encoding']:<8} {t['count']:>7} {rate:>8}{mark}"
+                )
+    return "\n".join(lines)
