@@ -11,7 +11,7 @@ from pathlib import Path
 DEFAULT_DATASET = "mw_hammer"
 DEFAULT_STORE_DIR = Path("data/stores")
 # Modules exposing add_parser(subparsers) for further commands.
-COMMAND_MODULES: list[str] = ["pipeline.cli_inspect"]
+COMMAND_MODULES: list[str] = ["pipeline.cli_inspect", "pipeline.cli_data"]
 
 
 def default_store(dataset: str) -> Path:

@@ -15,6 +15,8 @@ from typing import Any
 # MuJoCo fixes its GL backend at import; every generator module is imported through this package.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+from pipeline.builtin.errors import BuiltinError
+
 # dataset name -> generator module (pipeline.builtin.<module>)
 GENERATORS: dict[str, str] = {
     "mw_hammer": "mw_hammer",
@@ -24,9 +26,8 @@ GENERATORS: dict[str, str] = {
 }
 
 
-class UnknownDatasetError(KeyError):
-    def __str__(self) -> str:  # KeyError would quote the message
-        return str(self.args[0])
+class UnknownDatasetError(BuiltinError):
+    """A dataset/generator name no generator knows."""
 
 
 def known() -> list[str]:
@@ -51,7 +52,7 @@ def generate(name: str, root: Path, *, progress: bool = True, force: bool = Fals
     accepted = set(mod.DEFAULTS)
     bad = sorted(set(options) - accepted)
     if bad:
-        raise TypeError(f"{name}: unknown option(s) {bad}; accepted: {sorted(accepted)}")
+        raise BuiltinError(f"{name}: unknown option(s) {bad}; accepted: {sorted(accepted)}")
     return mod.generate(Path(root), progress=progress, force=force, **{**mod.DEFAULTS, **options})
 
 
@@ -63,10 +64,19 @@ def _coerce(value: Any) -> Any:
 
 
 def ensure_generated(
-    generator: str, root: Path, *, options: dict[str, Any] | None = None, progress: bool = True
+    generator: str,
+    root: Path,
+    *,
+    options: dict[str, Any] | None = None,
+    progress: bool = True,
+    force: bool = False,
 ) -> Path:
     """Generate `generator`'s dataset at `root` unless it is already complete with these options
     (an interrupted generation resumes). Used by `soft data` and by `soft features` on a miss."""
     return generate(
-        generator, Path(root), progress=progress, **{k: _coerce(v) for k, v in (options or {}).items()}
+        generator,
+        Path(root),
+        progress=progress,
+        force=force,
+        **{k: _coerce(v) for k, v in (options or {}).items()},
     )

@@ -21,6 +21,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco
 import numpy as np
 
+from pipeline.builtin.errors import BuiltinError
+
 GL_BACKENDS = ("egl", "osmesa")
 GL_INSTALL_HINT = (
     "install Mesa's offscreen GL: `apt-get install libegl1 libgl1-mesa-dri` (for MUJOCO_GL=egl) "
@@ -28,7 +30,7 @@ GL_INSTALL_HINT = (
 )
 
 
-class RenderBackendError(RuntimeError):
+class RenderBackendError(BuiltinError, RuntimeError):
     """No working OpenGL backend for MuJoCo offscreen rendering."""
 
 

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.builtin.errors import BuiltinError
+
 MARKER = "soft_builtin.json"
 GT_STORE = "soft_ground_truth.zarr"
 CONTACT_SHEET = "contact_sheet.png"
@@ -40,7 +42,7 @@ STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 
 
-class DatasetExistsError(RuntimeError):
+class DatasetExistsError(BuiltinError):
     """The target root holds something this generator must not overwrite."""
 
 
@@ -200,7 +202,7 @@ def simulate(
                 bar.update(1)
             bar.set_postfix(succeeded=f"{len(done)}/{attempts}")
     if len(done) < want:
-        raise RuntimeError(
+        raise BuiltinError(
             f"{spec.generator}: only {len(done)} of {attempts} attempts succeeded, {want} wanted; "
             f"the attempts stay cached in {partial}"
         )

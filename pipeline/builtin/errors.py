@@ -1,0 +1,7 @@
+"""Errors of the built-in generators: user/environment problems, printed as one line by the CLI."""
+
+from pipeline.config import ConfigError
+
+
+class BuiltinError(ConfigError):
+    """Bad dataset name/options, an occupied output folder, a failed expert, or no OpenGL."""
