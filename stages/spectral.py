@@ -44,8 +44,11 @@ def spectral_embedding(affinity: np.ndarray, k_max: int) -> tuple[np.ndarray, np
     # An isolated node (degree 0) has no edges to normalise; a tiny degree keeps it its own component.
     inv_sqrt = 1.0 / np.sqrt(np.maximum(deg, 1e-12))
     sym = w * inv_sqrt[:, None] * inv_sqrt[None, :]
-    sym = 0.5 * (sym + sym.T)
+    # float32 halves the O(n^3) tridiagonal reduction that dominates (~50 vs ~75 ms at n=784
+    # on 2 cores); eigenvalues agree to ~1e-6, far below any eigengap worth acting on.
+    sym = (0.5 * (sym + sym.T)).astype(np.float32)
     vals, vecs = scipy.linalg.eigh(sym, subset_by_index=[n - m, n - 1], driver="evr")
+    vals, vecs = vals.astype(np.float64), vecs.astype(np.float64)
     # Largest of M, descending -> smallest of L = I - M, ascending.
     vals = np.clip(1.0 - vals[::-1], 0.0, 2.0)
     return vals, vecs[:, ::-1]

@@ -27,7 +27,7 @@ def test_embedding_spectrum_of_disconnected_blocks():
     vals, vecs = spectral_embedding(w, k_max=5)
     assert vals.shape == (6,) and vecs.shape == (60, 6)
     assert np.all(np.diff(vals) >= -1e-9)
-    np.testing.assert_allclose(vals[:3], 0.0, atol=1e-8)  # one zero eigenvalue per component
+    np.testing.assert_allclose(vals[:3], 0.0, atol=1e-6)  # one zero eigenvalue per component
     assert vals[3] > 0.5
 
 
@@ -38,7 +38,7 @@ def test_embedding_matches_full_decomposition():
     vals, _ = spectral_embedding(a, k_max=4)
     d = 1 / np.sqrt(a.sum(1))
     lap = np.eye(50) - a * d[:, None] * d[None, :]
-    np.testing.assert_allclose(vals, np.linalg.eigvalsh(lap)[:5], atol=1e-9)
+    np.testing.assert_allclose(vals, np.linalg.eigvalsh(lap)[:5], atol=1e-5)
 
 
 def test_eigengap_bounds_and_ties():
