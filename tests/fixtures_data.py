@@ -56,6 +56,7 @@ def make_lerobot_dataset(
     task: str = "pick up the cup",
     actions_override: dict[tuple[int, int], np.ndarray] | None = None,
     sizes: list[tuple[int, int]] | None = None,
+    vcodec: str = "h264",
 ) -> Path:
     """Write a LeRobot v3.0 dataset at ``root`` with lerobot's own writer; return root.
 
@@ -64,8 +65,8 @@ def make_lerobot_dataset(
     ``actions_override[(ep, frame)]`` replaces one action (e.g. with NaN) to
     write bad data through the real writer. ``sizes`` gives each episode its
     own image size (mixed resolution; needs use_videos=False, the feature shape
-    is the first size). Video uses libx264 (all-intra-ish GOP of 4) because
-    every PyAV wheel decodes it quickly.
+    is the first size). Video uses h264 (GOP of 4) by default because every
+    PyAV wheel decodes it quickly; `vcodec="libsvtav1"` gives lerobot's default AV1.
     """
     from lerobot.configs.video import RGBEncoderConfig
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -81,7 +82,10 @@ def make_lerobot_dataset(
     }
     if extra_camera_key:
         features[extra_camera_key] = dict(features[camera_key])
-    enc = RGBEncoderConfig(vcodec="h264", g=4, crf=18, preset="ultrafast")
+    if vcodec == "h264":
+        enc = RGBEncoderConfig(vcodec="h264", g=4, crf=18, preset="ultrafast")
+    else:  # e.g. lerobot's default "libsvtav1" (what most hub datasets use)
+        enc = RGBEncoderConfig(vcodec=vcodec)
     ds = LeRobotDataset.create(
         repo_id=repo_id, fps=fps, features=features, root=root, use_videos=use_videos, rgb_encoder=enc
     )
@@ -433,3 +437,73 @@ def make_ros2_bag(
     }
     (bag_dir / "metadata.yaml").write_text(yaml.safe_dump(meta))
     return bag_dir
+
+
+def make_lerobot_v21_dataset(
+    root: str | Path, episodes: int = 2, frames: int | list[int] = 6, size: tuple[int, int] = (32, 32), **kw
+) -> Path:
+    """A LeRobot v2.1 dataset (per-episode parquet and mp4 files, meta/*.jsonl) at `root`.
+
+    lerobot 0.6 writes only v3.0, so this writes a v3.0 dataset with lerobot next to `root` and lays it
+    out as v2.1 the way lerobot 0.2/0.3 did: data/chunk-000/episode_000000.parquet, videos/chunk-000/
+    <camera>/episode_000000.mp4 (each video starting at t=0, re-encoded with PyAV), meta/info.json
+    with codebase_version "v2.1", meta/episodes.jsonl and meta/tasks.jsonl.
+    """
+    import json
+    import shutil
+
+    import av
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    root = Path(root)
+    v3 = make_lerobot_dataset(
+        root.with_name(root.name + "_v3src"), episodes=episodes, frames=frames, size=size, **kw
+    )
+    info = json.loads((v3 / "meta" / "info.json").read_text())
+    cams = [k for k, f in info["features"].items() if f["dtype"] == "video"]
+    table = pq.read_table(v3 / "data/chunk-000/file-000.parquet")
+    (root / "meta").mkdir(parents=True, exist_ok=True)
+    lengths = []
+    for ep in range(episodes):
+        rows = table.filter(pc.equal(table["episode_index"], ep))
+        lengths.append(rows.num_rows)
+        out = root / f"data/chunk-000/episode_{ep:06d}.parquet"
+        out.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(rows, out)
+    for cam in cams:
+        src = v3 / f"videos/{cam}/chunk-000/file-000.mp4"
+        with av.open(str(src)) as c:
+            decoded = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+        start = 0
+        for ep, n in enumerate(lengths):
+            out = root / f"videos/chunk-000/{cam}/episode_{ep:06d}.mp4"
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with av.open(str(out), "w") as c:
+                st = c.add_stream("libx264", rate=info["fps"])
+                st.width, st.height, st.pix_fmt = size[1], size[0], "yuv420p"
+                st.options = {"crf": "12", "g": "3"}
+                for img in decoded[start : start + n]:
+                    for pkt in st.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                        c.mux(pkt)
+                for pkt in st.encode():
+                    c.mux(pkt)
+            start += n
+    info.update(
+        codebase_version="v2.1",
+        data_path="data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+        video_path="videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4",
+        total_chunks=1,
+        total_videos=len(cams) * episodes,
+    )
+    (root / "meta" / "info.json").write_text(json.dumps(info, indent=2))
+    task = kw.get("task", "pick up the cup")
+    (root / "meta" / "episodes.jsonl").write_text(
+        "".join(
+            json.dumps({"episode_index": ep, "tasks": [task], "length": n}) + "\n"
+            for ep, n in enumerate(lengths)
+        )
+    )
+    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": task}) + "\n")
+    shutil.rmtree(v3)
+    return root

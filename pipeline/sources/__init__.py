@@ -45,6 +45,12 @@ def _clean(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     if kind not in SOURCE_KEYS:
         raise SourceError(f"unknown source kind {kind!r}; file sources: {', '.join(SOURCE_KEYS)}")
     allowed = SOURCE_KEYS[kind]
+    if (
+        kind == "mcap" and "root" in options
+    ):  # built-in entries name where they generate; path is what is read
+        options = dict(options)
+        root = options.pop("root")
+        options.setdefault("path", root)
     unknown = sorted(k for k in options if k not in allowed and k not in _DOC_KEYS)
     if unknown:
         raise SourceError(f"{kind} source: unknown option(s) {unknown}; valid options: {', '.join(allowed)}")

@@ -198,3 +198,22 @@ def test_undecodable_video(tmp_path):
         LeRobotSource(root).scan()
     with pytest.raises(SourceError, match="every episode was skipped"):
         LeRobotSource(root, on_error="skip").scan()
+
+
+def test_v21_layout_per_episode_files(tmp_path):
+    from fixtures_data import make_lerobot_v21_dataset
+
+    root = make_lerobot_v21_dataset(tmp_path / "v21", episodes=3, frames=[6, 4, 5], size=(32, 32))
+    assert (root / "videos/chunk-000/observation.images.front/episode_000002.mp4").is_file()
+    src = LeRobotSource(root)
+    ix = src.scan()
+    assert [e.length for e in ix.episodes] == [6, 4, 5] and ix.episodes[1].task == "pick up the cup"
+    d = src.read(0, 15)
+    assert d["episode_index"].tolist() == [0] * 6 + [1] * 4 + [2] * 5
+    for i, (ep, k) in enumerate(zip(d["episode_index"], d["frame_index"])):
+        assert _closest_frame(d["image"][i], ep, {0: 6, 1: 4, 2: 5}[ep], (32, 32)) == k
+        np.testing.assert_allclose(d["action"][i], expected_action(ep, k))
+    np.testing.assert_array_equal(LeRobotSource(root, episodes=[2]).read(1, 3)["image"], d["image"][11:13])
+    (root / "meta/episodes.jsonl").unlink()
+    with pytest.raises(SourceError, match=r"episodes\.jsonl: not found"):
+        LeRobotSource(root).scan()
