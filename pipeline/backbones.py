@@ -117,17 +117,20 @@ def backbone_info(name: str) -> BackboneInfo:
 
 
 def create_model(
-    info: BackboneInfo, input_size: int | None = None, pretrained: bool = False
+    info: BackboneInfo, input_size: int | None = None, pretrained: bool = False, init: bool = True
 ) -> torch.nn.Module:
     """Build the timm architecture (no classifier head). ViTs get `dynamic_img_size` so any
     frame size that is a multiple of the patch size works; the position grid is set for
-    `input_size`, so frames of that size need no per-call resampling."""
+    `input_size`, so frames of that size need no per-call resampling. `init=False` skips
+    the ViT's random initialisation (seconds on a CPU) when weights are loaded next."""
     import timm
 
     name = info.hub_name if pretrained else info.arch
     kw: dict[str, object] = {"pretrained": pretrained, "num_classes": 0}
     if info.has_attention:
         kw.update(img_size=input_size or info.input_size, dynamic_img_size=True)
+        if not init:
+            kw["weight_init"] = "skip"
     return timm.create_model(name, **kw)
 
 
@@ -193,17 +196,17 @@ def load_backbone(
     weights, else timm's hub download."""
     info = backbone_info(name)
     if weights:
-        model = create_model(info, input_size)
+        model = create_model(info, input_size, init=False)
         load_state(model, info, read_state_dict(weights), str(weights))
     elif info.embedded:
         from pipeline.embedded import embedded_weights
 
         path = embedded_weights(cache_dir)
-        model = create_model(info, input_size)
+        model = create_model(info, input_size, init=False)
         load_state(model, info, read_state_dict(path), str(path))
     else:
         try:
-            model = create_model(info, input_size, pretrained=True)
+            model = create_model(info, input_size, pretrained=True, init=False)
         except Exception as e:
             raise BackboneError(
                 f"backbone {name!r} needs timm's pretrained weights {info.hub_name!r} from the Hugging Face hub, "

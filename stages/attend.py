@@ -26,6 +26,7 @@ from pipeline.backbones import DEFAULT_BACKBONE, BackboneInfo, backbone_info, lo
 from pipeline.stage import Stage, param
 
 FACETS = ("token", "key", "query", "value")
+QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,7 @@ class BackboneParams:
 
 @dataclass(frozen=True)
 class Params:
-    backbone: BackboneParams = param(BackboneParams(), help="which backbone and how to run it")  # noqa: RUF009
+    backbone: BackboneParams = param(BackboneParams(), help="which backbone and how to run it")
     batch_size: int = param(16, help="frames per forward pass", fingerprint=False)
     threads: int = param(
         0, help="torch intra-op threads during compute (0: leave torch's setting)", fingerprint=False
@@ -91,7 +92,7 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
-@functools.lru_cache(maxsize=2)
+@functools.lru_cache(maxsize=4)
 def _load(bp: BackboneParams) -> _Loaded:
     model, info = load_backbone(bp.name, bp.weights, bp.input_size or None, bp.cache_dir)
     device = resolve_device(bp.device)
@@ -164,7 +165,7 @@ def vit_outputs(
         # Final norm on any layer, like DINOv2's get_intermediate_layers(norm=True).
         feats = (out if layer == last else model.norm(cap.tokens[layer]))[:, pre:]
     else:
-        feats = cap.qkv[layer][:, pre:, FACETS.index(p.facet) - 1].flatten(2)
+        feats = cap.qkv[layer][:, pre:, QKV_INDEX[p.facet]].flatten(2)
     keys = cap.qkv[last][:, pre:, 1].flatten(2)
     cls_attn = cap.last_attn[:, :, 0, pre:]  # (B,h,N)
     res = {

@@ -38,7 +38,11 @@ def test_unknown_name_lists_the_names() -> None:
 @pytest.fixture(scope="module")
 def dino_s16_state() -> dict[str, torch.Tensor]:
     torch.manual_seed(0)
-    return create_model(backbone_info("dino_vits16")).state_dict()
+    sd = create_model(backbone_info("dino_vits16"), init=False).state_dict()
+    for key in ("cls_token", "reg_token", "pos_embed"):  # left empty by init=False
+        if key in sd:
+            sd[key] = torch.randn_like(sd[key]) * 0.02
+    return sd
 
 
 @pytest.mark.parametrize("suffix", [".safetensors", ".pth"])
