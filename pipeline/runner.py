@@ -204,11 +204,11 @@ def _primary_group(stage: Stage) -> str:
 def _why_stale(published: dict, identity: dict, stage: Stage) -> str:
     if published.get("version") != identity["version"]:
         return f"code version {published.get('version')} -> {identity['version']}"
-    old, new = published.get("params", {}), identity["params"]
+    old, new = published.get("params", {}), json.loads(json.dumps(identity["params"], default=str))
     changed = [f"{stage.name}.{k}: {old.get(k)!r} -> {new[k]!r}" for k in new if old.get(k) != new[k]]
     if changed:
         return "parameters changed: " + ", ".join(changed)
-    if published.get("upstream") != identity["upstream"]:
+    if published.get("upstream") != identity["upstream"]:  # fingerprints: plain strings
         moved = [
             u for u in identity["upstream"] if published.get("upstream", {}).get(u) != identity["upstream"][u]
         ]

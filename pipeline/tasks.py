@@ -55,10 +55,16 @@ def lookup_stage(name: str) -> Stage:
     return stage_by_name(name)
 
 
-def read_inputs(inputs: tuple[tuple[str, str], ...], rows: slice | np.ndarray) -> dict[str, np.ndarray]:
+def read_inputs(
+    inputs: tuple[tuple[str, str], ...], rows: slice | np.ndarray, optional: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
+    """Read `rows` of each input; an optional input its producer did not write is left out."""
     out = {}
     for name, root in inputs:
-        arr = open_root(root)[name]
+        g = open_root(root)
+        if name in optional and name not in g:
+            continue
+        arr = g[name]
         out[name] = arr[rows] if isinstance(rows, slice) else arr.get_orthogonal_selection((rows,))
     return out
 
@@ -72,7 +78,7 @@ def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
 
 def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
     stage = lookup_stage(job.stage)
-    inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64))
+    inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
     state = stage.fit(job.params, inputs)
     for key, value in state.items():
         write_small_array(Path(job.out_root), f"{job.stage}/{FIT_GROUP}/{key}", np.asarray(value))
@@ -87,7 +93,7 @@ def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
         raw = job.source.read(job.start, job.stop)
         inputs = {SOURCE_PREFIX + k: v for k, v in raw.items()}
     else:
-        inputs = read_inputs(job.inputs, rows)
+        inputs = read_inputs(job.inputs, rows, stage.optional_reads)
     state = read_fit_state(job.fit_root, job.stage)
     try:
         outputs = stage.compute(job.params, inputs, state)

@@ -4,4 +4,15 @@ Each module exposes `STAGE` (or `STAGES`). The runner orders them by the
 arrays they read, so the order here is only the order of listings.
 """
 
-STAGE_MODULES = ["ingest"]
+STAGE_MODULES = [
+    "ingest",
+    "attend",
+    "background",
+    "cluster",
+    "refine",
+    "describe",
+    "bind",
+    "odin",
+    "maskcut",
+    "flat",
+]

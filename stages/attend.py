@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -56,7 +57,10 @@ class Params:
     backbone: BackboneParams = param(BackboneParams(), help="which backbone and how to run it")
     batch_size: int = param(16, help="frames per forward pass", fingerprint=False)
     threads: int = param(
-        0, help="torch intra-op threads during compute (0: leave torch's setting)", fingerprint=False
+        0,
+        help="torch intra-op threads during compute (0: every core this process may use; a fixed count "
+        "keeps results bit-identical across schedulers)",
+        fingerprint=False,
     )
     layer: int = param(-1, help="block whose tokens give attend/feats (negative: from the end)")
     facet: Literal["token", "key", "query", "value"] = param(
@@ -130,14 +134,15 @@ def preprocess(frames: np.ndarray, info: BackboneInfo, input_size: int, device: 
 
 @contextlib.contextmanager
 def _threads(n: int) -> Iterator[None]:
+    # Always set the count: torch's default differs between a Dask worker process and the main one, and
+    # CPU kernels' reduction order (so the last bit of a float16 result) depends on it.
+    n = n if n > 0 else len(os.sched_getaffinity(0))
     old = torch.get_num_threads()
-    if n > 0:
-        torch.set_num_threads(n)
+    torch.set_num_threads(n)
     try:
         yield
     finally:
-        if n > 0:
-            torch.set_num_threads(old)
+        torch.set_num_threads(old)
 
 
 def vit_outputs(
