@@ -18,7 +18,7 @@ from typing import Any
 from pipeline.stage import Stage
 
 
-class ConfigError(ValueError):  
+class ConfigError(ValueError):
     """Bad configuration; raised before anything touches a store."""
 
 
@@ -133,7 +133,7 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
             opt = rest if head == "dataset" else head
             if not opt:
                 raise ConfigError(f"--set {item!r}: name a dataset option, e.g. dataset.episodes=3")
-            entry = dataclasses.replace(entry, options={**entry.options, opt: _parse_loose(value)})
+            entry = _override_dataset(entry, opt, _parse_loose(value))
         elif head == "run":
             run = _override(run, "run", rest, value)
         elif head in params:
@@ -143,6 +143,14 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
                 f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
             )
     return Config(dataset=entry, stage_params=params, run=run)
+
+
+def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry:
+    """File sources take `dataset.KEY` as a source setting (root, camera_key, ...); built-in datasets
+    as a generation option (episodes, seed), except where the data goes (root)."""
+    if entry.kind != "builtin" or key == "root":
+        return dataclasses.replace(entry, settings={**entry.settings, key: _expand(value)})
+    return dataclasses.replace(entry, options={**entry.options, key: value})
 
 
 def _override(obj: Any, section: str, path: str, value: str) -> Any:

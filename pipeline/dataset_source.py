@@ -30,6 +30,8 @@ def open_source(entry: DatasetEntry, on_error: str = "raise", progress: bool = T
         )
         kind = settings.get("source", "lerobot")
         settings = {k: v for k, v in settings.items() if k not in BUILTIN_KEYS}
+        if kind == "mcap":
+            settings.pop("root", None)  # where the generator writes; the MCAP source reads `path`
     else:
         kind = entry.kind
         where = next((settings[k] for k in PATH_KEYS if k in settings), None)

@@ -66,9 +66,16 @@ def test_post_init_validation_is_a_config_error(registry):
         build_config("tiny", list(all_stages()), ["ingest.size=2"])
 
 
-def test_dataset_options(registry):
-    cfg = build_config("tiny", list(all_stages()), ["episodes=3", "dataset.seed=7"])
+def test_dataset_overrides_are_source_settings_for_file_sources(registry):
+    cfg = build_config("tiny", list(all_stages()), ["dataset.root=/elsewhere", "dataset.camera_key=cam"])
+    assert cfg.dataset.settings["root"] == "/elsewhere" and cfg.dataset.settings["camera_key"] == "cam"
+
+
+def test_dataset_overrides_are_generation_options_for_builtin(registry):
+    registry("gen", 'kind = "builtin"\ngenerator = "mw_hammer"\nroot = "data/x"\n[options]\nepisodes = 10\n')
+    cfg = build_config("gen", list(all_stages()), ["episodes=3", "dataset.seed=7", "dataset.root=/y"])
     assert cfg.dataset.options == {"episodes": 3, "seed": 7}
+    assert cfg.dataset.settings["root"] == "/y"
 
 
 def test_missing_equals_sign(registry):
