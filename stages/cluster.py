@@ -13,6 +13,11 @@ The number of clusters comes from the eigengap of the normalised Laplacian withi
 Clusters smaller than `min_area` (fraction of all patches) are merged into the
 cluster they are most affine to, or dropped to background. Labels are 1..n in
 order of decreasing area; 0 is background.
+
+Backbones without attention (ConvNeXt, the paper's SOFT*) have no rollout: R is
+then the cosine similarity of the patch features (negative values clipped to 0),
+as the paper clusters the last convolutional features for them. The same holds
+when attend ran with `rollout_dtype=none`.
 """
 
 from __future__ import annotations
@@ -125,8 +130,17 @@ def cluster_frame(rollout: np.ndarray, keep: np.ndarray, gh: int, gw: int, p: Pa
     return out
 
 
+def feature_similarity(feats: np.ndarray) -> np.ndarray:
+    """(F, N, N) clipped cosine similarity of patch features: the affinity when there is no rollout."""
+    f = np.asarray(feats, dtype=np.float32)
+    f = f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-6)
+    return np.clip(f @ f.transpose(0, 2, 1), 0.0, None)
+
+
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    rollout = inputs["attend/rollout"]
+    rollout = (
+        inputs["attend/rollout"] if "attend/rollout" in inputs else feature_similarity(inputs["attend/feats"])
+    )
     grid = np.asarray(inputs["attend/grid_shape"])
     episodes = np.asarray(inputs["frames/episode_index"])
     frames = np.asarray(inputs["frames/frame_index"])
@@ -156,8 +170,8 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
 STAGE = Stage(
     name="cluster",
     params=Params,
-    reads=("attend/rollout", "attend/grid_shape", "frames/episode_index", "frames/frame_index"),
-    optional_reads=("background/keep",),
+    reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
+    optional_reads=("attend/rollout", "background/keep"),
     writes=("cluster/labels", "cluster/n_objects"),
     compute=compute,
     version="1",

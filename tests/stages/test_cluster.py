@@ -150,3 +150,25 @@ def test_stage_declaration():
     assert {"frames/frame_index", "frames/episode_index"} <= set(STAGE.reads)
     for name in STAGE.writes:
         assert spec(name).stage == "cluster"
+
+
+def test_without_rollout_features_give_the_affinity():
+    """SOFT* (no attention): two groups of patches with orthogonal features become two clusters."""
+    from stages.cluster import STAGE as CLUSTER
+    from stages.cluster import Params as ClusterParams
+
+    gh, gw, d = 4, 4, 8
+    feats = np.zeros((1, gh * gw, d), np.float16)
+    feats[0, : gh * gw // 2, 0] = 1.0  # top half
+    feats[0, gh * gw // 2 :, 1] = 1.0  # bottom half
+    inputs = {
+        "attend/feats": feats,
+        "attend/grid_shape": np.array([[gh, gw]], np.int16),
+        "frames/episode_index": np.zeros(1, np.int64),
+        "frames/frame_index": np.zeros(1, np.int64),
+    }
+    out = CLUSTER.compute(ClusterParams(k_min=1, k_max=4, weight=0.0), inputs, {})
+    labels = out["cluster/labels"][0]
+    assert out["cluster/n_objects"][0] == 2
+    assert len(set(labels[:2].ravel())) == 1 and len(set(labels[2:].ravel())) == 1
+    assert labels[0, 0] != labels[3, 0]
