@@ -13,7 +13,7 @@ export PYTHONUNBUFFERED := 1
 PYTHON312 := $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
 	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 
-.PHONY: install features data test lint format bench bench-ingest eval-seg eval-bc clean-stores
+.PHONY: install features data test lint format bench bench-ingest bench-data eval-seg eval-bc clean-stores
 
 install: $(STAMP)
 
@@ -32,6 +32,16 @@ $(STAMP): pyproject.toml
 features: $(STAMP)
 	$(VENV)/bin/soft features --dataset $(DATASET) $(ARGS)
 
+# Generate a built-in dataset under data/datasets/ (features does this too when it is missing).
+data: $(STAMP)
+	$(VENV)/bin/soft data --dataset $(DATASET) $(ARGS)
+
+eval-seg: $(STAMP)
+	$(VENV)/bin/soft eval-seg --dataset $(DATASET) $(ARGS)
+
+eval-bc: $(STAMP)
+	$(VENV)/bin/soft eval-bc --dataset $(DATASET) $(ARGS)
+
 test: $(STAMP)
 	$(VENV)/bin/pytest -q $(ARGS)
 
@@ -43,8 +53,15 @@ format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
 
+# Speed measurements; each prints what it measured. `make bench` runs them all.
 bench: $(STAMP)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+bench-ingest: $(STAMP)
+	$(PY) benchmarks/bench_ingest.py
+
+bench-data: $(STAMP)
+	$(PY) benchmarks/bench_datasets.py --full
 
 clean-stores:
 	rm -rf data/stores
