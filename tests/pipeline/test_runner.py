@@ -200,3 +200,34 @@ def test_unknown_scheduler(registry, tmp_path):
     with pytest.raises(ConfigError, match="unknown scheduler"):
         features("tiny", tmp_path / "s.zarr", scheduler="gpu-farm")
     assert not (tmp_path / "s.zarr").exists()
+
+
+def test_bad_episode_stops_or_is_skipped_and_listed(registry, tmp_path):
+    from fixtures_data import make_lerobot_dataset
+
+    from pipeline.sources.base import SourceError
+
+    root = make_lerobot_dataset(
+        tmp_path / "nan_ds",
+        episodes=3,
+        frames=6,
+        size=(32, 32),
+        actions_override={(1, 3): np.full(4, np.nan, dtype=np.float32)},
+    )
+    registry("nan", f'kind = "lerobot"\nroot = "{root}"\nrepo_id = "test/soft_fixture"\n')
+    store = tmp_path / "s.zarr"
+    with pytest.raises(SourceError) as e:
+        features("nan", store)
+    assert "episode 1" in str(e.value) and "frame 3" in str(e.value)
+    assert not store.exists()
+
+    config = build_config("nan", list(all_stages()), FAST)
+    source = open_source(config.dataset, on_error="skip", progress=False)
+    lines = []
+    report = run(config, store, source, only="ingest", progress=False, echo=lines.append)
+    assert any("episode 1" in s for s in report.skipped)
+    assert "skipped:" in lines[-1]
+    g = zarr.open_group(str(store), mode="r")
+    np.testing.assert_array_equal(g["episodes/index"][:], [0, 2])
+    assert g["frames/image"].shape[0] == 12
+    assert any("episode 1" in s for s in g.attrs["skipped"])
