@@ -5,13 +5,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import logging
 import sys
 from pathlib import Path
 
 DEFAULT_DATASET = "mw_hammer"
 DEFAULT_STORE_DIR = Path("data/stores")
 # Modules exposing add_parser(subparsers) for further commands.
-COMMAND_MODULES: list[str] = ["pipeline.cli_inspect", "pipeline.cli_data"]
+COMMAND_MODULES: list[str] = ["pipeline.cli_inspect", "pipeline.cli_data", "pipeline.cli_show"]
 
 
 def default_store(dataset: str) -> Path:
@@ -95,9 +96,15 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _quiet_libraries() -> None:
+    # lerobot logs a multi-line torchcodec traceback when it picks its video backend; we decode with PyAV.
+    logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+
+
 def main(argv: list[str] | None = None) -> int:
     from pipeline.errors import USER_ERRORS
 
+    _quiet_libraries()
     args = parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
