@@ -12,7 +12,12 @@ from pathlib import Path
 DEFAULT_DATASET = "mw_hammer"
 DEFAULT_STORE_DIR = Path("data/stores")
 # Modules exposing add_parser(subparsers) for further commands.
-COMMAND_MODULES: list[str] = ["pipeline.cli_inspect", "pipeline.cli_data", "pipeline.cli_show"]
+COMMAND_MODULES: list[str] = [
+    "pipeline.cli_inspect",
+    "pipeline.cli_data",
+    "pipeline.cli_show",
+    "pipeline.cli_export",
+]
 
 
 def default_store(dataset: str) -> Path:
