@@ -38,13 +38,19 @@ class _Progress:
 
     def started(self, key: Any) -> None:
         if key in self.frames_per_key:
-            self.first.setdefault(self.frames_per_key[key][0], time.perf_counter())
+            self._begin(self.frames_per_key[key][0])
+
+    def _begin(self, stage: str) -> None:
+        """A stage's clock (seconds, frames/s, ETA) starts with its first task, not with the run."""
+        if stage not in self.first:
+            self.first[stage] = time.perf_counter()
+            self.bars[stage].reset(total=self.bars[stage].total)
 
     def finished(self, key: Any) -> None:
         if key not in self.frames_per_key:
             return
         stage, frames = self.frames_per_key[key]
-        self.first.setdefault(stage, time.perf_counter())
+        self._begin(stage)
         self.last[stage] = time.perf_counter()
         if frames:
             self.bars[stage].update(frames)
