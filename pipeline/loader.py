@@ -250,7 +250,10 @@ class FeatureStore:
             return name
         stage = SPECS[name].stage if name in SPECS else None
         st = (self.attrs.get("stages") or {}).get(stage or "", {})
-        if name not in SPECS:
+        in_group = [n for n in self._present if n.startswith(name + "/") and SPECS[n].per_frame]
+        if name not in SPECS and in_group:
+            why = f"a group without a vector; name one of its arrays ({', '.join(in_group)})"
+        elif name not in SPECS:
             why = "no such feature set or array"
         elif not SPECS[name].per_frame:
             why = "not a per-frame array"
