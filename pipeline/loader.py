@@ -113,18 +113,28 @@ class Episode:
 
 
 class _Reader:
-    """Lazily opened zarr arrays with pin checks; picklable (reopens in each process)."""
+    """Lazily opened zarr arrays with pin checks; picklable (reopens in each process).
 
-    def __init__(self, path: Path, names: Sequence[str], pins: dict[str, tuple[int, int]]):
+    Arrays of at most `cache_bytes` are read whole on first use and kept (per
+    process): random access to single frames would otherwise decode a whole
+    chunk per row. The pins are still checked on every read.
+    """
+
+    def __init__(
+        self, path: Path, names: Sequence[str], pins: dict[str, tuple[int, int]], cache_bytes: int = 0
+    ):
         self.path = Path(path)
         self.names = tuple(dict.fromkeys(names))
         self.pins = dict(pins)
+        self.cache_bytes = int(cache_bytes)
         self._arrays: dict[str, Any] | None = None
+        self._cache: dict[str, np.ndarray] = {}
+        self._pin_files: dict[str, str] | None = None
         self._pid = -1
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["_arrays"], state["_pid"] = None, -1
+        state["_arrays"], state["_cache"], state["_pid"] = None, {}, -1
         return state
 
     def _open(self) -> dict[str, Any]:
@@ -132,10 +142,31 @@ class _Reader:
             self.check()
             root = open_root(self.path)
             self._arrays = {n: root[n] for n in self.names}
+            self._cache = {}
             self._pid = os.getpid()
         return self._arrays
 
+    def _cached(self, name: str) -> np.ndarray | None:
+        arrays = self._open()
+        if name not in self._cache:
+            a = arrays[name]
+            if a.nbytes > self.cache_bytes:
+                return None
+            self._cache[name] = np.asarray(a[...])
+        return self._cache[name]
+
     def check(self) -> None:
+        if self._pin_files is None:
+            self._pin_files = {g: os.path.join(self.path, g, "zarr.json") for g in self.pins}
+        for g, f in self._pin_files.items():
+            try:
+                st = os.stat(f)
+            except FileNotFoundError:
+                break
+            if (st.st_ino, st.st_mtime_ns) != self.pins[g]:
+                break
+        else:
+            return
         now = _pins(self.path, self.pins)
         changed = sorted(g for g in self.pins if now.get(g) != self.pins[g])
         if changed:
@@ -151,13 +182,18 @@ class _Reader:
         return tuple(self._open()[name].shape)
 
     def slice(self, name: str, start: int, stop: int) -> np.ndarray:
-        arrays = self._open()
-        out = np.asarray(arrays[name][start:stop])
+        whole = self._cached(name)
+        out = whole[start:stop].copy() if whole is not None else np.asarray(self._open()[name][start:stop])
         self.check()
         return out
 
     def gather(self, name: str, index: np.ndarray) -> np.ndarray:
         """Rows `index` (any shape, any order, repeats allowed): result shape index.shape + row."""
+        whole = self._cached(name)
+        if whole is not None:
+            out = whole[np.asarray(index, dtype=np.int64)]
+            self.check()
+            return out
         arrays = self._open()
         flat = np.asarray(index, dtype=np.int64).ravel()
         uniq, inverse = np.unique(flat, return_inverse=True)
@@ -183,7 +219,9 @@ def _pins(path: Path, groups) -> dict[str, tuple[int, int]]:
 class FeatureStore:
     """A feature store opened read-only for training."""
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, *, cache_bytes: int = 64 << 20):
+        """`cache_bytes`: arrays up to this size are held in memory (per process) once read."""
+        self.cache_bytes = int(cache_bytes)
         self.store = Store(path)
         self.path = self.store.path
         if not self.store.exists():
@@ -275,7 +313,7 @@ class FeatureStore:
         return {g: self.pins[g] for g in {SPECS[n].group for n in names} if g in self.pins}
 
     def _reader(self, names: Sequence[str]) -> _Reader:
-        return _Reader(self.path, names, self._pins_for(names))
+        return _Reader(self.path, names, self._pins_for(names), self.cache_bytes)
 
     def _names(self, feature: str, state: bool) -> tuple[str, list[str]]:
         name = self.array_name(feature)

@@ -116,8 +116,9 @@ def test_dataset_pickles_without_open_arrays(store):
     np.testing.assert_array_equal(clone[7]["history"].numpy(), ds[7]["history"].numpy())
 
 
-def test_history_stays_in_its_episode_and_pads_with_the_first_frame(store):
-    fs = FeatureStore(store)
+@pytest.mark.parametrize("cache_bytes", [0, 64 << 20], ids=["zarr-reads", "in-memory"])
+def test_history_stays_in_its_episode_and_pads_with_the_first_frame(store, cache_bytes):
+    fs = FeatureStore(store, cache_bytes=cache_bytes)
     vec = raw(store, "bind/vector")
     ds = fs.torch_dataset("soft", history=3, state=False)
     for first in (0, 10):
@@ -135,8 +136,9 @@ def test_history_stays_in_its_episode_and_pads_with_the_first_frame(store):
     np.testing.assert_array_equal(one[0]["history"].numpy(), vec[[10, 10]])
 
 
-def test_numpy_batches_cover_every_frame_once(store):
-    fs = FeatureStore(store)
+@pytest.mark.parametrize("cache_bytes", [0, 64 << 20], ids=["zarr-reads", "in-memory"])
+def test_numpy_batches_cover_every_frame_once(store, cache_bytes):
+    fs = FeatureStore(store, cache_bytes=cache_bytes)
     vec = raw(store, "flat_cls/vector")
     batches = list(fs.batches("flat_cls", batch_size=6, history=2, seed=3))
     assert [len(b["index"]) for b in batches] == [6, 6, 6, 2]
