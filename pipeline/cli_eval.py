@@ -1,0 +1,76 @@
+"""`soft eval-seg` and `soft eval-bc`: the paper's two evaluations (docs/eval.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _ints(text: str) -> list[int]:
+    return [int(t) for t in text.split(",") if t.strip()] if text and text != "none" else []
+
+
+def _seg(args: argparse.Namespace) -> int:
+    from pipeline.eval_seg import eval_seg
+
+    eval_seg(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        frames=args.frames,
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def _bc(args: argparse.Namespace) -> int:
+    from pipeline.eval_bc import TrainSettings, eval_bc
+
+    eval_bc(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        demos=args.demos,
+        episodes=args.episodes,
+        seeds=args.seeds,
+        feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
+        curve=_ints(args.curve),
+        max_steps=args.max_steps,
+        with_state=args.with_state,
+        train=TrainSettings(steps=args.train_steps),
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    s = subparsers.add_parser(
+        "eval-seg", help="segmentation metrics (ARI, FG-ARI, MSC) of SOFT, ODIN, MaskCut vs ground truth"
+    )
+    s.add_argument("--dataset", default="mw_hammer", help="registry name of a dataset with GT masks")
+    s.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    s.add_argument("--frames", type=int, default=320, help="frames scored, evenly spaced (default 320)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    s.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    s.add_argument("--scheduler", default="threads", help="scheduler of the pipeline run (see soft features)")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_seg)
+
+    b = subparsers.add_parser("eval-bc", help="behaviour-cloning success in the simulator per feature set")
+    b.add_argument("--dataset", default="mw_hammer", help="mw_hammer, mw_hammer_mcap or sim_pickupcup")
+    b.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    b.add_argument("--demos", type=int, default=10, help="training demonstrations (default 10)")
+    b.add_argument("--episodes", type=int, default=50, help="rollout episodes per seed (default 50)")
+    b.add_argument("--seeds", type=int, default=3, help="seeds (demo draw, policy init, scenes; default 3)")
+    b.add_argument("--feature-sets", default="soft,flat_cls,flat_pool", help="comma-separated")
+    b.add_argument("--curve", default="", help="also these demo counts for the plot, e.g. 1,5,10")
+    b.add_argument("--max-steps", type=int, help="episode step limit (default 1.5 x the longest demo)")
+    b.add_argument("--with-state", action="store_true", help="append proprioceptive state to the input")
+    b.add_argument("--train-steps", type=int, default=2000, help="gradient steps per policy (default 2000)")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    b.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(func=_bc)

@@ -1,0 +1,98 @@
+"""eval-seg on a tiny generated Shapestacks-like dataset with GT: pipeline run, scores, CSV, plot, CLI."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import zarr
+
+from pipeline.cli import main
+from pipeline.config import ConfigError
+from pipeline.eval_seg import METHODS, METRICS, eval_frames, eval_seg, score_store
+from pipeline.metrics import frame_scores
+
+pytestmark = pytest.mark.integration
+
+SHAPES = (
+    'kind = "builtin"\ngenerator = "shapestacks_sim"\nroot = "{root}"\nrepo_id = "soft/seg_shapes"\n'
+    'camera_key = "observation.image"\naction_key = "action"\nstate_key = "observation.state"\n'
+    "[options]\nimages = 6\nseed = 5\n"
+)
+SETS = ["ingest.size=112", "run.chunk_frames=4"]
+
+
+@pytest.fixture(scope="module")
+def seg_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("seg")
+    (tmp / "reg").mkdir()
+    (tmp / "reg" / "seg_shapes.toml").write_text(SHAPES.format(root=tmp / "ds"))
+    lines: list[str] = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+        report = eval_seg(
+            "seg_shapes",
+            store=tmp / "s.zarr",
+            frames=4,
+            overrides=SETS,
+            out_dir=tmp / "out",
+            progress=False,
+            echo=lines.append,
+        )
+        yield report, tmp, lines, mp
+
+
+def test_eval_frames_evenly_spaced():
+    np.testing.assert_array_equal(eval_frames(10, 4), [0, 3, 6, 9])
+    np.testing.assert_array_equal(eval_frames(3, 320), [0, 1, 2])
+    with pytest.raises(ConfigError):
+        eval_frames(10, 0)
+
+
+def test_scores_match_metrics_on_the_store(seg_run):
+    report, tmp, _, _ = seg_run
+    np.testing.assert_array_equal(report.frames, [0, 2, 3, 5])
+    assert [s.method for s in report.scores] == [m for m, _ in METHODS]
+    g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
+    gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
+    for s in report.scores:
+        pred = g[s.array].get_orthogonal_selection((report.frames,))
+        expect = np.nanmean([frame_scores(a, b)["fg_ari"] for a, b in zip(gt, pred)])
+        assert s.mean["fg_ari"] == pytest.approx(expect)
+        assert all(-1 <= s.mean[m] <= 1 for m in METRICS)
+    soft = report.scores[0]
+    assert soft.mean["fg_msc"] > 0  # the CRF masks cover some shape
+
+
+def test_outputs_and_table(seg_run):
+    report, tmp, lines, _ = seg_run
+    rows = list(csv.DictReader((tmp / "out" / "seg.csv").open()))
+    assert [r["method"] for r in rows] == [m for m, _ in METHODS]
+    assert float(rows[0]["fg_ari"]) == pytest.approx(report.scores[0].mean["fg_ari"], abs=1e-4)
+    assert (tmp / "out" / "seg.png").stat().st_size > 1000
+    text = "\n".join(lines)
+    assert "FG-ARI" in text and "MaskCut" in text and "wall time" in text
+
+
+def test_cli_reuses_the_fresh_store(seg_run, capsys):
+    _, tmp, _, mp = seg_run
+    mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+    argv = ["eval-seg", "--dataset", "seg_shapes", "--store", str(tmp / "s.zarr"), "--frames", "2"]
+    argv += ["--out", str(tmp / "cli"), "--no-progress"] + [a for s in SETS for a in ("--set", s)]
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "fresh" in out and "2 frames evenly spaced" in out
+    assert (tmp / "cli" / "seg.csv").exists()
+
+
+def test_store_without_ground_truth_is_refused(tmp_path, registry):
+    from pipeline.config import build_config
+    from pipeline.dataset_source import open_source
+    from pipeline.registry import all_stages
+    from pipeline.runner import run
+
+    config = build_config("tiny", list(all_stages()), ["ingest.size=56", "background.enabled=false"])
+    run(config, tmp_path / "t.zarr", open_source(config.dataset), progress=False, echo=lambda s: None)
+    with pytest.raises(ConfigError, match="no ground-truth masks"):
+        score_store(tmp_path / "t.zarr")
