@@ -17,6 +17,7 @@ COMMAND_MODULES: list[str] = [
     "pipeline.cli_data",
     "pipeline.cli_show",
     "pipeline.cli_export",
+    "pipeline.cli_eval",
 ]
 
 
