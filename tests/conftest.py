@@ -13,7 +13,10 @@ import os
 import sys
 from pathlib import Path
 
+import pytest
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
 _ROOT = str(Path(__file__).resolve().parent.parent)
 if sys.path[:1] != [_ROOT]:
     sys.path.insert(0, _ROOT)
@@ -25,3 +28,16 @@ if "fixtures_data" not in sys.modules:
     _module = importlib.util.module_from_spec(_spec)
     sys.modules["fixtures_data"] = _module
     _spec.loader.exec_module(_module)
+
+
+# Small real datasets, generated once per test session (real MuJoCo renders, lerobot's writer).
+@pytest.fixture(scope="session")
+def builtin_root(tmp_path_factory):
+    return tmp_path_factory.mktemp("builtin")
+
+
+@pytest.fixture(scope="session")
+def hammer_ds(builtin_root):
+    from pipeline.builtin import generate
+
+    return generate("mw_hammer", builtin_root / "mw_hammer", episodes=2, seed=0, progress=False)
