@@ -13,7 +13,7 @@ export PYTHONUNBUFFERED := 1
 PYTHON312 := $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
 	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 
-.PHONY: install features data test lint format bench bench-ingest bench-data eval-seg eval-bc clean-stores
+.PHONY: install features data test lint format bench bench-ingest bench-data export eval-seg eval-bc clean-stores
 
 install: $(STAMP)
 
@@ -35,6 +35,10 @@ features: $(STAMP)
 # Generate a built-in dataset under data/datasets/ (features does this too when it is missing).
 data: $(STAMP)
 	$(VENV)/bin/soft data --dataset $(DATASET) $(ARGS)
+
+# The source LeRobot dataset plus the store's features, for LeRobot's own training.
+export: $(STAMP)
+	$(VENV)/bin/soft export-lerobot --store data/stores/$(DATASET).zarr --out data/export/$(DATASET)_soft --features soft,flat_cls,flat_pool $(ARGS)
 
 eval-seg: $(STAMP)
 	$(VENV)/bin/soft eval-seg --dataset $(DATASET) $(ARGS)
