@@ -65,8 +65,8 @@ class FirstFrames:
         return self.inner.read(start, stop)
 
 
-def forward_only(frames: np.ndarray, attend_params) -> float:
-    """Seconds of the bare timm forward over `frames` (one warm-up batch first)."""
+def forward_only(frames: np.ndarray, attend_params) -> tuple[float, float]:
+    """(wall, process CPU) seconds of the bare timm forward over `frames` (one warm-up batch first)."""
     from stages.attend import _load, _threads, preprocess
 
     loaded = _load(attend_params.backbone)
@@ -74,17 +74,18 @@ def forward_only(frames: np.ndarray, attend_params) -> float:
     with _threads(attend_params.threads), torch.inference_mode():
         x = preprocess(frames[:bs], loaded.info, attend_params.backbone.input_size, loaded.device)
         loaded.model.forward_features(x)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for s in range(0, len(frames), bs):
             x = preprocess(frames[s : s + bs], loaded.info, attend_params.backbone.input_size, loaded.device)
             loaded.model.forward_features(x)
         if loaded.device.type == "cuda":
             torch.cuda.synchronize(loaded.device)
-        return time.perf_counter() - t
+        return time.perf_counter() - t, time.process_time() - c
 
 
 def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[float, float]]:
-    """stage -> (compute seconds over all frames, fit seconds), run sequentially on the store's arrays."""
+    """stage -> (compute seconds over all frames, fit seconds), run sequentially on the store's arrays.
+    Process CPU seconds (all threads) rather than wall: less disturbed by other load on the machine."""
     chunk = config.run.chunk_frames
     out: dict[str, tuple[float, float]] = {}
     for s in all_stages():
@@ -100,22 +101,22 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
 
             frames = np.unique(np.asarray(s.select_fit_frames(params, fit_context(source.scan()))))
             fit_in = read_inputs(tuple((r, str(store)) for r in s.fit_reads), frames, s.optional_reads)
-            t = time.perf_counter()
+            t = time.process_time()
             s.fit(params, fit_in)
-            fit_s = time.perf_counter() - t
+            fit_s = time.process_time() - t
             state = read_fit_state(str(store), s.name)
         total = 0.0
         for start in range(0, n, chunk):
             stop = min(n, start + chunk)
             if s.name == "ingest":
-                t = time.perf_counter()
+                t = time.process_time()
                 raw = source.read(start, stop)
                 s.compute(params, {SOURCE_PREFIX + k: v for k, v in raw.items()}, state)
             else:
                 inputs = read_inputs(inputs_spec, slice(start, stop), s.optional_reads)
-                t = time.perf_counter()
+                t = time.process_time()
                 s.compute(params, inputs, state)
-            total += time.perf_counter() - t
+            total += time.process_time() - t
         out[s.name] = (total, fit_s)
     return out
 
@@ -166,6 +167,7 @@ def main() -> None:
     store = BENCH_DIR / f"{args.dataset}_{n}.zarr"
     shutil.rmtree(store, ignore_errors=True)
     shutil.rmtree(store.with_name(store.name + ".soft"), ignore_errors=True)
+    cpu0 = time.process_time()
     quiet = dict(progress=False, echo=lambda s: None, scheduler=args.scheduler)
     if args.profile:
         import cProfile
@@ -175,8 +177,10 @@ def main() -> None:
         prof.dump_stats(args.profile)
     else:
         report = run(config, store, source, **quiet)
+    pipe_cpu = time.process_time() - cpu0
     fwd2 = forward_only(frames, attend)
-    fwd = statistics.mean([fwd1, fwd2])
+    fwd = statistics.mean([fwd1[0], fwd2[0]])
+    fwd_cpu = statistics.mean([fwd1[1], fwd2[1]])
 
     t = time.perf_counter()
     config2 = build_config(args.dataset, list(all_stages()), sets)
@@ -198,7 +202,7 @@ def main() -> None:
         f"torch threads {threads}, BLAS threads {args.blas_threads or 'default'}, load avg {load:.1f}, "
         f"sets {' '.join(sets)}"
     )
-    rows = [("stage", "status", "runner span s", "compute ms/frame", "fit s")]
+    rows = [("stage", "status", "runner span s", "compute CPU ms/frame", "fit CPU s")]
     for r in report.stages:
         c, f = compute.get(r.stage, (0.0, 0.0))
         rows.append(
@@ -216,13 +220,18 @@ def main() -> None:
     fps_fwd = n / fwd
     fps_pipe = n / report.seconds
     print(
-        f"forward only (bare timm)    : {fps_fwd:7.2f} frames/s  ({fwd1:.2f} s before, {fwd2:.2f} s after the run)"
+        f"forward only (bare timm)    : {fps_fwd:7.2f} frames/s  ({fwd1[0]:.2f} s before, {fwd2[0]:.2f} s after "
+        f"the run; CPU {1000 * fwd_cpu / n:.0f} ms/frame)"
     )
     print(
-        f"full pipeline (runner.run)  : {fps_pipe:7.2f} frames/s  ({report.seconds:.2f} s, every stage new)"
+        f"full pipeline (runner.run)  : {fps_pipe:7.2f} frames/s  ({report.seconds:.2f} s, every stage new; "
+        f"CPU {1000 * pipe_cpu / n:.0f} ms/frame)"
     )
-    print(f"ratio pipeline / forward    : {fps_pipe / fps_fwd:7.3f}  (goal >= 0.7)")
-    print(f"sum of stage compute        : {n / total_compute:7.2f} frames/s if run one after another")
+    print(f"ratio pipeline / forward    : {fps_pipe / fps_fwd:7.3f}  wall (goal >= 0.7)")
+    print(f"ratio by CPU time           : {fwd_cpu / pipe_cpu:7.3f}  forward CPU / pipeline CPU")
+    print(
+        f"sum of stage compute        : {n / total_compute:7.2f} frames/s of CPU time, one stage after another"
+    )
     fresh = all(r.status in ("fresh", "disabled") for r in rerun.stages)
     print(
         f"re-run, complete store      : {rerun.seconds:.2f} s in runner.run, {rerun_wall:.2f} s after start-up "
