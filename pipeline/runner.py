@@ -262,8 +262,11 @@ def run(
             store.path, reports, time.perf_counter() - t0, index.skipped, index.dropped_frames, True
         )
     with StoreLock(store.work / "lock", f"store {store.path}"):
-        seconds = _execute(config, store, source, index, plans, scheduler, progress)
-        _publish(config, store, index, plans)
+        try:
+            seconds = _execute(config, store, source, index, plans, scheduler, progress)
+        finally:
+            # also after a failure or Ctrl-C: stages that did finish are swapped in, the rest resume later
+            _publish(config, store, index, plans)
     reports = []
     chunk = config.run.chunk_frames
     for p in plans:
@@ -407,6 +410,8 @@ def _publish(config: Config, store: Store, index: SourceIndex, plans: list[Stage
             "completed_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
         store.publish(p.stage.name, p.fingerprint, p.groups, manifest)
+    if not store.exists():
+        return  # nothing finished on a new store: leave no empty store behind
     backbone = getattr(getattr(config.stage_params.get("attend"), "backbone", None), "name", None)
     store.set_root_attrs(
         schema_version=SCHEMA_VERSION,

@@ -79,7 +79,12 @@ def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
 def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
     stage = lookup_stage(job.stage)
     inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
-    state = stage.fit(job.params, inputs)
+    try:
+        state = stage.fit(job.params, inputs)
+    except Exception as e:
+        raise StageError(
+            f"stage {job.stage} failed fitting on {len(job.frames)} reference frames: {e}"
+        ) from e
     for key, value in state.items():
         write_small_array(Path(job.out_root), f"{job.stage}/{FIT_GROUP}/{key}", np.asarray(value))
     mark_chunk_done(Path(job.out_root), "fit")

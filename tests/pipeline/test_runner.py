@@ -231,3 +231,19 @@ def test_bad_episode_stops_or_is_skipped_and_listed(registry, tmp_path):
     np.testing.assert_array_equal(g["episodes/index"][:], [0, 2])
     assert g["frames/image"].shape[0] == 12
     assert any("episode 1" in s for s in g.attrs["skipped"])
+
+
+def test_failing_stage_keeps_finished_stages_and_the_earlier_store(registry, tmp_path):
+    """background's fit fails on these 16 px gradient images (no background patches): the stages that
+    finished are published, the failing one and its downstream are not, and a re-run reuses them."""
+    from pipeline.tasks import StageError
+
+    store = tmp_path / "s.zarr"
+    with pytest.raises(StageError, match="background failed fitting"):
+        features("tiny", store, ["background.enabled=true", "ingest.size=16"])
+    g = zarr.open_group(str(store), mode="r")
+    assert {"frames", "attend"} <= set(g.group_keys())  # the fit waited for every attend chunk
+    assert not {"background", "cluster", "bind"} & set(g.group_keys())
+    report = features("tiny", store, ["ingest.size=16"])
+    assert report.status("ingest") == "fresh" and report.status("attend") == "fresh"
+    assert report.status("cluster") == "new"
