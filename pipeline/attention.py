@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
+from timm.models.vision_transformer import Attention
 
 
 @dataclass
@@ -28,6 +29,29 @@ class Captured:
     tokens: dict[int, torch.Tensor] = field(default_factory=dict)  # layer -> block output (B,T,D)
 
 
+def _unfused_forward(attn: torch.nn.Module):
+    """timm's unfused attention path (same maths, same hook points: `qkv`, `attn_drop`) with
+    contiguous batched matmuls, which on CPUs is markedly faster than timm's strided ones.
+    Calls with a mask (or gated attention) go to timm's own forward."""
+    original = type(attn).forward
+
+    def forward(x: torch.Tensor, attn_mask: torch.Tensor | None = None, is_causal: bool = False, **kw):
+        if attn_mask is not None or is_causal or kw or getattr(attn, "gate", None) is not None:
+            return original(attn, x, attn_mask=attn_mask, is_causal=is_causal, **kw)
+        b, n, _ = x.shape
+        h = attn.num_heads
+        q, k, v = attn.qkv(x).view(b, n, 3, h, -1).permute(2, 0, 3, 1, 4).unbind(0)
+        q, k = attn.q_norm(q), attn.k_norm(k)
+        hd = q.shape[-1]
+        q, k, v = (t.reshape(b * h, n, hd) for t in (q, k, v))
+        a = torch.bmm(q * attn.scale, k.transpose(1, 2)).softmax(-1)
+        a = attn.attn_drop(a.view(b, h, n, n))
+        out = torch.bmm(a.reshape(b * h, n, n), v).view(b, h, n, hd).transpose(1, 2).reshape(b, n, -1)
+        return attn.proj_drop(attn.proj(attn.norm(out)))
+
+    return forward
+
+
 @contextlib.contextmanager
 def capture(
     model: torch.nn.Module, qkv_layers: set[int] = frozenset(), token_layers: set[int] = frozenset()
@@ -35,7 +59,8 @@ def capture(
     """Hook every block of a timm ViT for the duration of the `with` block.
 
     Fused attention is switched off on the model's own blocks (never globally) and
-    restored afterwards. Layer indices may be negative (from the end).
+    restored afterwards; for timm's standard `Attention` the unfused path runs as
+    `_unfused_forward`. Layer indices may be negative (from the end).
     """
     blocks = list(model.blocks)
     n = len(blocks)
@@ -69,6 +94,8 @@ def capture(
     try:
         for i, b in enumerate(blocks):
             b.attn.fused_attn = False
+            if type(b.attn) is Attention:
+                b.attn.forward = _unfused_forward(b.attn)
             handles.append(b.attn.attn_drop.register_forward_hook(on_attn(i)))
             if i in qkv_layers:
                 handles.append(b.attn.qkv.register_forward_hook(on_qkv(i, b.attn.num_heads)))
@@ -80,6 +107,7 @@ def capture(
             h.remove()
         for b, f in zip(blocks, fused, strict=True):
             b.attn.fused_attn = f
+            b.attn.__dict__.pop("forward", None)
 
 
 def keep_top(attn: torch.Tensor, fraction: float) -> torch.Tensor:
@@ -115,19 +143,22 @@ def rollout(
     """
     first = attn_mean[0]
     b, t, _ = first.shape
-    eye = torch.eye(t, device=first.device, dtype=torch.float32)
-    result = eye.expand(b, t, t).clone()
+    result = torch.eye(t, device=first.device, dtype=torch.float32).expand(b, t, t)
     keep = None
     if neutral is not None and bool(neutral.any()):
         keep = (~neutral).float()
         keep = keep[:, :, None] * keep[:, None, :]
-    for a in attn_mean:
+    k = max(1, min(t, math.ceil(top_fraction * t)))
+    for layer, a in enumerate(attn_mean):
         a = a.float()
         if keep is not None:
             a = a * keep
-        a = keep_top(a, top_fraction) + eye
-        a = a / a.sum(-1, keepdim=True)
-        result = torch.bmm(a, result)
+        # top-k of each row, + I, rows renormalised: the row sum is sum(top-k) + 1
+        vals, idx = a.topk(k, dim=-1)
+        scale = 1.0 / (vals.sum(-1, keepdim=True) + 1.0)
+        step = torch.zeros_like(a).scatter_(-1, idx, vals * scale)
+        step.diagonal(dim1=-2, dim2=-1).add_(scale.squeeze(-1))
+        result = step if layer == 0 else torch.bmm(step, result)
     return result
 
 

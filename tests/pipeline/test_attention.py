@@ -63,6 +63,7 @@ def test_capture_leaves_model_as_it_was() -> None:
         after = m.forward_features(x)
     assert all(b.attn.fused_attn for b in m.blocks) == all(b.attn.fused_attn for b in tiny_vit().blocks)
     assert not any(b.attn.attn_drop._forward_hooks for b in m.blocks)
+    assert not any("forward" in b.attn.__dict__ for b in m.blocks)  # timm's own forward again
     torch.testing.assert_close(before, during, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(before, after)
     assert cap.tokens[0].shape == (1, 17, 32)
