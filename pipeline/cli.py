@@ -33,9 +33,10 @@ def _features(args: argparse.Namespace) -> int:
 
     config = build_config(args.dataset, list(all_stages()), args.set)
     source = open_source(config.dataset, on_error=args.on_error, progress=not args.no_progress)
-    run(
+    store = Path(args.store) if args.store else default_store(args.dataset)
+    report = run(
         config,
-        Path(args.store) if args.store else default_store(args.dataset),
+        store,
         source,
         only=args.only,
         from_stage=args.from_stage,
@@ -44,6 +45,11 @@ def _features(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         progress=not args.no_progress,
     )
+    if not args.dry_run and not args.no_report:
+        from pipeline.show_masks import default_report_dir, write_report
+
+        if sum(r.chunks_run for r in report.stages) or not default_report_dir(store).exists():
+            print(f"contact sheet: {write_report(store)}")
     return 0
 
 
@@ -93,6 +99,7 @@ def parser() -> argparse.ArgumentParser:
         "--on-error", choices=("raise", "skip"), default="raise", help="bad episodes: stop, or skip them"
     )
     f.add_argument("--no-progress", action="store_true", help="no progress bars")
+    f.add_argument("--no-report", action="store_true", help="do not write the contact sheet <store>.report/")
     f.set_defaults(func=_features)
     pp = sub.add_parser("params", help="list every stage's parameters with defaults")
     pp.add_argument("stage", nargs="?")
