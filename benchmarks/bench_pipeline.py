@@ -12,7 +12,13 @@ On the first N frames (default 64) of the built-in mw_hammer dataset at 224 px:
 4. a re-run on the complete store (every stage fresh): seconds after start-up (config, source scan,
    plan), and the contact sheet `write_report` writes at the end of `soft features`.
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--frames 64] [--set refine.enabled=false] [--profile]
+    .venv/bin/python benchmarks/bench_pipeline.py [--frames 64] [--set refine.n_iter=5] [--profile FILE]
+        [--blas-threads 1 --openmp-threads 1]
+
+Times are wall and process CPU (all threads); on a machine shared with other work the CPU ratio
+is the steadier figure. --blas-threads/--openmp-threads cap numpy/scipy OpenBLAS and OpenMP
+(scikit-learn k-means) in this process: multi-threaded BLAS on 256x256 eigenproblems inside two
+Dask worker threads oversubscribes the cores and costs 10-30x (odin, maskcut, cluster).
 
 The backbone is loaded (and its lru_cache warmed) before anything is timed.
 """
@@ -145,14 +151,24 @@ def main() -> None:
         help="cap numpy/scipy OpenBLAS threads for the whole run (threadpoolctl; 0: leave as is). "
         "torch's MKL/OpenMP threads are not affected",
     )
+    ap.add_argument(
+        "--openmp-threads",
+        type=int,
+        default=0,
+        help="cap OpenMP pools (scikit-learn's k-means, torch outside attend, which sets its own count)",
+    )
     args = ap.parse_args()
-    if args.blas_threads:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(args.blas_threads, user_api="blas")  # benchmark process only, not library code
 
     sets = [f"ingest.size={args.size}", *args.set]
     config = build_config(args.dataset, list(all_stages()), sets)
+    # after the stages are imported: threadpoolctl caps only the BLAS/OpenMP libraries already loaded
+    from threadpoolctl import threadpool_limits
+
+    caps = [
+        threadpool_limits(c, user_api=api)
+        for api, c in (("blas", args.blas_threads), ("openmp", args.openmp_threads))
+        if c
+    ]
     source = FirstFrames(open_source(config.dataset, progress=False), args.frames)
     n = source.scan().n_frames
     frames = source.read(0, n)["image"]
@@ -199,8 +215,8 @@ def main() -> None:
     print(
         f"bench_pipeline: {args.dataset}, {n} frames at {args.size} px, scheduler {args.scheduler}, "
         f"{config.run.workers} workers, chunk {config.run.chunk_frames}, device {device}, "
-        f"torch threads {threads}, BLAS threads {args.blas_threads or 'default'}, load avg {load:.1f}, "
-        f"sets {' '.join(sets)}"
+        f"torch threads {threads}, BLAS/OpenMP caps {args.blas_threads or '-'}/{args.openmp_threads or '-'}, "
+        f"load avg {load:.1f}, sets {' '.join(sets)}"
     )
     rows = [("stage", "status", "runner span s", "compute CPU ms/frame", "fit CPU s")]
     for r in report.stages:
@@ -238,6 +254,7 @@ def main() -> None:
         f"(config + source + run); all fresh: {fresh}"
     )
     print(f"contact sheet write_report  : {report_s:.2f} s -> {html}")
+    del caps  # this benchmark process only, never library code
 
 
 if __name__ == "__main__":
