@@ -158,12 +158,19 @@ def train_policy(x: np.ndarray, y: np.ndarray, seed: int, settings: TrainSetting
     opt = torch.optim.AdamW(policy.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     xt, yt = torch.from_numpy(x), torch.from_numpy(y)
     loss = torch.zeros(())
-    for _ in range(settings.steps):
-        idx = torch.from_numpy(rng.integers(0, len(x), size=min(settings.batch_size, len(x))))
-        loss = torch.nn.functional.mse_loss(policy(xt[idx]), yt[idx])
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    # One thread for this tiny MLP: intra-op threads spin-wait between its small kernels, which on a
+    # busy machine made a 2000-step fit take minutes instead of seconds. Restored afterwards.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for _ in range(settings.steps):
+            idx = torch.from_numpy(rng.integers(0, len(x), size=min(settings.batch_size, len(x))))
+            loss = torch.nn.functional.mse_loss(policy(xt[idx]), yt[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_num_threads(threads)
     policy.eval()
     return policy, float(loss.detach())
 
