@@ -32,18 +32,19 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def bench(fns: dict[str, object], repeats: int, device: torch.device) -> dict[str, float]:
-    """Best wall time of each function over `repeats` interleaved rounds, after one warm-up
-    round: interleaving and the minimum keep other load on a shared machine from favouring one."""
-    times: dict[str, list[float]] = {k: [] for k in fns}
+def bench(fns: dict[str, object], repeats: int, device: torch.device) -> dict[str, tuple[float, float]]:
+    """Best (wall, CPU) seconds of each function over `repeats` interleaved rounds after one
+    warm-up round. On a shared CPU the process's CPU time is the steadier measure: other
+    load stretches wall time but not the work done; on a GPU wall time is what counts."""
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     for r in range(repeats + 1):
         for k, fn in fns.items():
-            t = time.perf_counter()
+            w, c = time.perf_counter(), time.process_time()
             fn()
             _sync(device)
             if r:
-                times[k].append(time.perf_counter() - t)
-    return {k: min(v) for k, v in times.items()}
+                times[k].append((time.perf_counter() - w, time.process_time() - c))
+    return {k: (min(t[0] for t in v), min(t[1] for t in v)) for k, v in times.items()}
 
 
 def main() -> None:
@@ -74,7 +75,6 @@ def main() -> None:
 
     no_rollout = dataclasses.replace(params, rollout_dtype="none")
     t = bench({"bare": bare, "stage": stage, "norollout": lambda: stage(no_rollout)}, args.repeats, device)
-    fps = {k: args.frames / v for k, v in t.items()}
     name = (
         torch.cuda.get_device_name(device)
         if device.type == "cuda"
@@ -83,13 +83,18 @@ def main() -> None:
     print(
         f"bench_attend: {args.backbone}, {args.frames} frames at {args.size} px, batch {args.batch_size}, {name}"
     )
-    print(f"  bare timm forward_features : {fps['bare']:8.1f} frames/s")
-    print(
-        f"  attend stage compute       : {fps['stage']:8.1f} frames/s   ratio {fps['stage'] / fps['bare']:.3f} (goal >= 0.85)"
-    )
-    print(
-        f"  attend, rollout off        : {fps['norollout']:8.1f} frames/s   ratio {fps['norollout'] / fps['bare']:.3f}"
-    )
+    print(f"  {'':28s} {'wall frames/s':>14s} {'ratio':>6s} {'CPU-s/frame':>12s} {'ratio':>6s}")
+    for key, label in (
+        ("bare", "bare timm forward_features"),
+        ("stage", "attend stage"),
+        ("norollout", "attend, rollout off"),
+    ):
+        wall, cpu = t[key]
+        print(
+            f"  {label:28s} {args.frames / wall:14.2f} {t['bare'][0] / wall:6.3f} "
+            f"{cpu / args.frames:12.3f} {t['bare'][1] / cpu:6.3f}"
+        )
+    print("  ratio = bare / attend time (goal >= 0.85)")
 
 
 if __name__ == "__main__":
