@@ -8,6 +8,7 @@ from typing import Any
 
 import dask
 from dask.callbacks import Callback
+from threadpoolctl import threadpool_limits
 from tqdm.auto import tqdm
 
 from pipeline.config import ConfigError
@@ -91,7 +92,8 @@ def execute_graph(
     bars = _Progress(frames_per_key, totals, progress)
     try:
         if scheduler == "threads":
-            with _Callback(bars):
+            # tasks limit the (process-wide) BLAS pool to one thread; give it back afterwards
+            with _Callback(bars), threadpool_limits(limits=None):
                 dask.threaded.get(graph, targets, num_workers=workers)
         elif scheduler == "processes":
             with _Callback(bars):

@@ -70,6 +70,11 @@ class Stage:
     enabled:  optional ``enabled(config) -> bool`` over the whole resolved
               configuration (a stage may depend on the backbone kind); a
               disabled stage is skipped and its arrays are absent.
+
+    `compute` and `fit` run with the BLAS and OpenMP pools of numpy, scipy and
+    scikit-learn limited to one thread: Dask already runs one task per worker in
+    parallel, and two contending threads made a 256x256 `eigh` ~700x slower here.
+    A stage that wants more threads sets them itself (attend sets torch's).
     """
 
     name: str

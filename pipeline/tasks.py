@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipeline.stage import Stage
 from pipeline.store import create_frame_array, mark_chunk_done, open_root, write_small_array
@@ -49,6 +50,12 @@ class FitJob:
     inputs: tuple[tuple[str, str], ...]
 
 
+def one_thread_pools() -> None:
+    """Limit this worker's BLAS/OpenMP pools to one thread (see the stage contract). Left in place:
+    every task sets the same value, so concurrent tasks never race on a restore."""
+    threadpool_limits(limits=1)
+
+
 def lookup_stage(name: str) -> Stage:
     from pipeline.registry import stage_by_name
 
@@ -79,6 +86,7 @@ def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
 def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
     stage = lookup_stage(job.stage)
     inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
+    one_thread_pools()
     try:
         state = stage.fit(job.params, inputs)
     except Exception as e:
@@ -100,6 +108,7 @@ def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
     else:
         inputs = read_inputs(job.inputs, rows, stage.optional_reads)
     state = read_fit_state(job.fit_root, job.stage)
+    one_thread_pools()
     try:
         outputs = stage.compute(job.params, inputs, state)
     except Exception as e:

@@ -507,3 +507,21 @@ def make_lerobot_v21_dataset(
     (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": task}) + "\n")
     shutil.rmtree(v3)
     return root
+
+
+# Runner settings that keep a store small and quick: 56 px frames (a 4x4 DINOv2 patch grid),
+# 4-frame chunks, background removal off (these gradient images have no background to vote on).
+FAST_STORE = ("run.chunk_frames=4", "ingest.size=56", "background.enabled=false")
+
+
+def build_store(dataset: str, store: str | Path, sets=(), **run_kw):
+    """Run the real pipeline on a registered dataset (SOFT_DATASETS must name its registry dir);
+    returns the RunReport."""
+    from pipeline.config import build_config
+    from pipeline.dataset_source import open_source
+    from pipeline.registry import all_stages
+    from pipeline.runner import run
+
+    config = build_config(dataset, list(all_stages()), [*FAST_STORE, *sets])
+    source = open_source(config.dataset, on_error=run_kw.pop("on_error", "raise"), progress=False)
+    return run(config, Path(store), source, progress=False, echo=run_kw.pop("echo", lambda s: None), **run_kw)

@@ -7,25 +7,18 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-from fixtures_data import expected_action
+from fixtures_data import build_store, expected_action
 
 from pipeline.cli import main
-from pipeline.config import build_config
-from pipeline.dataset_source import open_source
 from pipeline.export_lerobot import export_lerobot, feature_key
 from pipeline.loader import FeatureStore, LoaderError
-from pipeline.registry import all_stages
-from pipeline.runner import run
-
-FAST = ["run.chunk_frames=4", "ingest.size=56", "background.enabled=false"]
 
 
 def build(reg, name: str, body: str, store):
     (reg / f"{name}.toml").write_text(body)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SOFT_DATASETS", str(reg))
-        config = build_config(name, list(all_stages()), FAST)
-        run(config, store, open_source(config.dataset, progress=False), progress=False, echo=lambda s: None)
+        build_store(name, store)
     return store
 
 
@@ -35,9 +28,8 @@ def reg(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory, tiny_lerobot, reg):
-    body = f'kind = "lerobot"\nroot = "{tiny_lerobot}"\nrepo_id = "test/soft_fixture"\n'
-    return build(reg, "tiny", body, tmp_path_factory.mktemp("stores") / "tiny.zarr")
+def store(tiny_store):
+    return tiny_store
 
 
 def load(root, repo_id):

@@ -14,37 +14,18 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from fixtures_data import expected_action, expected_state
+from fixtures_data import build_store, expected_action, expected_state
 
-from pipeline.config import build_config
-from pipeline.dataset_source import open_source
 from pipeline.loader import FeatureStore, LoaderError, StoreBusyError, StoreChangedError
 from pipeline.lock import StoreLock
-from pipeline.registry import all_stages
-from pipeline.runner import run
 
-FAST = ["run.chunk_frames=4", "ingest.size=56", "background.enabled=false"]
-
-
-def features(dataset, store, sets=(), **kw):
-    config = build_config(dataset, list(all_stages()), [*FAST, *sets])
-    return run(
-        config, store, open_source(config.dataset, progress=False), progress=False, echo=lambda s: None, **kw
-    )
+features = build_store
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory, tiny_lerobot):
-    """Two episodes of 10 frames through every stage (background off), built once for this file."""
-    reg = tmp_path_factory.mktemp("reg")
-    (reg / "tiny.toml").write_text(
-        f'kind = "lerobot"\nroot = "{tiny_lerobot}"\nrepo_id = "test/soft_fixture"\n'
-    )
-    path = tmp_path_factory.mktemp("stores") / "tiny.zarr"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SOFT_DATASETS", str(reg))
-        features("tiny", path)
-    return path
+def store(tiny_store):
+    """Two episodes of 10 frames through every stage (background off), built once per session."""
+    return tiny_store
 
 
 @pytest.fixture

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 import zarr
+from fixtures_data import FAST_STORE, build_store
 
 from pipeline.config import ConfigError, build_config
 from pipeline.dataset_source import open_source
@@ -16,15 +17,8 @@ from pipeline.runner import run
 from pipeline.store import Store
 from schemas import SchemaError
 
-# tiny gradient images have no background for the reference vote: background removal is off here
-FAST = ["run.chunk_frames=4", "ingest.size=56", "background.enabled=false"]
-
-
-def features(dataset, store, sets=(), **kw):
-    config = build_config(dataset, list(all_stages()), [*FAST, *sets])
-    return run(
-        config, store, open_source(config.dataset, progress=False), progress=False, echo=lambda s: None, **kw
-    )
+FAST = list(FAST_STORE)
+features = build_store
 
 
 def arrays(store) -> dict[str, np.ndarray]:

@@ -8,10 +8,7 @@ import zarr
 from PIL import Image
 
 from pipeline.cli import main
-from pipeline.config import ConfigError, build_config
-from pipeline.dataset_source import open_source
-from pipeline.registry import all_stages
-from pipeline.runner import run
+from pipeline.config import ConfigError
 from pipeline.show_masks import (
     GAP,
     HEADER,
@@ -23,21 +20,11 @@ from pipeline.show_masks import (
 )
 
 SIZE = 56
-FAST = ["run.chunk_frames=4", f"ingest.size={SIZE}", "background.enabled=false"]
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory, tiny_lerobot):
-    reg = tmp_path_factory.mktemp("registry")
-    (reg / "tiny.toml").write_text(
-        f'kind = "lerobot"\nroot = "{tiny_lerobot}"\nrepo_id = "test/soft_fixture"\n'
-    )
-    path = tmp_path_factory.mktemp("store") / "s.zarr"
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SOFT_DATASETS", str(reg))
-        config = build_config("tiny", list(all_stages()), FAST)
-        run(config, path, open_source(config.dataset, progress=False), progress=False, echo=lambda s: None)
-    return path
+def store(tiny_store):
+    return tiny_store
 
 
 def label_arrays(store) -> list[str]:
