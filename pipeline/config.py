@@ -135,9 +135,9 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
                 raise ConfigError(f"--set {item!r}: name a dataset option, e.g. dataset.episodes=3")
             entry = _override_dataset(entry, opt, _parse_loose(value))
         elif head == "run":
-            run = _override(run, "run", rest, value)
+            run = override(run, "run", rest, value)
         elif head in params:
-            params[head] = _override(params[head], head, rest, value)
+            params[head] = override(params[head], head, rest, value)
         else:
             raise ConfigError(
                 f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
@@ -153,7 +153,7 @@ def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry
     return dataclasses.replace(entry, options={**entry.options, key: value})
 
 
-def _override(obj: Any, section: str, path: str, value: str) -> Any:
+def override(obj: Any, section: str, path: str, value: str) -> Any:
     """Return a copy of dataclass `obj` with dotted field `path` set from string `value`."""
     name, _, rest = path.partition(".")
     fields = {f.name: f for f in dataclasses.fields(obj)}
@@ -165,7 +165,7 @@ def _override(obj: Any, section: str, path: str, value: str) -> Any:
     if rest:
         if not dataclasses.is_dataclass(current):
             raise ConfigError(f"{section}.{name} has no sub-keys")
-        new = _override(current, f"{section}.{name}", rest, value)
+        new = override(current, f"{section}.{name}", rest, value)
     else:
         if dataclasses.is_dataclass(current):
             raise ConfigError(

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, _override, fingerprint_params
+from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, fingerprint_params, override
 from pipeline.registry import all_stages
 from pipeline.runner import is_enabled
 from pipeline.stage import Stage
@@ -117,7 +117,7 @@ def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
         head, _, rest = key.strip().partition(".")
         if not sep or head not in params or not rest:
             raise ConfigError(f"online override {item!r}: expected STAGE.KEY=VALUE, e.g. attend.threads=2")
-        new = _override(params[head], head, rest, value)
+        new = override(params[head], head, rest, value)
         if fingerprint_params(new) != fingerprint_params(params[head]):
             raise ConfigError(
                 f"online override {item!r} changes a result-defining parameter; the online features would "
