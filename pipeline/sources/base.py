@@ -7,6 +7,7 @@ are numbered 0..F-1 over the kept episodes in order.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -46,6 +47,25 @@ class SourceIndex:
         lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
         to = np.cumsum(lengths)
         return to - lengths, to
+
+
+class OpenFilesPerThread:
+    """Mixin for sources that keep open files (decoders, readers) per thread in `self._local`.
+
+    Dask pickles a source to send it to worker processes; open files must not travel, so
+    pickling drops them and each unpickled copy opens its own lazily.
+    """
+
+    _local: threading.local
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("_local", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._local = threading.local()
 
 
 class Source(Protocol):

@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex
+from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex
 
 GT_SIDECAR = "soft_ground_truth.zarr"
 _MAX_OPEN_VIDEOS = 4  # per thread
@@ -152,7 +152,7 @@ class _VideoCursor:
         raise SourceError(f"video ends after {len(out)} of {n} frames")
 
 
-class LeRobotSource:
+class LeRobotSource(OpenFilesPerThread):
     """A LeRobot dataset on local disk (or a hub repo id, downloaded once when the hub is reachable)."""
 
     kind = "lerobot"
@@ -181,16 +181,6 @@ class LeRobotSource:
         self.on_error = on_error
         self.revision = revision
         self._scanned: tuple[SourceIndex, tuple[_Episode, ...], str, dict] | None = None
-        self._local = threading.local()
-
-    # ---- pickling: drop open files, keep the scan result
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state.pop("_local", None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
         self._local = threading.local()
 
     # ---- location and metadata

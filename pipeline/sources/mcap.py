@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex
+from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex
 from pipeline.sources.mcap_decode import (
     IMAGE_SCHEMAS,
     MessageDecoder,
@@ -164,7 +164,7 @@ class _Episode:
     t0: int  # first image log time of the episode (ns)
 
 
-class McapSource:
+class McapSource(OpenFilesPerThread):
     """Frames, actions and states from MCAP files."""
 
     kind = "mcap"
@@ -191,15 +191,6 @@ class McapSource:
         self.state_field = state_field
         self.on_error = on_error
         self._scanned: tuple[SourceIndex, tuple[_Episode, ...], dict] | None = None
-        self._local = threading.local()
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state.pop("_local", None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
         self._local = threading.local()
 
     # ---- Source protocol
