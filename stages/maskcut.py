@@ -33,6 +33,7 @@ from scipy import ndimage
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, Stage, param
+from stages.key_labels import label_key_frames
 from stages.odin import unit_rows
 from stages.spectral import spectral_embedding
 
@@ -122,22 +123,9 @@ def frame_labels(params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int])
 
 
 def compute(params: MaskCutParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
-    f = keys.shape[0]
-    gh, gw = (int(v) for v in grid[0]) if f else (0, 0)
-    labels = np.zeros((f, gh, gw), np.int8)
-    n_objects = np.zeros(f, np.int16)
-    for i in range(f):
-        if tuple(int(v) for v in grid[i]) != (gh, gw) or keys.shape[1] != gh * gw:
-            raise ValueError(
-                f"maskcut: chunk frame {i}: attend/grid_shape {tuple(grid[i])} does not fit "
-                f"{keys.shape[1]} key patches (first frame's grid {gh}x{gw})"
-            )
-        if not np.isfinite(keys[i]).all():
-            raise ValueError(f"maskcut: chunk frame {i}: attend/keys has non-finite values")
-        labels[i] = frame_labels(params, keys[i], (gh, gw))
-        n_objects[i] = labels[i].max()
-    return {"maskcut/labels": labels, "maskcut/n_objects": n_objects}
+    return label_key_frames(
+        "maskcut", inputs["attend/keys"], inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x, g)
+    )
 
 
 STAGE = Stage(

@@ -15,6 +15,7 @@ import numpy as np
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, Stage, param
+from stages.key_labels import label_key_frames
 from stages.spectral import eigengap_k, kmeans_labels, spectral_embedding
 
 
@@ -54,24 +55,9 @@ def frame_labels(params: OdinParams, keys: np.ndarray) -> np.ndarray:
 
 
 def compute(params: OdinParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
-    f = keys.shape[0]
-    gh, gw = (int(v) for v in grid[0]) if f else (0, 0)
-    labels = np.zeros((f, gh, gw), np.int8)
-    n_objects = np.zeros(f, np.int16)
-    for i in range(f):
-        if tuple(int(v) for v in grid[i]) != (gh, gw) or keys.shape[1] != gh * gw:
-            raise ValueError(
-                f"odin: chunk frame {i}: attend/grid_shape {tuple(grid[i])} does not fit {keys.shape[1]} "
-                f"key patches (first frame's grid {gh}x{gw})"
-            )
-        x = keys[i].astype(np.float32)
-        if not np.isfinite(x).all():
-            raise ValueError(f"odin: chunk frame {i}: attend/keys has non-finite values")
-        lab = frame_labels(params, x)
-        labels[i] = lab.reshape(gh, gw)
-        n_objects[i] = lab.max()
-    return {"odin/labels": labels, "odin/n_objects": n_objects}
+    return label_key_frames(
+        "odin", inputs["attend/keys"], inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x)
+    )
 
 
 STAGE = Stage(
