@@ -301,10 +301,9 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
         if not p.runs:
             continue
         s = p.stage
-        store.discard_building(s.name, keep=p.fingerprint)
+        # abandoned builds of other fingerprints go; a forced stage also restarts its own
+        store.discard_building(s.name, keep=None if p.status == "forced" else p.fingerprint)
         out_root = store.building(s.name, p.fingerprint)
-        if p.status == "forced":
-            store.discard_building(s.name)
         out_root.mkdir(parents=True, exist_ok=True)
         if s.name == INGEST:
             _write_episode_table(out_root, index)
@@ -370,11 +369,8 @@ def _upstream_keys(reads, chunks, location) -> list[Any]:
         _, owner = location(r)
         if owner is None:
             continue
-        keys += [
-            ("chunk", owner.stage.name, int(i))
-            for i in sorted(set(int(c) for c in chunks))
-            if int(i) in owner.todo
-        ]
+        todo = set(owner.todo)
+        keys += [("chunk", owner.stage.name, i) for i in sorted({int(c) for c in chunks}) if i in todo]
     return list(dict.fromkeys(keys))
 
 

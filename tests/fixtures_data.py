@@ -525,3 +525,23 @@ def build_store(dataset: str, store: str | Path, sets=(), **run_kw):
     config = build_config(dataset, list(all_stages()), [*FAST_STORE, *sets])
     source = open_source(config.dataset, on_error=run_kw.pop("on_error", "raise"), progress=False)
     return run(config, Path(store), source, progress=False, echo=run_kw.pop("echo", lambda s: None), **run_kw)
+
+
+def register_builtin(registry: str | Path, name: str, generator: str, root: str | Path, **options) -> Path:
+    """Write a registry entry `name` for built-in `generator` generating into `root` (options such as
+    episodes/images/seed go to its [options]); returns the registry dir, for SOFT_DATASETS."""
+    registry = Path(registry)
+    registry.mkdir(parents=True, exist_ok=True)
+    lines = [
+        'kind = "builtin"',
+        f'generator = "{generator}"',
+        f'root = "{root}"',
+        f'repo_id = "soft/{name}"',
+        'camera_key = "observation.image"',
+        'action_key = "action"',
+        'state_key = "observation.state"',
+        "[options]",
+        *(f"{k} = {v}" for k, v in options.items()),
+    ]
+    (registry / f"{name}.toml").write_text("\n".join(lines) + "\n")
+    return registry

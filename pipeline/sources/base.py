@@ -8,8 +8,11 @@ are numbered 0..F-1 over the kept episodes in order.
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -66,6 +69,25 @@ class OpenFilesPerThread:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self._local = threading.local()
+
+    def _open_cached(self, path: Path, opener: Callable[[Path], Any], limit: int) -> Any:
+        """This thread's open handle for `path` (opened with `opener`), keeping at most `limit`
+        open: the least recently used one is closed."""
+        cache: OrderedDict | None = getattr(self._local, "open_files", None)
+        if cache is None:
+            cache = self._local.open_files = OrderedDict()
+        handle = cache.get(path)
+        if handle is None:
+            handle = cache[path] = opener(path)
+            while len(cache) > limit:
+                cache.popitem(last=False)[1].close()
+        cache.move_to_end(path)
+        return handle
+
+    def _close_cached(self, path: Path) -> None:
+        cache = getattr(self._local, "open_files", None)
+        if cache and path in cache:
+            cache.pop(path).close()
 
 
 class Source(Protocol):

@@ -23,7 +23,6 @@ import json
 import os
 import socket
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -538,16 +537,7 @@ class LeRobotSource(OpenFilesPerThread):
         return out
 
     def _cursor(self, path: Path) -> _VideoCursor:
-        cache: OrderedDict = getattr(self._local, "cursors", None)
-        if cache is None:
-            cache = self._local.cursors = OrderedDict()
-        cur = cache.get(path)
-        if cur is None:
-            cur = cache[path] = _VideoCursor(path)
-            while len(cache) > _MAX_OPEN_VIDEOS:
-                cache.popitem(last=False)[1].close()
-        cache.move_to_end(path)
-        return cur
+        return self._open_cached(path, _VideoCursor, _MAX_OPEN_VIDEOS)
 
     def _decode(self, root: Path, ep: _Episode, a: int, n: int, fps: float, ts0: float) -> np.ndarray:
         path = root / ep.video_file
@@ -555,20 +545,15 @@ class LeRobotSource(OpenFilesPerThread):
             cur = self._cursor(path)
             frames = cur.frames(ep.video_from_ts + float(ts0), n, fps)
         except SourceError as e:
-            self._drop_cursor(path)
+            self._close_cached(path)
             raise SourceError(f"{path}: episode {ep.index} frames {a}..{a + n - 1}: {e}") from e
         except Exception as e:
-            self._drop_cursor(path)
+            self._close_cached(path)
             raise SourceError(
                 f"{path}: episode {ep.index} frames {a}..{a + n - 1}: video cannot be decoded "
                 f"({type(e).__name__}: {e})"
             ) from e
         return np.stack(frames)
-
-    def _drop_cursor(self, path: Path) -> None:
-        cache = getattr(self._local, "cursors", None)
-        if cache and path in cache:
-            cache.pop(path).close()
 
     def _load_images(self, root: Path, ep: _Episode, cam: str, lo: int, n: int, a: int) -> np.ndarray:
         from PIL import Image

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import hashlib
 import threading
-from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -262,16 +261,7 @@ class McapSource(OpenFilesPerThread):
         return index
 
     def _open(self, path: Path) -> _File:
-        cache: OrderedDict | None = getattr(self._local, "files", None)
-        if cache is None:
-            cache = self._local.files = OrderedDict()
-        f = cache.get(path)
-        if f is None:
-            f = cache[path] = _File(path)
-            while len(cache) > _MAX_OPEN_FILES:
-                cache.popitem(last=False)[1].close()
-        cache.move_to_end(path)
-        return f
+        return self._open_cached(path, _File, _MAX_OPEN_FILES)
 
     def _topics(self, files: tuple[Path, ...]) -> dict[str, tuple[str, str]]:
         """topic -> (schema name, message encoding) over the episode's files (summary, else a linear pass)."""

@@ -6,25 +6,20 @@ import csv
 
 import numpy as np
 import pytest
+from fixtures_data import register_builtin
 
 from pipeline.config import ConfigError
 from pipeline.eval_bc import TrainSettings, eval_bc, simulator_for, supported_datasets, train_policy
 
 pytestmark = pytest.mark.integration
 
-HAMMER = (
-    'kind = "builtin"\ngenerator = "mw_hammer"\nroot = "{root}"\nrepo_id = "soft/bc_hammer"\n'
-    'camera_key = "observation.image"\naction_key = "action"\nstate_key = "observation.state"\n'
-    "[options]\nepisodes = 1\nseed = 0\n"
-)
 SETS = ["ingest.size=112", "run.chunk_frames=16"]
 
 
 @pytest.fixture(scope="module")
 def hammer_registry(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("bc")
-    (tmp / "reg").mkdir()
-    (tmp / "reg" / "bc_hammer.toml").write_text(HAMMER.format(root=tmp / "ds"))
+    register_builtin(tmp / "reg", "bc_hammer", "mw_hammer", tmp / "ds", episodes=1, seed=0)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
         mp.setenv("MUJOCO_GL", "egl")

@@ -7,6 +7,7 @@ import csv
 import numpy as np
 import pytest
 import zarr
+from fixtures_data import register_builtin
 
 from pipeline.cli import main
 from pipeline.config import ConfigError
@@ -15,19 +16,13 @@ from pipeline.metrics import frame_scores
 
 pytestmark = pytest.mark.integration
 
-SHAPES = (
-    'kind = "builtin"\ngenerator = "shapestacks_sim"\nroot = "{root}"\nrepo_id = "soft/seg_shapes"\n'
-    'camera_key = "observation.image"\naction_key = "action"\nstate_key = "observation.state"\n'
-    "[options]\nimages = 6\nseed = 5\n"
-)
 SETS = ["ingest.size=112", "run.chunk_frames=4"]
 
 
 @pytest.fixture(scope="module")
 def seg_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("seg")
-    (tmp / "reg").mkdir()
-    (tmp / "reg" / "seg_shapes.toml").write_text(SHAPES.format(root=tmp / "ds"))
+    register_builtin(tmp / "reg", "seg_shapes", "shapestacks_sim", tmp / "ds", images=6, seed=5)
     lines: list[str] = []
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SOFT_DATASETS", str(tmp / "reg"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zarr
+from fixtures_data import register_builtin
 
 from pipeline.config import ConfigError, build_config
 from pipeline.dataset_source import open_source
@@ -14,11 +15,6 @@ from pipeline.runner import run
 
 pytestmark = pytest.mark.integration
 
-SHAPES = (
-    'kind = "builtin"\ngenerator = "shapestacks_sim"\nroot = "{root}"\nrepo_id = "soft/tiny_shapes"\n'
-    'camera_key = "observation.image"\naction_key = "action"\nstate_key = "observation.state"\n'
-    "[options]\nimages = 6\nseed = 3\n"
-)
 # attend.batch_size=1: the store's backbone passes are then the same single-frame passes as online,
 # so values are bit-identical (a larger batch changes float rounding; docs/eval.md).
 SETS = ["ingest.size=112", "run.chunk_frames=4", "attend.batch_size=1"]
@@ -27,8 +23,7 @@ SETS = ["ingest.size=112", "run.chunk_frames=4", "attend.batch_size=1"]
 @pytest.fixture(scope="module")
 def shapes_store(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("online")
-    (tmp / "reg").mkdir()
-    (tmp / "reg" / "tiny_shapes.toml").write_text(SHAPES.format(root=tmp / "ds"))
+    register_builtin(tmp / "reg", "tiny_shapes", "shapestacks_sim", tmp / "ds", images=6, seed=3)
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
         config = build_config("tiny_shapes", list(all_stages()), SETS)
