@@ -21,6 +21,8 @@ def _seg(args: argparse.Namespace) -> int:
         out_dir=Path(args.out) if args.out else None,
         scheduler=args.scheduler,
         progress=not args.no_progress,
+        background_ids=_ints(args.background_ids),
+        calibration=not args.no_calibration,
     )
     return 0
 
@@ -56,6 +58,16 @@ def add_parser(subparsers) -> None:
     s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     s.add_argument("--out", help="output folder (default data/eval/<dataset>)")
     s.add_argument("--scheduler", default="threads", help="scheduler of the pipeline run (see soft features)")
+    s.add_argument(
+        "--background-ids",
+        default="",
+        metavar="IDS",
+        help="ground-truth ids scored as background, e.g. 5 or 4,7 (built-in datasets already label "
+        "furniture 0)",
+    )
+    s.add_argument(
+        "--no-calibration", action="store_true", help="skip the oracle rows (oracle k, oracle fg, GT patches)"
+    )
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_seg)
 

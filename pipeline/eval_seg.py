@@ -3,20 +3,30 @@
 The pipeline is brought up to date on the dataset's store first (the same
 `pipeline.runner.run` as `soft features`, so an up-to-date store costs
 nothing). The evaluation split is then `frames` (default 320, as in the paper)
-frames evenly spaced over the whole store (``linspace(0, F-1, n)`` rounded;
-every frame when the store has fewer). Each method's labels on those frames are
-scored against ``ground_truth/masks`` with `pipeline.metrics` at the ground
-truth's resolution (patch labels upsampled by nearest patch centre):
+frames evenly spaced over the store's frames that no stage fitted on (the
+background stage's reference frames, recorded in ``<stage>/fit/reference_frames``,
+are never scored; every remaining frame when fewer). Each method's labels on those
+frames are scored against ``ground_truth/masks`` with `pipeline.metrics` at the
+ground truth's resolution (patch labels upsampled by nearest patch centre):
 
-    SOFT          refine/masks   (patch clusters refined by the dense CRF)
-    SOFT-patch    cluster/labels (the spectral clusters before the CRF)
-    ODIN          odin/labels    (k-means of last-layer keys)
-    MaskCut       maskcut/labels (iterative normalised cuts)
+    SOFT            refine/masks   (patch clusters refined by the dense CRF)
+    SOFT-patch      cluster/labels (the spectral clusters before the CRF)
+    ODIN            odin/labels    (k-means of last-layer keys)
+    ODIN + CRF      the same labels through SOFT's CRF (refine's parameters)
+    MaskCut         maskcut/labels (iterative normalised cuts)
+    MaskCut + CRF   likewise
+
+and, unless ``calibration=False``, the rows of `pipeline.seg_calibration` (oracle k,
+oracle foreground, the patch-resolution ceiling).
+
+Ground truth: built-in datasets label scene furniture (table, walls, floor) 0;
+`background_ids` maps further ids to 0 for datasets with other conventions.
 
 Metrics: ARI over all pixels, FG-ARI over ground-truth foreground pixels, MSC
-(unweighted mean segmentation covering) and FG-MSC (background pixels left
-out); mean over frames with its standard error. Writes ``seg.csv`` and
-``seg.png`` under ``data/eval/<dataset>/``.
+(unweighted mean segmentation covering, background a segment too) and FG-MSC
+(Genesis: objects only, each against the whole predicted segment); mean over frames
+with its standard error. The paper's Table I "ARI" is FG-ARI and its "MSC" is FG-MSC.
+Writes ``seg.csv`` and ``seg.png`` under ``data/eval/<dataset>/``.
 """
 
 from __future__ import annotations
@@ -38,6 +48,12 @@ METHODS: tuple[tuple[str, str], ...] = (
     ("ODIN", "odin/labels"),
     ("MaskCut", "maskcut/labels"),
 )
+# Baselines also scored after SOFT's CRF: (row name, patch-label array).
+CRF_BASELINES: tuple[tuple[str, str], ...] = (
+    ("ODIN + CRF", "odin/labels"),
+    ("MaskCut + CRF", "maskcut/labels"),
+)
+PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
 METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc")
 METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC"}
 GT = "ground_truth/masks"
@@ -52,6 +68,7 @@ class MethodScore:
     mean: dict[str, float]
     sem: dict[str, float]
     n_frames: int
+    calibration: bool = False
 
 
 @dataclass
@@ -68,11 +85,17 @@ class SegReport:
         head = ["method", *(METRIC_TITLES[m] for m in METRICS)]
         rows = [head]
         for s in self.scores:
+            if s.calibration and not rows[-1][0].startswith("calibration"):
+                rows.append(["calibration (oracles)", *([""] * len(METRICS))])
             rows.append([s.method, *(f"{s.mean[m]:.3f} ± {s.sem[m]:.3f}" for m in METRICS)])
         widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
-        lines = [f"Segmentation, {self.dataset}: {len(self.frames)} frames evenly spaced over the store"]
+        lines = [
+            f"Segmentation, {self.dataset}: {len(self.frames)} frames evenly spaced over the store, "
+            "reference frames excluded (mean ± standard error)"
+        ]
         lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
         lines.insert(2, "  ".join("-" * w for w in widths))
+        lines.append(PAPER_COLUMNS)
         lines += [f"not scored: {m}" for m in self.missing]
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
@@ -81,13 +104,17 @@ class SegReport:
         return "\n".join(lines)
 
 
-def eval_frames(n_frames: int, n: int = DEFAULT_FRAMES) -> np.ndarray:
-    """`n` global frame indices evenly spaced over `n_frames` (all of them when fewer)."""
+def eval_frames(n_frames: int, n: int = DEFAULT_FRAMES, exclude: Sequence[int] = ()) -> np.ndarray:
+    """`n` global frame indices evenly spaced over the frames not in `exclude` (all of them when fewer)."""
     if n < 1:
         raise ConfigError(f"--frames must be >= 1, got {n}")
     if n_frames == 0:
         raise ConfigError("the store has no frames")
-    return np.unique(np.linspace(0, n_frames - 1, min(n, n_frames)).round().astype(np.int64))
+    pool = np.setdiff1d(np.arange(n_frames), np.asarray(exclude, dtype=np.int64))
+    if pool.size == 0:
+        raise ConfigError(f"all {n_frames} frames of the store are reference frames; none is left to score")
+    pick = np.linspace(0, pool.size - 1, min(n, pool.size)).round().astype(np.int64)
+    return np.unique(pool[pick])
 
 
 def _read_rows(store_path: Path, name: str, rows: np.ndarray) -> np.ndarray:
@@ -96,10 +123,53 @@ def _read_rows(store_path: Path, name: str, rows: np.ndarray) -> np.ndarray:
     return zarr.open_group(str(store_path), mode="r")[name].get_orthogonal_selection((rows,))
 
 
+def reference_frames(store_path: Path) -> np.ndarray:
+    """Every frame a stage of this store fitted on (`<stage>/fit/reference_frames`)."""
+    import zarr
+
+    from pipeline.tasks import FIT_GROUP, REFERENCE_FRAMES
+
+    root = zarr.open_group(str(store_path), mode="r")
+    found = []
+    for name, group in root.groups():
+        path = f"{FIT_GROUP}/{REFERENCE_FRAMES}"
+        if path in group:
+            found.append(np.asarray(group[path][...], dtype=np.int64))
+    return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
+
+
+def map_background(gt: np.ndarray, background_ids: Sequence[int]) -> np.ndarray:
+    """Ground truth with the ids in `background_ids` set to 0 (background)."""
+    if not len(background_ids):
+        return gt
+    return np.where(np.isin(gt, np.asarray(background_ids)), 0, gt).astype(gt.dtype)
+
+
+def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibration: bool) -> MethodScore:
+    per = [frame_scores(g, p) for g, p in zip(gt, pred)]
+    mean, sem = {}, {}
+    for m in METRICS:
+        v = np.array([r[m] for r in per], dtype=np.float64)
+        v = v[np.isfinite(v)]
+        mean[m] = float(v.mean()) if v.size else float("nan")
+        sem[m] = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
+    return MethodScore(method, array, mean, sem, len(gt), calibration)
+
+
 def score_store(
-    store_path: Path | str, n: int = DEFAULT_FRAMES, methods: Sequence[tuple[str, str]] = METHODS
+    store_path: Path | str,
+    n: int = DEFAULT_FRAMES,
+    methods: Sequence[tuple[str, str]] = METHODS,
+    *,
+    background_ids: Sequence[int] = (),
+    params: Callable[[str], object] | None = None,
+    calibration: bool = False,
 ) -> tuple[np.ndarray, list[MethodScore], list[str]]:
-    """Score every method's labels on the evaluation frames of a finished store."""
+    """Score every method's labels on the evaluation frames of a finished store.
+
+    `params(stage)` gives the run's stage parameters; with it the baselines are also
+    scored through SOFT's CRF, and with `calibration` the oracle rows are added.
+    """
     from pipeline.loader import FeatureStore, LoaderError
 
     fs = FeatureStore(store_path)
@@ -109,24 +179,45 @@ def score_store(
             f"{fs.path}: no ground-truth masks ({GT}); segmentation needs a dataset with GT, e.g. "
             "mw_hammer, sim_pickupcup, shapestacks_sim, mw_hammer_mcap"
         )
-    rows = eval_frames(fs.n_frames, n)
-    gt = _read_rows(fs.path, GT, rows)
-    scores, missing = [], []
+    rows = eval_frames(fs.n_frames, n, reference_frames(fs.path))
+    gt = map_background(_read_rows(fs.path, GT, rows), background_ids)
+    scores, missing, stored = [], [], {}
     for method, name in methods:
         try:
             fs.array_name(name)
         except LoaderError as e:
             missing.append(f"{method} ({name}): {str(e).split(': ', 1)[-1]}")
             continue
-        pred = _read_rows(fs.path, name, rows)
-        per = [frame_scores(g, p) for g, p in zip(gt, pred)]
-        mean, sem = {}, {}
-        for m in METRICS:
-            v = np.array([r[m] for r in per], dtype=np.float64)
-            v = v[np.isfinite(v)]
-            mean[m] = float(v.mean()) if v.size else float("nan")
-            sem[m] = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
-        scores.append(MethodScore(method, name, mean, sem, len(rows)))
+        stored[name] = _read_rows(fs.path, name, rows)
+        scores.append(_score(method, name, gt, stored[name], False))
+    if params is None:
+        return rows, scores, missing
+    from pipeline import seg_calibration as cal
+
+    images = _read_rows(fs.path, "frames/image", rows)
+    for method, name in CRF_BASELINES:
+        if name in stored:
+            masks = cal.crf_masks(images, stored[name].astype(np.int64), params("refine"))
+            scores.append(_score(method, name, gt, masks, False))
+    if calibration:
+        grid = tuple(int(v) for v in _read_rows(fs.path, "attend/grid_shape", rows[:1])[0])
+        n_patches = grid[0] * grid[1]
+        keep = (
+            _read_rows(fs.path, "background/keep", rows)
+            if "background/keep" in present
+            else np.ones((rows.size, n_patches), dtype=bool)
+        )
+        inputs = cal.Inputs(
+            images=images,
+            rollout=_read_rows(fs.path, "attend/rollout", rows) if "attend/rollout" in present else None,
+            feats=_read_rows(fs.path, "attend/feats", rows),
+            keys=_read_rows(fs.path, "attend/keys", rows),
+            keep=np.asarray(keep, dtype=bool),
+            grid=grid,
+        )
+        truth = cal.patch_truth(gt, grid)
+        for method, labels in cal.calibration_rows(inputs, truth, params):
+            scores.append(_score(method, "(oracle)", gt, labels, True))
     return rows, scores, missing
 
 
@@ -136,10 +227,12 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     csv_path, png_path = out_dir / "seg.csv", out_dir / "seg.png"
     with csv_path.open("w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["dataset", "method", "array", "frames", *METRICS, *(f"{m}_sem" for m in METRICS)])
+        w.writerow(
+            ["dataset", "method", "array", "frames", "calibration", *METRICS, *(f"{m}_sem" for m in METRICS)]
+        )
         for s in report.scores:
             w.writerow(
-                [report.dataset, s.method, s.array, s.n_frames]
+                [report.dataset, s.method, s.array, s.n_frames, int(s.calibration)]
                 + [f"{s.mean[m]:.4f}" for m in METRICS]
                 + [f"{s.sem[m]:.4f}" for m in METRICS]
             )
@@ -148,10 +241,11 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    shown = [s for s in report.scores if not s.calibration]
     fig, ax = plt.subplots(figsize=(7, 3.5))
-    width = 0.8 / max(1, len(report.scores))
+    width = 0.8 / max(1, len(shown))
     x = np.arange(len(METRICS))
-    for i, s in enumerate(report.scores):
+    for i, s in enumerate(shown):
         ax.bar(
             x + i * width,
             [s.mean[m] for m in METRICS],
@@ -160,7 +254,7 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
             label=s.method,
             capsize=2,
         )
-    ax.set_xticks(x + width * (len(report.scores) - 1) / 2, [METRIC_TITLES[m] for m in METRICS])
+    ax.set_xticks(x + width * (len(shown) - 1) / 2, [METRIC_TITLES[m] for m in METRICS])
     ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.0)
     ax.set_title(f"{report.dataset}: segmentation ({len(report.frames)} frames)")
     ax.legend(fontsize=8)
@@ -180,6 +274,8 @@ def eval_seg(
     scheduler: str = "threads",
     progress: bool = True,
     echo: Callable[[str], None] = print,
+    background_ids: Sequence[int] = (),
+    calibration: bool = True,
 ) -> SegReport:
     """Run the pipeline on `dataset`'s store, score its segmentations, write CSV and plot."""
     from pipeline.cli import default_store
@@ -194,7 +290,9 @@ def eval_seg(
     source = open_source(config.dataset, progress=progress)
     run(config, store, source, scheduler=scheduler, progress=progress, echo=echo)
     t1 = time.perf_counter()
-    rows, scores, missing = score_store(store, frames)
+    rows, scores, missing = score_store(
+        store, frames, background_ids=background_ids, params=config.params, calibration=calibration
+    )
     report = SegReport(dataset, store, rows, scores, missing, t1 - t0, time.perf_counter() - t1)
     csv_path, png_path = write_outputs(report, out_dir or EVAL_DIR / dataset)
     echo(report.table())

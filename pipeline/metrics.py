@@ -6,9 +6,16 @@
 - Segmentation covering (Arbeláez et al. 2010; Engelcke et al. 2019): each
   ground-truth segment is matched to the predicted segment of highest IoU. The
   paper's appendix defines MSC as the *unweighted* mean of those IoUs (Genesis'
-  "mSC"); `weighted=True` gives the size-weighted "SC" instead. As for ARI,
-  `foreground=True` drops ground-truth background pixels (label 0) from both maps
-  first, so background is neither a segment to cover nor part of any predicted one.
+  "mSC"); `weighted=True` gives the size-weighted "SC" instead. `msc` covers every
+  ground-truth segment, background included. `fg_msc` is Genesis'
+  ``average_segcover(..., ignore_background=True)``: only ground-truth objects
+  (label > 0) are segments to cover, and each is compared with the *whole*
+  predicted segment, background pixels included, so a segment that spills onto
+  the background is penalised (dropping those pixels first would forgive it).
+
+The paper's Table I "ARI" is the foreground ARI and its "MSC" the foreground
+covering of the object-centric literature it compares with (Genesis-v2, AST-SEG
+on Shapestacks): `fg_ari` and `fg_msc` here.
 
 All functions take one frame; `frame_scores` computes every variant at once and
 upsamples patch-level predictions to the ground truth's resolution. Each metric
@@ -58,14 +65,19 @@ def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighte
     """Segmentation covering of `gt` by `pred`: mean over GT segments of the best IoU.
 
     Unweighted (MSC, the paper's metric) by default; `weighted` weights each GT
-    segment by its pixel count (SC).
+    segment by its pixel count (SC). `foreground`: background (GT 0) is not a
+    segment to cover, but predicted segments keep all their pixels (Genesis).
     """
-    g, p = _pair(gt, pred, foreground)
-    if g.size == 0:
-        return float("nan")
+    g, p = _pair(gt, pred, foreground=False)
     c = contingency_matrix(g, p).astype(np.float64)  # (GT segments, predicted segments)
+    gt_ids = np.unique(g)
     gt_size, pred_size = c.sum(axis=1), c.sum(axis=0)
     best = (c / (gt_size[:, None] + pred_size[None, :] - c)).max(axis=1)
+    if foreground:
+        fg = gt_ids != 0
+        best, gt_size = best[fg], gt_size[fg]
+    if best.size == 0:
+        return float("nan")
     if weighted:
         return float((best * gt_size).sum() / gt_size.sum())
     return float(best.mean())

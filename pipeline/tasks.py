@@ -19,6 +19,7 @@ from schemas import SPECS
 
 SOURCE_PREFIX = "source/"
 FIT_GROUP = "fit"
+REFERENCE_FRAMES = "reference_frames"  # (m,) int64 global frame indices a fitted stage drew
 
 
 class StageError(RuntimeError):
@@ -93,6 +94,8 @@ def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
         raise StageError(
             f"stage {job.stage} failed fitting on {len(job.frames)} reference frames: {e}"
         ) from e
+    # The frames a stage fitted on are recorded beside its state: evaluations must not score them.
+    state = {**state, REFERENCE_FRAMES: np.asarray(job.frames, dtype=np.int64)}
     for key, value in state.items():
         write_small_array(Path(job.out_root), f"{job.stage}/{FIT_GROUP}/{key}", np.asarray(value))
     mark_chunk_done(Path(job.out_root), "fit")

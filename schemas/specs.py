@@ -83,6 +83,12 @@ _ALL = [
         "cluster",
         ("cluster/labels", "int8", ("F", "gh", "gw"), "patch labels, 0 = background"),
         ("cluster/n_objects", "int16", ("F",), "number of clusters found"),
+        (
+            "cluster/eigvals",
+            "float32",
+            ("F", "E"),
+            "leading Laplacian eigenvalues k was chosen from (NaN pad)",
+        ),
     ),
     *_specs(
         "refine",

@@ -58,7 +58,10 @@ class Params:
     vote: float = param(0.5, help="a key cluster is fg when at least this fraction of it is salient")
     max_keys: int = param(4096, help="at most this many reference keys per set (fg, bg), subsampled")
     top_k: int = param(3, help="nearest reference keys averaged per set")
-    threshold: float = param(0.0, help="keep patches with score <= threshold (score in [-2, 2])")
+    threshold_rule: Literal["otsu", "fixed"] = param(
+        "otsu", help="otsu: threshold from the reference frames' held-out scores; fixed: `threshold`"
+    )
+    threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
 
     def __post_init__(self) -> None:
         if self.n_reference < 1:
@@ -71,6 +74,10 @@ class Params:
             )
         if self.vote_clusters < 0 or not 0 < self.vote <= 1:
             raise ConfigError("background.vote_clusters must be >= 0 and background.vote in (0, 1]")
+        if self.threshold_rule not in ("otsu", "fixed"):
+            raise ConfigError(
+                f"background.threshold_rule must be 'otsu' or 'fixed', got {self.threshold_rule!r}"
+            )
         if self.max_keys < 1 or self.top_k < 1:
             raise ConfigError("background.max_keys and background.top_k must be >= 1")
 
@@ -165,16 +172,58 @@ def vote_foreground(keys: np.ndarray, salient: np.ndarray, p: Params) -> np.ndar
     return frac[labels] >= p.vote
 
 
+def otsu_threshold(values: np.ndarray, bins: int = 256) -> float:
+    """Otsu's threshold: the cut of a 1-D sample that maximises the between-class variance."""
+    v = np.asarray(values, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0 or v.min() == v.max():
+        return float(v[0]) if v.size else 0.0
+    hist, edges = np.histogram(v, bins=bins)
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    w0 = np.cumsum(hist)[:-1].astype(np.float64)
+    w1 = v.size - w0
+    m0 = np.cumsum(hist * centres)[:-1] / np.maximum(w0, 1)
+    m1 = ((hist * centres).sum() - np.cumsum(hist * centres)[:-1]) / np.maximum(w1, 1)
+    between = w0 * w1 * (m0 - m1) ** 2
+    return float(edges[1:-1][int(np.argmax(between))])
+
+
+def held_out_scores(keys: np.ndarray, frame: np.ndarray, fg: np.ndarray, top_k: int) -> np.ndarray:
+    """Backgroundness of every reference patch against the reference keys of the *other* frames.
+
+    Scoring a reference patch against sets that contain its own key would give it
+    cos = 1 to itself; leaving its frame out gives the scores a new frame would get.
+    """
+    t = torch.from_numpy(keys)
+    out = np.zeros(keys.shape[0], dtype=np.float32)
+    for f in np.unique(frame):
+        rows = np.flatnonzero(frame == f)
+        sims = t[rows] @ t.T
+        sims[:, torch.from_numpy(frame == f)] = -np.inf
+        parts = []
+        for sel in (~fg, fg):
+            cols = torch.from_numpy(np.flatnonzero(sel & (frame != f)))
+            k = min(top_k, int(cols.numel()))
+            if k == 0:  # one frame holds every fg (or bg) key: nothing to compare with
+                parts.append(torch.zeros(rows.size))
+                continue
+            parts.append(sims[:, cols].topk(k, dim=1).values.mean(1))
+        out[rows] = (parts[0] - parts[1]).numpy()
+    return out
+
+
 def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     keys = inputs["attend/keys"]
     cls_attn = inputs["attend/cls_attn"]
     artifact = np.asarray(inputs["attend/artifact"], dtype=bool)
-    pooled, salient = [], []
+    pooled, salient, frame = [], [], []
     for i in range(keys.shape[0]):
         ok = ~artifact[i]
         pooled.append(_unit(keys[i])[ok])
         salient.append(saliency_foreground(cls_attn[i], artifact[i], p)[ok])
+        frame.append(np.full(int(ok.sum()), i))
     allk = np.concatenate(pooled) if pooled else np.zeros((0, keys.shape[-1]), np.float32)
+    frame_of = np.concatenate(frame) if frame else np.zeros(0, np.int64)
     fg = vote_foreground(allk, np.concatenate(salient) if salient else np.zeros(0, bool), p)
     rng = np.random.default_rng(p.seed)
     state = {}
@@ -189,6 +238,11 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
         if chosen.shape[0] > p.max_keys:
             chosen = chosen[np.sort(rng.choice(chosen.shape[0], size=p.max_keys, replace=False))]
         state[name] = chosen.astype(np.float16)
+    if p.threshold_rule == "otsu" and keys.shape[0] > 1:
+        scores = held_out_scores(allk, frame_of, fg, p.top_k)
+        state["threshold"] = np.array([otsu_threshold(scores)], dtype=np.float32)
+    else:
+        state["threshold"] = np.array([p.threshold], dtype=np.float32)
     return state
 
 
@@ -220,7 +274,8 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     score = np.zeros((n_frames, n), dtype=np.float32)
     for i in range(n_frames):
         score[i] = backgroundness(keys[i], fg_keys, bg_keys, p.top_k)
-    keep = score <= p.threshold
+    threshold = float(np.asarray(state["threshold"]).reshape(-1)[0]) if "threshold" in state else p.threshold
+    keep = score <= threshold
     if artifact is not None:
         keep &= ~np.asarray(artifact, dtype=bool)
     return {"background/score": score, "background/keep": keep}
@@ -246,7 +301,7 @@ STAGE = Stage(
     optional_reads=("attend/artifact",),
     writes=("background/score", "background/keep"),
     compute=compute,
-    version="1",
+    version="2",
     fit=fit,
     fit_reads=("attend/keys", "attend/cls_attn", "attend/artifact"),
     select_fit_frames=select_fit_frames,

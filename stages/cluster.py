@@ -1,15 +1,33 @@
-"""`cluster`: individuate objects by spectral clustering of the symmetrised rollout (paper 3.2).
+"""`cluster`: individuate objects by spectral clustering of the attention rollout (paper 3.2).
 
 Per frame, over the patches `background` kept (all patches when that stage is off):
 
-    A_s = minmax(R + Rᵀ) + weight · minmax(S),  S_ij = exp(-|p_i - p_j|² / (2 bandwidth²))
+    A = minmax(P) + weight · minmax(S),  S_ij = exp(-|p_i - p_j|² / (2 bandwidth²))
 
-with R the attention rollout and p the patch grid positions divided by the longer
-grid side (so `bandwidth` is a fraction of the image, independent of patch size).
-The diagonal is zeroed before scaling: rollout's (A + I) products put most mass on
-self-attention, which would otherwise set the max and squash every real edge.
-The number of clusters comes from the eigengap of the normalised Laplacian within
-[k_min, k_max]; k-means (seeded) on the row-normalised embedding assigns patches.
+with R the attention rollout, P its symmetric similarity, and p the patch grid positions
+divided by the longer grid side (`bandwidth` is a fraction of the image). Two choices of P:
+
+- ``affinity="profile"`` (default): the cosine similarity of rollout rows, P_ij =
+  cos(R_i, R_j). Row i of R says which input patches patch i's final token draws
+  from; two patches of one object draw from the same inputs, whereas the raw entry
+  R_ij is large only for close neighbours. Measured on the tuning scenes (`docs/discovery.md`),
+  it separates objects better than the paper's sum at equal k.
+- ``affinity="sum"``: the paper's P = R + Rᵀ (diagonal zeroed before scaling, since
+  rollout's (A + I) products put most mass on self-attention).
+
+The position term S defaults to weight 0: minmax(S) is dense and its mean is 2-4x that
+of the rollout term over the kept patches, so at the paper's plain sum (weight 1) it
+dominates and splits large objects (the arm) into position-compact pieces; on the
+tuning scenes every weight > 0 lowered FG-ARI once k was chosen well.
+
+k rule (`stages.spectral.choose_k`, shared with the ODIN baseline): each patch keeps its
+`knn_fraction`·n strongest edges (at least 5, symmetrised) and k is the largest eigengap
+of that graph's normalised Laplacian within [k_min, k_max]. On a dense graph the first
+gap dominates and k = 1 wins almost always; the sparse graph keeps weak links between
+objects and restores the gap at the true k. `k_min=2`: a manipulation frame always holds
+the effector and something else, and k = 1 would make every slot the whole scene. The
+leading eigenvalues are stored per frame (`cluster/eigvals`) so a user can see why k was
+chosen. k-means (seeded) on the row-normalised embedding assigns patches.
 Clusters smaller than `min_area` (fraction of all patches) are merged into the
 cluster they are most affine to, or dropped to background. Labels are 1..n in
 order of decreasing area; 0 is background.
@@ -35,12 +53,18 @@ from stages.spectral import minmax, spectral_clusters
 
 @dataclass(frozen=True)
 class Params:
-    k_min: int = param(1, help="fewest clusters the eigengap may choose")
+    affinity: Literal["profile", "sum"] = param(
+        "profile", help="profile: cosine of rollout rows; sum: the paper's R + Rᵀ"
+    )
+    k_min: int = param(2, help="fewest clusters the eigengap may choose")
+    knn_fraction: float = param(
+        0.15, help="each patch keeps this fraction of the kept patches as neighbours (>= 5); 0 = dense graph"
+    )
     k_max: int = param(8, help="most clusters the eigengap may choose (<= 127, labels are int8)")
     bandwidth: float = param(
         0.2, help="Gaussian bandwidth of the position similarity S, fraction of grid side"
     )
-    weight: float = param(1.0, help="weight w of minmax(S) in the affinity")
+    weight: float = param(0.0, help="weight w of minmax(S) in the affinity (the paper's plain sum: 1)")
     min_area: float = param(0.005, help="clusters below this fraction of all patches are merged or dropped")
     small: Literal["merge", "drop"] = param("merge", help="what happens to clusters below min_area")
     seed: int = param(0, help="k-means seed")
@@ -53,6 +77,12 @@ class Params:
             raise ConfigError(f"cluster.k_min ({self.k_min}) > cluster.k_max ({self.k_max})")
         if self.k_max > 127:
             raise ConfigError(f"cluster.k_max must be <= 127 (labels are int8), got {self.k_max}")
+        if not 0 <= self.knn_fraction < 1:
+            raise ConfigError(
+                f"cluster.knn_fraction must be in [0, 1) (0 = dense graph), got {self.knn_fraction}"
+            )
+        if self.affinity not in ("profile", "sum"):
+            raise ConfigError(f"cluster.affinity must be 'profile' or 'sum', got {self.affinity!r}")
         if self.bandwidth <= 0:
             raise ConfigError(f"cluster.bandwidth must be > 0, got {self.bandwidth}")
         if self.weight < 0:
@@ -74,12 +104,20 @@ def position_similarity(gh: int, gw: int, bandwidth: float) -> np.ndarray:
     return s
 
 
-def affinity(rollout: np.ndarray, idx: np.ndarray, gh: int, gw: int, p: Params) -> np.ndarray:
-    """A_s over the patches `idx` (float64, zero diagonal)."""
+def rollout_similarity(rollout: np.ndarray, idx: np.ndarray, mode: str) -> np.ndarray:
+    """P over the patches `idx` (float64): cosine of rollout rows ("profile") or R + Rᵀ ("sum")."""
+    if mode == "profile":
+        rows = np.asarray(rollout[idx], dtype=np.float64)
+        rows = rows / np.maximum(np.linalg.norm(rows, axis=1, keepdims=True), 1e-12)
+        return rows @ rows.T
     r = rollout[np.ix_(idx, idx)].astype(np.float64)
-    sym = r + r.T
+    return r + r.T
+
+
+def affinity(rollout: np.ndarray, idx: np.ndarray, gh: int, gw: int, p: Params) -> np.ndarray:
+    """A over the patches `idx` (float64, zero diagonal)."""
     off = ~np.eye(idx.size, dtype=bool)
-    a = minmax(sym, off)
+    a = minmax(rollout_similarity(rollout, idx, p.affinity), off)
     if p.weight > 0:
         s = position_similarity(gh, gw, p.bandwidth)[np.ix_(idx, idx)]
         a = a + p.weight * minmax(s, off)
@@ -116,18 +154,23 @@ def _relabel(labels: np.ndarray) -> np.ndarray:
     return out
 
 
-def cluster_frame(rollout: np.ndarray, keep: np.ndarray, gh: int, gw: int, p: Params) -> np.ndarray:
-    """Patch labels (N,) in 0..n for one frame; `rollout` (N, N), `keep` (N,) bool."""
+def cluster_frame(
+    rollout: np.ndarray, keep: np.ndarray, gh: int, gw: int, p: Params
+) -> tuple[np.ndarray, np.ndarray]:
+    """Patch labels (N,) in 0..n for one frame, and the leading Laplacian eigenvalues
+    (k_max + 1, NaN-padded) that chose k; `rollout` (N, N), `keep` (N,) bool."""
     n_total = gh * gw
     idx = np.flatnonzero(keep)
     out = np.zeros(n_total, dtype=np.int64)
+    eig = np.full(p.k_max + 1, np.nan, dtype=np.float32)
     if idx.size == 0:
-        return out
+        return out, eig
     a = affinity(rollout, idx, gh, gw, p)
-    labels, k = spectral_clusters(a, p.k_min, p.k_max, seed=p.seed, n_init=p.n_init)
+    labels, k, vals = spectral_clusters(a, p.k_min, p.k_max, p.seed, p.n_init, p.knn_fraction)
+    eig[: vals.size] = vals
     labels = _resolve_small(labels, k, a, n_total, p)
     out[idx] = _relabel(labels)
-    return out
+    return out, eig
 
 
 def feature_similarity(feats: np.ndarray) -> np.ndarray:
@@ -149,6 +192,7 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     gh, gw = (int(v) for v in grid.max(axis=0)) if n_frames else (0, 0)
     labels = np.zeros((n_frames, gh, gw), dtype=np.int8)
     n_objects = np.zeros(n_frames, dtype=np.int16)
+    eigvals = np.full((n_frames, p.k_max + 1), np.nan, dtype=np.float32)
     for i in range(n_frames):
         where = f"episode {int(episodes[i])} frame {int(frames[i])}"
         fh, fw = int(grid[i, 0]), int(grid[i, 1])
@@ -161,10 +205,10 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             bad = int((~np.isfinite(r)).sum())
             raise ValueError(f"cluster: {where}: attend/rollout has {bad} non-finite (NaN/inf) values")
         keep = np.ones(n, dtype=bool) if keep_all is None else np.asarray(keep_all[i], dtype=bool)
-        lab = cluster_frame(r, keep, fh, fw, p)
+        lab, eigvals[i] = cluster_frame(r, keep, fh, fw, p)
         labels[i, :fh, :fw] = lab.reshape(fh, fw)
         n_objects[i] = int(lab.max())
-    return {"cluster/labels": labels, "cluster/n_objects": n_objects}
+    return {"cluster/labels": labels, "cluster/n_objects": n_objects, "cluster/eigvals": eigvals}
 
 
 STAGE = Stage(
@@ -172,8 +216,8 @@ STAGE = Stage(
     params=Params,
     reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
     optional_reads=("attend/rollout", "background/keep"),
-    writes=("cluster/labels", "cluster/n_objects"),
+    writes=("cluster/labels", "cluster/n_objects", "cluster/eigvals"),
     compute=compute,
-    version="1",
-    doc="Spectral clustering of minmax(R+Rᵀ) + w·minmax(S) over kept patches, k by eigengap.",
+    version="2",
+    doc="Spectral clustering of rollout-profile affinity over kept patches, k by kNN-graph eigengap.",
 )

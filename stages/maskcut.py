@@ -15,12 +15,18 @@ Per frame, up to `max_objects` times, following CutLER's `maskcut_forward`:
    of the foreground that contains the seed (CutLER's rule; `component="largest"`
    takes the largest one instead), minus patches of earlier objects.
 
-An empty object (entirely covered by earlier ones) is skipped. Labels are 1..n in
-order of discovery, 0 = background.
+CutLER's rejection rules: a cut whose object mostly lies in earlier objects (more
+than `max_overlap` of its patches already taken) is rejected, and so is an object
+smaller than `min_area` of the frame (tiny fragments). A rejected or empty cut ends
+nothing; the next iteration cuts again. Labels are 1..n in order of discovery, 0 =
+background.
 
-tau = 0.15 is CutLER's value for DINO ViT-B/8 keys. It is backbone-specific: the
-raw last-layer keys of the embedded DINOv2-S/14 have pairwise cosines of 0.7-1.0,
-so at 0.15 the graph is complete and the cut is arbitrary; tau ~ 0.9 suits them.
+tau: CutLER's 0.15 is its value for DINO ViT-B/8 keys and is backbone-specific. The
+last-layer keys of the embedded DINOv2-S/14 have pairwise cosines of 0.76-0.99 (mean
+0.89-0.90 on the built-in scenes), so at 0.15 the graph is complete and every cut is
+arbitrary. ``tau_rule="mean"`` (default) sets tau per frame to the frame's mean pairwise
+key cosine: an edge then means "more alike than a random pair of patches of this
+frame", which needs no per-backbone constant. ``tau_rule="fixed"`` uses `tau` as given.
 """
 
 from __future__ import annotations
@@ -43,7 +49,12 @@ EPS = 1e-5  # CutLER's weight of a below-threshold edge
 @dataclass(frozen=True)
 class MaskCutParams:
     enabled: bool = param(True, help="compute the MaskCut baseline")
-    tau: float = param(0.15, help="cosine threshold of the binary affinity (CutLER: 0.15)")
+    tau_rule: Literal["mean", "fixed"] = param(
+        "mean", help="mean: tau = the frame's mean pairwise key cosine; fixed: `tau`"
+    )
+    tau: float = param(0.15, help="fixed rule: cosine threshold of the binary affinity (CutLER: 0.15)")
+    max_overlap: float = param(0.5, help="reject a cut with more than this fraction inside earlier objects")
+    min_area: float = param(0.01, help="reject objects smaller than this fraction of the frame")
     max_objects: int = param(3, help="normalised cuts per frame (CutLER: 3)")
     component: Literal["seed", "largest"] = param(
         "seed", help="connected component kept: the one with the seed (CutLER) or the largest"
@@ -55,6 +66,10 @@ class MaskCutParams:
     def __post_init__(self) -> None:
         if not 1 <= self.max_objects <= 127:
             raise ConfigError(f"maskcut.max_objects must be in [1, 127], got {self.max_objects}")
+        if self.tau_rule not in ("mean", "fixed"):
+            raise ConfigError(f"maskcut.tau_rule must be 'mean' or 'fixed', got {self.tau_rule!r}")
+        if not 0 < self.max_overlap <= 1 or not 0 <= self.min_area < 1:
+            raise ConfigError("maskcut.max_overlap must be in (0, 1] and maskcut.min_area in [0, 1)")
         if self.component not in ("seed", "largest"):
             raise ConfigError(f"maskcut.component must be 'seed' or 'largest', got {self.component!r}")
         if self.mask_out not in ("remove", "zero"):
@@ -103,22 +118,36 @@ def cut_once(
     return comps == keep
 
 
+def frame_tau(params: MaskCutParams, u: np.ndarray) -> float:
+    """The affinity threshold for one frame's unit keys u (N, Dk)."""
+    if params.tau_rule == "fixed" or u.shape[0] < 2:
+        return params.tau
+    n = u.shape[0]
+    total = float((u.sum(axis=0) ** 2).sum())  # sum over all pairs (i, j) of cos, diagonal included
+    return (total - float((u * u).sum())) / (n * (n - 1))
+
+
 def frame_labels(params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
     """Labels (gh, gw), 0 = background, 1..n objects, for one frame's keys (N, Dk)."""
     u = unit_rows(keys.astype(np.float64))
+    tau = frame_tau(params, u)
     labels = np.zeros(grid, np.int8)
     taken = np.zeros(grid, bool)
     n = 0
+    min_patches = params.min_area * taken.size
     for _ in range(params.max_objects):
         if params.mask_out == "remove":
-            obj = cut_once(u, grid, params.tau, params.component, free=~taken.reshape(-1))
+            cut = cut_once(u, grid, tau, params.component, free=~taken.reshape(-1))
         else:  # CutLER: zero the taken patches' keys, keep them in the graph
-            obj = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, params.tau, params.component)
-        obj &= ~taken
+            cut = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, tau, params.component)
+        obj = cut & ~taken
+        if not cut.any() or (cut & taken).sum() > params.max_overlap * cut.sum():
+            continue  # CutLER: a cut that mostly re-finds earlier objects is no new object
+        if obj.sum() < max(1.0, min_patches):
+            continue  # CutLER: tiny masks are rejected
         taken |= obj
-        if obj.any():
-            n += 1
-            labels[obj] = n
+        n += 1
+        labels[obj] = n
     return labels
 
 
@@ -134,6 +163,6 @@ STAGE = Stage(
     reads=("attend/keys", "attend/grid_shape"),
     writes=("maskcut/labels", "maskcut/n_objects"),
     compute=compute,
-    version="1",
+    version="2",
     doc="baseline: CutLER's MaskCut (iterative normalised cut on last-layer keys)",
 )

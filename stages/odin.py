@@ -3,8 +3,10 @@
 The paper's "ODIN-feature" row in Table I: every patch is clustered by its
 last-layer key, no attention rollout, no background removal, so the result is a
 full partition of the image (labels 1..k, no 0 = background). k is fixed
-(`k` > 0) or chosen per frame by the same eigengap heuristic SOFT's `cluster`
-uses (stages/spectral.py), applied to the keys' cosine affinity clipped at 0.
+(`k` > 0) or chosen per frame by exactly the k rule SOFT's `cluster` uses
+(`stages.spectral.choose_k`: eigengap of the kNN-sparsified graph, with cluster's
+defaults for k_min, k_max and knn_fraction), applied to the keys' cosine affinity
+clipped at 0, so the two methods differ only in what they cluster.
 """
 
 from __future__ import annotations
@@ -15,16 +17,21 @@ import numpy as np
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, Stage, param
+from stages.cluster import Params as ClusterParams
 from stages.key_labels import label_key_frames
-from stages.spectral import eigengap_k, kmeans_labels, spectral_embedding
+from stages.spectral import choose_k, kmeans_labels
 
 
 @dataclass(frozen=True)
 class OdinParams:
     enabled: bool = param(True, help="compute the ODIN k-means baseline")
     k: int = param(0, help="clusters per frame; 0 = eigengap within [k_min, k_max]")
-    k_min: int = param(2, help="fewest clusters the eigengap may choose")
-    k_max: int = param(8, help="most clusters the eigengap may choose (<= 127, labels are int8)")
+    k_min: int = param(ClusterParams.k_min, help="fewest clusters the eigengap may choose (as cluster)")
+    k_max: int = param(ClusterParams.k_max, help="most clusters the eigengap may choose (as cluster; <= 127)")
+    knn_fraction: float = param(
+        ClusterParams.knn_fraction,
+        help="neighbours kept per patch, fraction of patches (as cluster); 0 = dense",
+    )
     normalize: bool = param(True, help="L2-normalise keys before k-means (cosine geometry, as the affinity)")
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
@@ -48,8 +55,9 @@ def frame_labels(params: OdinParams, keys: np.ndarray) -> np.ndarray:
     u = unit_rows(keys)
     k = params.k
     if k == 0:
-        vals, _ = spectral_embedding(np.clip(u @ u.T, 0.0, None), params.k_max)
-        k = eigengap_k(vals, params.k_min, params.k_max)
+        a = np.clip(u @ u.T, 0.0, None).astype(np.float64)
+        np.fill_diagonal(a, 0.0)
+        k, _, _ = choose_k(a, params.k_min, params.k_max, params.knn_fraction)
     labels = kmeans_labels(u if params.normalize else keys, k, params.seed, params.n_init)
     return labels + 1
 
@@ -66,6 +74,6 @@ STAGE = Stage(
     reads=("attend/keys", "attend/grid_shape"),
     writes=("odin/labels", "odin/n_objects"),
     compute=compute,
-    version="1",
+    version="2",
     doc="baseline: k-means of last-layer keys (k fixed or by eigengap)",
 )

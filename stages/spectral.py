@@ -24,6 +24,42 @@ def minmax(a: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     return (a - lo) / (hi - lo)
 
 
+def knn_sparsify(affinity: np.ndarray, k: int) -> np.ndarray:
+    """Keep each node's `k` strongest edges, symmetrised by max (a mutual-or kNN graph).
+
+    A dense affinity (every rollout entry > 0) has a near-uniform degree, so its
+    Laplacian's first eigengap dominates and the eigengap picks k = 1. Cutting each
+    row to its nearest neighbours leaves weak links between objects and restores
+    gaps at the true k (von Luxburg 2007, section 2.2). k <= 0 or k >= n-1: unchanged.
+    """
+    w = np.asarray(affinity, dtype=np.float64)
+    n = w.shape[0]
+    if k <= 0 or k >= n - 1:
+        return w
+    off = w.copy()
+    np.fill_diagonal(off, -np.inf)
+    nearest = np.argpartition(-off, k - 1, axis=1)[:, :k]
+    mask = np.zeros(w.shape, dtype=bool)
+    mask[np.arange(n)[:, None], nearest] = True
+    mask |= mask.T
+    np.fill_diagonal(mask, False)
+    return np.where(mask, w, 0.0)
+
+
+KNN_MIN = 5  # fewest neighbours a sparsified graph keeps per node
+
+
+def knn_count(n: int, fraction: float) -> int:
+    """Neighbours kept per node: `fraction` of the n nodes, at least KNN_MIN; 0 (dense) when fraction is 0.
+
+    Scaling with n keeps the graph's locality the same whether background removal
+    kept 40 patches or 200, so one default serves every scene.
+    """
+    if fraction <= 0:
+        return 0
+    return max(KNN_MIN, int(round(fraction * n)))
+
+
 def spectral_embedding(affinity: np.ndarray, k_max: int) -> tuple[np.ndarray, np.ndarray]:
     """Smallest k_max+1 eigenpairs of the normalised Laplacian of a symmetric non-negative affinity.
 
@@ -89,14 +125,27 @@ def kmeans_labels(x: np.ndarray, k: int, seed: int, n_init: int = 4) -> np.ndarr
     return km.fit_predict(x).astype(np.int64)
 
 
+def choose_k(
+    affinity: np.ndarray, k_min: int, k_max: int, knn_fraction: float
+) -> tuple[int, np.ndarray, np.ndarray]:
+    """The k rule SOFT's `cluster` and the ODIN baseline share: eigengap of the normalised
+    Laplacian of the kNN-sparsified affinity within [k_min, k_max].
+
+    Returns (k, eigenvalues ascending (<= k_max + 1), eigenvectors of the sparsified graph).
+    """
+    graph = knn_sparsify(affinity, knn_count(affinity.shape[0], knn_fraction))
+    vals, vecs = spectral_embedding(graph, k_max)
+    return eigengap_k(vals, k_min, k_max), vals, vecs
+
+
 def spectral_clusters(
-    affinity: np.ndarray, k_min: int, k_max: int, seed: int = 0, n_init: int = 4
-) -> tuple[np.ndarray, int]:
-    """Spectral clustering with k from the eigengap: labels (n,) in 0..k-1 and k."""
+    affinity: np.ndarray, k_min: int, k_max: int, seed: int = 0, n_init: int = 4, knn_fraction: float = 0.0
+) -> tuple[np.ndarray, int, np.ndarray]:
+    """Spectral clustering with k from `choose_k`: labels (n,) in 0..k-1, k, and the
+    leading Laplacian eigenvalues (ascending, at most k_max + 1) the eigengap chose k from."""
     n = affinity.shape[0]
     if n == 0:
-        return np.zeros(0, dtype=np.int64), 0
-    vals, vecs = spectral_embedding(affinity, k_max)
-    k = eigengap_k(vals, k_min, k_max)
+        return np.zeros(0, dtype=np.int64), 0, np.zeros(0)
+    k, vals, vecs = choose_k(affinity, k_min, k_max, knn_fraction)
     labels = kmeans_labels(embed_rows(vecs, k), k, seed, n_init)
-    return labels, int(labels.max()) + 1
+    return labels, int(labels.max()) + 1, vals

@@ -14,9 +14,10 @@ hand xyz + gripper opening (Meta-World obs[0:4]); ``action`` (4,) = the expert's
 action (dx, dy, dz mocap delta in [-1,1], gripper effort); fps 80 (Meta-World's
 control period is 5 x 2.5 ms).
 
-GT ids (sidecar zarr ``masks``): 0 background (floor, sky), 1 hammer, 2 nail box
-(box + nail), 3 gripper (wrist link, fingers, pads), 4 robot arm (pedestal,
-links, head), 5 table (table top + retaining walls). The store also holds
+GT ids (sidecar zarr ``masks``), by the built-in convention that scene furniture is
+background: 0 background (floor, sky, table top and its retaining walls), 1 hammer,
+2 nail box (box + nail), 3 gripper (wrist link, fingers, pads), 4 robot arm
+(pedestal, links, head). The store also holds
 ``hammer_pos`` (F,3) f32, the hammer body's world position per frame, and attrs
 ``camera`` (lookat/distance/azimuth/elevation/fovy) to project it.
 """
@@ -40,9 +41,10 @@ FPS = 80
 MAX_STEPS = 200
 TASK = "pick up the hammer and drive the nail into the box"
 CAMERA = FreeCamera(lookat=(0.1, 0.62, 0.08), distance=0.8, azimuth=140.0, elevation=-40.0)
-GT_NAMES = {1: "hammer", 2: "nail_box", 3: "gripper", 4: "robot_arm", 5: "table"}
+GT_NAMES = {1: "hammer", 2: "nail_box", 3: "gripper", 4: "robot_arm"}
 # nearest named ancestor body -> GT id (the gripper subtree overrides the arm's root body "base")
-BODY_IDS = {"hammerbody": 1, "box": 2, "right_hand": 3, "base": 4, "tablelink": 5, "RetainingWall": 5}
+# The table (tablelink, RetainingWall) is furniture: under no listed body, so background 0.
+BODY_IDS = {"hammerbody": 1, "box": 2, "right_hand": 3, "base": 4}
 STATE_NAMES = ("hand_x", "hand_y", "hand_z", "gripper_open")
 ACTION_NAMES = ("dx", "dy", "dz", "grip")
 DEFAULTS = {"episodes": 10, "seed": 0}

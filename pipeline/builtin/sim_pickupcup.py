@@ -14,9 +14,9 @@ action (4,) in [-1,1] = (dx, dy, dz) hand velocity (x ACTION_SCALE m per step)
 after MAX_STEPS. `expert_action()` is the scripted expert (privileged state).
 
 Dataset: episode i uses reset(seed=hash(seed, i)); only successful episodes are
-kept; fps 50 (10 x 2 ms physics steps per control step). GT ids: 0 background
-(floor), 1 target_cup, 2 distractor_cup, 3 gripper (fingers, palm and arm link),
-4 table.
+kept; fps 50 (10 x 2 ms physics steps per control step). GT ids (furniture is
+background): 0 background (floor, table), 1 target_cup, 2 distractor_cup, 3 gripper
+(fingers, palm and arm link).
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ FINGER_TRAVEL = 0.05
 HAND_START = np.array([0.0, -0.12, 0.3])
 TASK = "pick up the red cup"
 RED = (0.85, 0.08, 0.08)
-GT_NAMES = {1: "target_cup", 2: "distractor_cup", 3: "gripper", 4: "table"}
-BODY_IDS = {"target_cup": 1, "distractor_cup": 2, "hand": 3, "table": 4}
+GT_NAMES = {1: "target_cup", 2: "distractor_cup", 3: "gripper"}
+BODY_IDS = {"target_cup": 1, "distractor_cup": 2, "hand": 3}  # the table is furniture: background 0
 CAMERA = FreeCamera(lookat=(0.0, 0.06, 0.08), distance=0.62, azimuth=90.0, elevation=-40.0)
 STATE_NAMES = ("hand_x", "hand_y", "hand_z", "grip_closed")
 ACTION_NAMES = ("dx", "dy", "dz", "grip")

@@ -49,7 +49,24 @@ def test_foreground_variants_ignore_gt_background_by_hand():
     assert ari(gt, pred) == pytest.approx(4 / 9)
     assert ari(gt, pred, foreground=True) == pytest.approx(1.0)
     assert msc(gt, pred) == pytest.approx((0.5 + 0.5 + 1.0) / 3)
-    assert msc(gt, pred, foreground=True) == pytest.approx(1.0)
+    # Genesis FG-MSC: object 1 (2 px) against the whole predicted segment 5 (4 px): IoU 1/2
+    assert msc(gt, pred, foreground=True) == pytest.approx((0.5 + 1.0) / 2)
+
+
+def test_genesis_fg_msc_by_hand():
+    """Genesis' average_segcover(ignore_background=True): objects only, whole predicted segments."""
+    gt = np.array([[0, 0, 0, 1, 1, 1, 2, 2]])
+    pred = np.array([[3, 3, 4, 4, 4, 4, 4, 5]])
+    # object 1 (px 3-5) vs segment 4 (px 2-6): 3/5; object 2 (px 6-7): vs 4 -> 1/6, vs 5 -> 1/2
+    assert covering(gt, pred, foreground=True) == pytest.approx((3 / 5 + 1 / 2) / 2)
+    # weighted by object size (3 and 2 px)
+    assert covering(gt, pred, foreground=True, weighted=True) == pytest.approx((3 * 3 / 5 + 2 * 1 / 2) / 5)
+    # background is covered too in plain MSC: bg (px 0-2) vs segment 3: 2/3
+    assert covering(gt, pred) == pytest.approx((2 / 3 + 3 / 5 + 1 / 2) / 3)
+    # a prediction that only covers objects perfectly but merges them with background scores < 1
+    assert covering(gt, np.array([[1, 1, 1, 1, 1, 1, 2, 2]]), foreground=True) == pytest.approx(
+        (1 / 2 + 1) / 2
+    )
 
 
 def test_no_foreground_is_nan_and_skipped_in_means():

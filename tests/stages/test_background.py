@@ -189,3 +189,37 @@ def test_stage_declaration():
     assert set(STAGE.fit_reads) == {"attend/keys", "attend/cls_attn", "attend/artifact"}
     for name in STAGE.writes:
         assert spec(name).stage == "background"
+
+
+def test_otsu_threshold_splits_score_mixtures():
+    from stages.background import otsu_threshold
+
+    rng = np.random.default_rng(0)
+    for obj_mean, bg_mean, frac in ((-0.02, 0.08, 0.3), (0.01, 0.2, 0.1), (-0.3, 0.1, 0.6)):
+        n = 4000
+        obj = rng.normal(obj_mean, 0.015, int(frac * n))
+        bg = rng.normal(bg_mean, 0.015, n - obj.size)
+        t = otsu_threshold(np.concatenate([obj, bg]))
+        assert obj_mean < t < bg_mean
+        assert (obj <= t).mean() > 0.97 and (bg > t).mean() > 0.97
+    assert otsu_threshold(np.full(10, 0.3)) == pytest.approx(0.3)  # no spread: nothing to split
+
+
+def test_held_out_threshold_adapts_to_the_score_scale():
+    """The fitted threshold sits between object and background scores, and is stored in the state;
+    the fixed rule keeps the configured value."""
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    frames, objects = _frames(6, seed=1)
+    inputs = {"attend/keys": frames["attend/keys"], "attend/artifact": frames["attend/artifact"]}
+    score = compute(Params(threshold_rule="fixed"), inputs, state)["background/score"]
+    t = float(state["threshold"][0])
+    valid = ~frames["attend/artifact"]
+    assert score[objects & valid].max() <= t < score[~objects & valid].min()
+    keep = compute(Params(), inputs, state)["background/keep"]
+    assert keep[objects].mean() > 0.95 and keep[~objects].mean() < 0.05
+    fixed = fit(Params(threshold_rule="fixed", threshold=-0.5), ref)
+    assert float(fixed["threshold"][0]) == -0.5
+    assert not compute(Params(threshold_rule="fixed"), inputs, fixed)["background/keep"].any()
+    with pytest.raises(ConfigError, match="threshold_rule"):
+        Params(threshold_rule="median")

@@ -74,11 +74,31 @@ def test_position_term_separates_distant_patches():
     keep = gt.ravel() > 0
     flat = (np.full((N, N), 0.05) + 2.0 * np.eye(N)).astype(np.float16)  # rollout with no structure
     inp = _inputs([flat], [keep])
-    alone = compute(Params(weight=0.0), inp, {})
+    dense_sum = Params(affinity="sum", knn_fraction=0.0, k_min=1)
+    alone = compute(dataclasses.replace(dense_sum, weight=0.0), inp, {})
     assert alone["cluster/n_objects"][0] == 1
-    spatial = compute(Params(weight=1.0, bandwidth=0.2), inp, {})
+    spatial = compute(dataclasses.replace(dense_sum, weight=1.0, bandwidth=0.2), inp, {})
     assert spatial["cluster/n_objects"][0] == 3
     assert adjusted_rand_score(gt.ravel(), spatial["cluster/labels"][0].ravel()) == 1.0
+
+
+def test_eigenvalues_stored_and_explain_k():
+    gt = _scene()
+    keep = gt.ravel() > 0
+    out = compute(Params(), _inputs([_rollout(gt, 0)], [keep]), {})
+    ev = out["cluster/eigvals"][0]
+    spec("cluster/eigvals").check(out["cluster/eigvals"])
+    assert ev.shape == (Params().k_max + 1,)
+    assert np.all(np.diff(ev) >= -1e-6)  # ascending
+    gaps = np.diff(ev)[Params().k_min - 1 :]
+    assert int(np.argmax(gaps)) + Params().k_min == out["cluster/n_objects"][0] == 3
+
+
+def test_sum_affinity_is_the_papers_and_also_recovers_objects():
+    gt = _scene()
+    keep = gt.ravel() > 0
+    out = compute(Params(affinity="sum"), _inputs([_rollout(gt, 3)], [keep]), {})
+    assert adjusted_rand_score(gt.ravel(), out["cluster/labels"][0].ravel()) == 1.0
 
 
 def test_all_background_gives_zero_objects():
@@ -134,6 +154,10 @@ def test_k_bounds_validated_early():
         Params(k_min=5, k_max=3)
     with pytest.raises(ConfigError, match="int8"):
         Params(k_max=200)
+    with pytest.raises(ConfigError, match="knn_fraction"):
+        Params(knn_fraction=1.5)
+    with pytest.raises(ConfigError, match="affinity"):
+        Params(affinity="product")
 
 
 def test_deterministic_given_seed():

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import adjusted_rand_score
 
+from stages.cluster import Params
 from stages.spectral import eigengap_k, minmax, spectral_clusters, spectral_embedding
 
 
@@ -17,7 +18,7 @@ def _blocks(sizes: list[int], inside: float, outside: float, noise: float, seed:
 @pytest.mark.parametrize("sizes", [[30, 30], [40, 25, 15], [50, 30, 20, 12, 8]])
 def test_eigengap_finds_block_count_and_clusters_exactly(sizes):
     w, truth = _blocks(sizes, inside=0.9, outside=0.05, noise=0.05, seed=len(sizes))
-    labels, k = spectral_clusters(w, k_min=1, k_max=8, seed=0)
+    labels, k, _ = spectral_clusters(w, k_min=1, k_max=8, seed=0)
     assert k == len(sizes)
     assert adjusted_rand_score(truth, labels) == 1.0
 
@@ -61,8 +62,8 @@ def test_nan_affinity_rejected():
 
 def test_deterministic_given_seed():
     w, _ = _blocks([15, 15, 15], inside=0.5, outside=0.3, noise=0.4, seed=3)
-    a, _ = spectral_clusters(w, 1, 6, seed=7)
-    b, _ = spectral_clusters(w, 1, 6, seed=7)
+    a, _, _ = spectral_clusters(w, 1, 6, seed=7)
+    b, _, _ = spectral_clusters(w, 1, 6, seed=7)
     np.testing.assert_array_equal(a, b)
 
 
@@ -71,3 +72,55 @@ def test_minmax_over_mask():
     off = ~np.eye(2, dtype=bool)
     np.testing.assert_allclose(minmax(a, off)[off], [0.0, 1.0])
     assert not minmax(np.full((3, 3), 2.0)).any()
+
+
+def _noisy_blocks(k: int, seed: int, size: int = 30) -> tuple[np.ndarray, np.ndarray]:
+    """A dense affinity of k blocks of unequal size: within 0.6-1.0, between 0.2-0.5 (everything > 0)."""
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(size // 2, size * 2, k)
+    truth = np.repeat(np.arange(k), sizes)
+    same = truth[:, None] == truth[None, :]
+    w = np.where(same, rng.uniform(0.6, 1.0, same.shape), rng.uniform(0.2, 0.5, same.shape))
+    w = (w + w.T) / 2
+    np.fill_diagonal(w, 0.0)
+    return w, truth
+
+
+@pytest.mark.parametrize("k", [2, 3, 4, 5, 6])
+def test_choose_k_recovers_k_on_noisy_dense_blocks(k):
+    from sklearn.metrics import adjusted_rand_score
+
+    from stages.spectral import choose_k
+
+    for seed in range(3):
+        w, truth = _noisy_blocks(k, seed)
+        found, vals, _ = choose_k(w, 2, 8, knn_fraction=Params().knn_fraction)
+        assert found == k, (seed, vals)
+        labels, k2, _ = spectral_clusters(w, 2, 8, seed=0, knn_fraction=Params().knn_fraction)
+        assert k2 == k and adjusted_rand_score(truth, labels) == 1.0
+
+
+def test_dense_graph_eigengap_collapses_where_the_knn_graph_does_not():
+    """Why cluster sparsifies: on a dense graph with strong between-block links, the first gap wins."""
+    from stages.spectral import choose_k
+
+    w, _ = _noisy_blocks(4, 0)
+    assert choose_k(w, 1, 8, knn_fraction=0.0)[0] == 1
+    assert choose_k(w, 1, 8, knn_fraction=Params().knn_fraction)[0] == 4
+
+
+def test_knn_sparsify_keeps_strongest_edges_symmetrically():
+    from stages.spectral import knn_count, knn_sparsify
+
+    rng = np.random.default_rng(0)
+    w = rng.random((20, 20))
+    w = (w + w.T) / 2
+    s = knn_sparsify(w, 3)
+    np.testing.assert_array_equal(s, s.T)
+    assert (np.diag(s) == 0).all()
+    for i in range(20):
+        off = np.delete(w[i], i)
+        strongest = np.sort(off)[-3:]
+        assert np.isin(strongest, s[i]).all()  # each node keeps its own 3 strongest
+    assert knn_count(100, 0.2) == 20 and knn_count(10, 0.2) == 5 and knn_count(100, 0.0) == 0
+    np.testing.assert_array_equal(knn_sparsify(w, 0), w)
