@@ -131,7 +131,7 @@ def reference_frames(store_path: Path) -> np.ndarray:
 
     root = zarr.open_group(str(store_path), mode="r")
     found = []
-    for name, group in root.groups():
+    for _name, group in root.groups():
         path = f"{FIT_GROUP}/{REFERENCE_FRAMES}"
         if path in group:
             found.append(np.asarray(group[path][...], dtype=np.int64))

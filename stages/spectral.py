@@ -57,7 +57,7 @@ def knn_count(n: int, fraction: float) -> int:
     """
     if fraction <= 0:
         return 0
-    return max(KNN_MIN, int(round(fraction * n)))
+    return max(KNN_MIN, round(fraction * n))
 
 
 def spectral_embedding(affinity: np.ndarray, k_max: int) -> tuple[np.ndarray, np.ndarray]:
