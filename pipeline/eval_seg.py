@@ -84,9 +84,9 @@ class SegReport:
     def table(self) -> str:
         head = ["method", *(METRIC_TITLES[m] for m in METRICS)]
         rows = [head]
-        for s in self.scores:
-            if s.calibration and not rows[-1][0].startswith("calibration"):
-                rows.append(["calibration (oracles)", *([""] * len(METRICS))])
+        for i, s in enumerate(self.scores):
+            if s.calibration and (i == 0 or not self.scores[i - 1].calibration):
+                rows.append(["calibration (oracles):", *([""] * len(METRICS))])
             rows.append([s.method, *(f"{s.mean[m]:.3f} ± {s.sem[m]:.3f}" for m in METRICS)])
         widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
         lines = [

@@ -86,7 +86,7 @@ _ALL = [
         (
             "cluster/eigvals",
             "float32",
-            ("F", "E"),
+            ("F", "L"),
             "leading Laplacian eigenvalues k was chosen from (NaN pad)",
         ),
     ),

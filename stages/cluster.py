@@ -24,7 +24,10 @@ k rule (`stages.spectral.choose_k`, shared with the ODIN baseline): each patch k
 `knn_fraction`·n strongest edges (at least 5, symmetrised) and k is the largest eigengap
 of that graph's normalised Laplacian within [k_min, k_max]. On a dense graph the first
 gap dominates and k = 1 wins almost always; the sparse graph keeps weak links between
-objects and restores the gap at the true k. `k_min=2`: a manipulation frame always holds
+objects and restores the gap at the true k. The rule assumes each object holds at least
+about `knn_fraction` of the kept patches (smaller ones get edges to their neighbours and
+may merge with them): 0.2 measured best on the tuning scenes, where the arm and the nail
+box are large and 0.1-0.15 split them (docs/discovery.md). `k_min=2`: a manipulation frame always holds
 the effector and something else, and k = 1 would make every slot the whole scene. The
 leading eigenvalues are stored per frame (`cluster/eigvals`) so a user can see why k was
 chosen. k-means (seeded) on the row-normalised embedding assigns patches.
@@ -58,7 +61,7 @@ class Params:
     )
     k_min: int = param(2, help="fewest clusters the eigengap may choose")
     knn_fraction: float = param(
-        0.15, help="each patch keeps this fraction of the kept patches as neighbours (>= 5); 0 = dense graph"
+        0.2, help="each patch keeps this fraction of the kept patches as neighbours (>= 5); 0 = dense graph"
     )
     k_max: int = param(8, help="most clusters the eigengap may choose (<= 127, labels are int8)")
     bandwidth: float = param(

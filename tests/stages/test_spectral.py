@@ -75,9 +75,9 @@ def test_minmax_over_mask():
 
 
 def _noisy_blocks(k: int, seed: int, size: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """A dense affinity of k blocks of unequal size: within 0.6-1.0, between 0.2-0.5 (everything > 0)."""
+    """A dense affinity of k blocks of unequal size (20-40 nodes): within 0.6-1.0, between 0.2-0.5."""
     rng = np.random.default_rng(seed)
-    sizes = rng.integers(size // 2, size * 2, k)
+    sizes = rng.integers(size * 2 // 3, size * 4 // 3, k)  # each block >= knn_fraction of the nodes
     truth = np.repeat(np.arange(k), sizes)
     same = truth[:, None] == truth[None, :]
     w = np.where(same, rng.uniform(0.6, 1.0, same.shape), rng.uniform(0.2, 0.5, same.shape))
