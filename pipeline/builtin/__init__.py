@@ -23,6 +23,7 @@ GENERATORS: dict[str, str] = {
     "mw_hammer_mcap": "mw_hammer_mcap",
     "sim_pickupcup": "sim_pickupcup",
     "shapestacks_sim": "shapestacks",
+    "mw_scenes": "mw_scenes",
 }
 
 
