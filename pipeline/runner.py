@@ -63,6 +63,7 @@ class StageReport:
     frames: int
     seconds: float
     reason: str = ""
+    note: str = ""  # the stage's own summary line (Stage.summary), when it ran
 
 
 @dataclass
@@ -87,6 +88,7 @@ class RunReport:
         widths = [max(len(row[i]) for row in rows) for i in range(5)]
         lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
         lines.insert(1, "  ".join("-" * w for w in widths))
+        lines += [f"{r.stage}: {r.note}" for r in self.stages if r.note]
         lines.append(f"total {self.seconds:.1f} s, store {self.store}")
         if self.dropped_frames:
             lines.append(f"{self.dropped_frames} source frames dropped (no action/state within tolerance)")
@@ -272,8 +274,9 @@ def run(
     for p in plans:
         frames = sum(min(chunk, index.n_frames - i * chunk) for i in p.todo)
         status = {"stale": "recomputed", "forced": "recomputed", "resume": "resumed"}.get(p.status, p.status)
+        note = _summary(store, p) if p.runs else ""
         reports.append(
-            StageReport(p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason)
+            StageReport(p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason, note)
         )
     report = RunReport(store.path, reports, time.perf_counter() - t0, index.skipped, index.dropped_frames)
     echo(report.table())
@@ -380,6 +383,16 @@ def _write_episode_table(root: Path, index: SourceIndex) -> None:
     write_small_array(root, "episodes/from", start)
     write_small_array(root, "episodes/to", stop)
     write_small_array(root, "episodes/task", np.array([e.task for e in index.episodes], dtype=object))
+
+
+def _summary(store: Store, p: StagePlan) -> str:
+    """The stage's summary line from its published arrays; "" when it has none or did not publish."""
+    if p.stage.summary is None:
+        return ""
+    try:
+        return p.stage.summary(store.read_arrays(p.stage.summary_reads))
+    except KeyError:  # not published (an interrupted run): nothing to summarise yet
+        return ""
 
 
 def _published_state(store: Store, p: StagePlan) -> dict[str, Any]:

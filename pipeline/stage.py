@@ -70,6 +70,9 @@ class Stage:
     enabled:  optional ``enabled(config) -> bool`` over the whole resolved
               configuration (a stage may depend on the backbone kind); a
               disabled stage is skipped and its arrays are absent.
+    summary:  optional ``summary(arrays) -> str``: one line for the run summary
+              after the stage ran, from its published `summary_reads` (whole
+              arrays; fit state as "<stage>/fit/<key>").
 
     `compute` and `fit` run with the BLAS and OpenMP pools of numpy, scipy and
     scikit-learn limited to one thread: Dask already runs one task per worker in
@@ -89,6 +92,8 @@ class Stage:
     fit_reads: tuple[str, ...] = ()
     select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None
     enabled: Callable[[Any], bool] | None = None
+    summary: Callable[[Arrays], str] | None = None
+    summary_reads: tuple[str, ...] = ()
     doc: str = ""
 
     @property

@@ -115,6 +115,16 @@ class Store:
                 out[f"{group_name}/{arr_name}"] = (arr.shape, str(arr.dtype))
         return out
 
+    def read_arrays(self, names: Iterable[str]) -> dict[str, np.ndarray]:
+        """Whole published arrays by name ("group/array", "stage/fit/key"); KeyError when absent."""
+        root = open_root(self.path) if self.exists() else None
+        out = {}
+        for name in names:
+            if root is None or name not in root:
+                raise KeyError(f"{self.path}: no published array {name}")
+            out[name] = np.asarray(root[name][...])
+        return out
+
     def manifest(self, group: str) -> dict[str, Any] | None:
         if not (self.path / group / "zarr.json").exists():
             return None

@@ -281,6 +281,17 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     return {"background/score": score, "background/keep": keep}
 
 
+def summary(arrays: Arrays) -> str:
+    """What the run summary says: the threshold the fit chose and how much it kept."""
+    keep = np.asarray(arrays["background/keep"], dtype=bool)
+    t = float(np.asarray(arrays["background/fit/threshold"]).reshape(-1)[0])
+    per_frame = keep.mean(axis=1) if keep.size else np.zeros(1)
+    return (
+        f"threshold {t:+.3f}, kept {keep.mean():.1%} of patches "
+        f"(per frame {np.percentile(per_frame, 5):.0%}-{np.percentile(per_frame, 95):.0%}, 5th-95th percentile)"
+    )
+
+
 # --- enabled ----------------------------------------------------------------------------------
 
 
@@ -306,5 +317,7 @@ STAGE = Stage(
     fit_reads=("attend/keys", "attend/cls_attn", "attend/artifact"),
     select_fit_frames=select_fit_frames,
     enabled=enabled,
+    summary=summary,
+    summary_reads=("background/keep", "background/fit/threshold"),
     doc="Backgroundness of each patch vs CLS-saliency fg/bg keys of m reference frames.",
 )

@@ -223,3 +223,13 @@ def test_held_out_threshold_adapts_to_the_score_scale():
     assert not compute(Params(threshold_rule="fixed"), inputs, fixed)["background/keep"].any()
     with pytest.raises(ConfigError, match="threshold_rule"):
         Params(threshold_rule="median")
+
+
+def test_summary_reports_threshold_and_fraction_kept():
+    from stages.background import summary
+
+    keep = np.zeros((4, 10), bool)
+    keep[:, :3] = True
+    keep[0, :] = True
+    line = summary({"background/keep": keep, "background/fit/threshold": np.array([0.051], np.float32)})
+    assert "threshold +0.051" in line and "kept 47.5% of patches" in line
