@@ -3,9 +3,9 @@
 The pipeline is brought up to date on the dataset's store first (the same
 `pipeline.runner.run` as `soft features`, so an up-to-date store costs
 nothing). The evaluation split is then `frames` (default 320, as in the paper)
-frames evenly spaced over the store's frames that no stage fitted on (the
-background stage's reference frames, recorded in ``<stage>/fit/reference_frames``,
-are never scored; every remaining frame when fewer). Each method's labels on those
+frames evenly spaced over the store's frames that background did not fit on (its
+reference frames, recorded in ``background/fit/reference_frames``, are never scored;
+every remaining frame when fewer). Each method's labels on those
 frames are scored against ``ground_truth/masks`` with `pipeline.metrics` at the
 ground truth's resolution (patch labels upsampled by nearest patch centre):
 
@@ -53,6 +53,7 @@ CRF_BASELINES: tuple[tuple[str, str], ...] = (
     ("ODIN + CRF", "odin/labels"),
     ("MaskCut + CRF", "maskcut/labels"),
 )
+SEGMENTATION_FITS = ("background",)  # fitted stages whose reference frames are never scored
 PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
 METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc")
 METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC"}
@@ -123,18 +124,23 @@ def _read_rows(store_path: Path, name: str, rows: np.ndarray) -> np.ndarray:
     return zarr.open_group(str(store_path), mode="r")[name].get_orthogonal_selection((rows,))
 
 
-def reference_frames(store_path: Path) -> np.ndarray:
-    """Every frame a stage of this store fitted on (`<stage>/fit/reference_frames`)."""
+def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS) -> np.ndarray:
+    """The frames the segmentation stages fitted on (`<stage>/fit/reference_frames`).
+
+    Only stages that shape the scored labels count: background's reference frames
+    are the demonstrations it learnt the background from. bind's reference episode
+    orders slots and changes no label, so its frames are scored.
+    """
     import zarr
 
     from pipeline.tasks import FIT_GROUP, REFERENCE_FRAMES
 
     root = zarr.open_group(str(store_path), mode="r")
     found = []
-    for _name, group in root.groups():
-        path = f"{FIT_GROUP}/{REFERENCE_FRAMES}"
-        if path in group:
-            found.append(np.asarray(group[path][...], dtype=np.int64))
+    for stage in stages:
+        path = f"{stage}/{FIT_GROUP}/{REFERENCE_FRAMES}"
+        if path in root:
+            found.append(np.asarray(root[path][...], dtype=np.int64))
     return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
 
 

@@ -276,7 +276,9 @@ def run(
         status = {"stale": "recomputed", "forced": "recomputed", "resume": "resumed"}.get(p.status, p.status)
         note = _summary(store, p) if p.runs else ""
         reports.append(
-            StageReport(p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason, note)
+            StageReport(
+                p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason, note
+            )
         )
     report = RunReport(store.path, reports, time.perf_counter() - t0, index.skipped, index.dropped_frames)
     echo(report.table())

@@ -29,7 +29,14 @@ from pipeline.builtin.render import FreeCamera, MaskedRenderer, geom_gt_ids
 NAME = "mw_scenes"
 FURNITURE = ("tablelink", "RetainingWall", "mocap")
 LOOKAT = (0.0, 0.65, 0.05)
-DEFAULTS = {"task": "pick-place-v3", "azimuth": 45, "elevation": -40, "distance": 1.5, "episodes": 3, "seed": 0}
+DEFAULTS = {
+    "task": "pick-place-v3",
+    "azimuth": 45,
+    "elevation": -40,
+    "distance": 1.5,
+    "episodes": 3,
+    "seed": 0,
+}
 
 
 def policy_for(task: str) -> Any:
@@ -113,7 +120,9 @@ def generate(
     force: bool = False,
 ) -> Path:
     """Write `episodes` successful expert demonstrations of `task` to `root` (resumable)."""
-    camera = FreeCamera(lookat=LOOKAT, distance=float(distance), azimuth=float(azimuth), elevation=float(elevation))
+    camera = FreeCamera(
+        lookat=LOOKAT, distance=float(distance), azimuth=float(azimuth), elevation=float(elevation)
+    )
     options = {
         "task": str(task),
         "azimuth": float(azimuth),

@@ -11,12 +11,22 @@ from fixtures_data import register_builtin
 
 from pipeline.cli import main
 from pipeline.config import ConfigError
-from pipeline.eval_seg import METHODS, METRICS, eval_frames, eval_seg, score_store
+from pipeline.eval_seg import (
+    CRF_BASELINES,
+    METHODS,
+    METRICS,
+    eval_frames,
+    eval_seg,
+    map_background,
+    reference_frames,
+    score_store,
+)
 from pipeline.metrics import frame_scores
 
 pytestmark = pytest.mark.integration
 
-SETS = ["ingest.size=112", "run.chunk_frames=4"]
+SETS = ["ingest.size=112", "run.chunk_frames=4", "background.n_reference=2"]
+ROWS = [m for m, _ in METHODS] + [m for m, _ in CRF_BASELINES]
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +39,7 @@ def seg_run(tmp_path_factory):
         report = eval_seg(
             "seg_shapes",
             store=tmp / "s.zarr",
-            frames=4,
+            frames=3,
             overrides=SETS,
             out_dir=tmp / "out",
             progress=False,
@@ -45,17 +55,35 @@ def test_eval_frames_evenly_spaced():
         eval_frames(10, 0)
 
 
+def test_eval_frames_skip_reference_frames():
+    np.testing.assert_array_equal(eval_frames(10, 4, exclude=[0, 3, 4]), [1, 5, 7, 9])
+    np.testing.assert_array_equal(eval_frames(5, 320, exclude=[2]), [0, 1, 3, 4])
+    with pytest.raises(ConfigError, match="reference frames"):
+        eval_frames(3, 2, exclude=[0, 1, 2])
+
+
+def test_background_ids_map_to_zero():
+    gt = np.array([[0, 1, 5], [7, 5, 2]], np.uint8)
+    np.testing.assert_array_equal(map_background(gt, [5, 7]), [[0, 1, 0], [0, 0, 2]])
+    assert map_background(gt, []) is gt
+
+
 def test_scores_match_metrics_on_the_store(seg_run):
     report, tmp, _, _ = seg_run
-    np.testing.assert_array_equal(report.frames, [0, 2, 3, 5])
-    assert [s.method for s in report.scores] == [m for m, _ in METHODS]
+    refs = reference_frames(tmp / "s.zarr")
+    assert refs.size == 2 and not set(refs) & set(report.frames)  # reference frames are never scored
+    np.testing.assert_array_equal(report.frames, eval_frames(6, 3, refs))
+    assert [s.method for s in report.scores if not s.calibration] == ROWS
+    calibration = [s.method for s in report.scores if s.calibration]
+    assert "SOFT oracle k + CRF" in calibration and "GT patches (patch)" in calibration
     g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
     gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
-    for s in report.scores:
+    for s in report.scores[: len(METHODS)]:
         pred = g[s.array].get_orthogonal_selection((report.frames,))
         expect = np.nanmean([frame_scores(a, b)["fg_ari"] for a, b in zip(gt, pred)])
         assert s.mean["fg_ari"] == pytest.approx(expect)
-        assert all(-1 <= s.mean[m] <= 1 for m in METRICS)
+    for s in report.scores:
+        assert all(-1 <= s.mean[m] <= 1 for m in METRICS), s.method
     soft = report.scores[0]
     assert soft.mean["fg_msc"] > 0  # the CRF masks cover some shape
 
@@ -63,7 +91,7 @@ def test_scores_match_metrics_on_the_store(seg_run):
 def test_outputs_and_table(seg_run):
     report, tmp, lines, _ = seg_run
     rows = list(csv.DictReader((tmp / "out" / "seg.csv").open()))
-    assert [r["method"] for r in rows] == [m for m, _ in METHODS]
+    assert [r["method"] for r in rows if r["calibration"] == "0"] == ROWS
     assert float(rows[0]["fg_ari"]) == pytest.approx(report.scores[0].mean["fg_ari"], abs=1e-4)
     assert (tmp / "out" / "seg.png").stat().st_size > 1000
     text = "\n".join(lines)
@@ -74,10 +102,12 @@ def test_cli_reuses_the_fresh_store(seg_run, capsys):
     _, tmp, _, mp = seg_run
     mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
     argv = ["eval-seg", "--dataset", "seg_shapes", "--store", str(tmp / "s.zarr"), "--frames", "2"]
-    argv += ["--out", str(tmp / "cli"), "--no-progress"] + [a for s in SETS for a in ("--set", s)]
+    argv += ["--out", str(tmp / "cli"), "--no-progress", "--no-calibration", "--background-ids", "4"]
+    argv += [a for s in SETS for a in ("--set", s)]
     assert main(argv) == 0
     out = capsys.readouterr().out
-    assert "fresh" in out and "2 frames evenly spaced" in out
+    assert "fresh" in out and "2 frames evenly spaced" in out and "reference frames excluded" in out
+    assert "paper's Table I ARI is FG-ARI" in out
     assert (tmp / "cli" / "seg.csv").exists()
 
 

@@ -14,7 +14,9 @@ pytestmark = pytest.mark.integration
 
 
 def test_reach_episode_has_gripper_arm_and_object_ids(tmp_path):
-    root = generate("mw_scenes", tmp_path / "ds", task="reach-v3", azimuth=-60, episodes=1, seed=1, progress=False)
+    root = generate(
+        "mw_scenes", tmp_path / "ds", task="reach-v3", azimuth=-60, episodes=1, seed=1, progress=False
+    )
     gt = zarr.open_group(str(root / GT_STORE), mode="r")
     masks = gt["masks"][:]
     names = gt.attrs["names"]
