@@ -12,6 +12,12 @@ impossible target. These rows can:
     GT patches              the ground truth itself at patch resolution: the ceiling any
                             patch-level method can reach at this backbone's grid
 
+and one ablation, no oracle involved:
+
+    SOFT feature affinity   SOFT with the clipped cosine of the patch features in place
+                            of the rollout (what `cluster` does for backbones without
+                            attention): rollout-only versus feature affinity
+
 Each row is scored at patch level and, through the same dense CRF as SOFT (`refine`'s
 parameters), as pixel masks ("+ CRF"), so baselines get the refinement SOFT gets.
 
@@ -137,6 +143,8 @@ def calibration_rows(
         rows.append((f"{name} (patch)", labels))
         rows.append((f"{name} + CRF", crf_masks(x.images, labels, rp)))
 
+    if x.rollout is not None:
+        add("SOFT feature affinity", soft_labels(cluster.feature_similarity(x.feats), x.keep, x.grid, cp, None))
     add("SOFT oracle k", soft_labels(affinity_source, x.keep, x.grid, cp, k))
     add("SOFT oracle fg", soft_labels(affinity_source, oracle_fg, x.grid, cp, None))
     add("SOFT oracle fg+k", soft_labels(affinity_source, oracle_fg, x.grid, cp, k))
