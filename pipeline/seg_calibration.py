@@ -144,7 +144,10 @@ def calibration_rows(
         rows.append((f"{name} + CRF", crf_masks(x.images, labels, rp)))
 
     if x.rollout is not None:
-        add("SOFT feature affinity", soft_labels(cluster.feature_similarity(x.feats), x.keep, x.grid, cp, None))
+        add(
+            "SOFT feature affinity",
+            soft_labels(cluster.feature_similarity(x.feats), x.keep, x.grid, cp, None),
+        )
     add("SOFT oracle k", soft_labels(affinity_source, x.keep, x.grid, cp, k))
     add("SOFT oracle fg", soft_labels(affinity_source, oracle_fg, x.grid, cp, None))
     add("SOFT oracle fg+k", soft_labels(affinity_source, oracle_fg, x.grid, cp, k))

@@ -92,3 +92,17 @@ def test_refuses_foreign_or_differently_generated_roots(tmp_path):
         writer.build(root, _spec(episodes=2), _item, 2, progress=False)
     writer.build(root, _spec(episodes=2), _item, 2, progress=False, force=True)
     assert writer.read_marker(root)["episodes"] == 2
+
+
+def test_dataset_with_another_ground_truth_convention_is_refused_then_regenerated(tmp_path):
+    """A dataset whose GT ids differ from this version's (e.g. the table once had an id) is not reused."""
+    import dataclasses
+
+    root = tmp_path / "ds"
+    writer.build(root, _spec(), _item, 3, progress=False)
+    old = dataclasses.replace(_spec(), gt_names={1: "square", 2: "table"})
+    with pytest.raises(writer.DatasetExistsError, match="older version"):
+        writer.build(root, old, _item, 3, progress=False)
+    assert writer.read_marker(root)["gt_names"] == {"1": "square"}  # untouched
+    writer.build(root, old, _item, 3, progress=False, force=True)
+    assert writer.read_marker(root)["gt_names"] == {"1": "square", "2": "table"}
