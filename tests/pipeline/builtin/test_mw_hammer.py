@@ -33,9 +33,11 @@ def test_gt_masks_cover_every_listed_object(hammer_ds):
     masks = gt["masks"][:]
     assert masks.shape[1:] == (224, 224) and masks.dtype == np.uint8
     names = {int(k): v for k, v in gt.attrs["names"].items()}
-    assert set(names.values()) == {"hammer", "nail_box", "gripper", "robot_arm", "table"}
+    assert set(names.values()) == {"hammer", "nail_box", "gripper", "robot_arm"}
     present = set(np.unique(masks).tolist())
     assert set(names) | {0} == present
+    # furniture is background: the table top fills the lower image centre, which is 0 there
+    assert (masks[:, 200:, 90:130] == 0).mean() > 0.5
     # hammer, nail box and gripper each cover several 14-px patches in every frame
     for gid in (1, 2, 3):
         assert (masks == gid).sum(axis=(1, 2)).min() > 3 * 14 * 14, names[gid]
