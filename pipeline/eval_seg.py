@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import ConfigError
-from pipeline.metrics import frame_scores
+from pipeline.metrics import frame_scores, object_ious, upsample_labels
 
 METHODS: tuple[tuple[str, str], ...] = (
     ("SOFT", "refine/masks"),
@@ -70,6 +70,7 @@ class MethodScore:
     sem: dict[str, float]
     n_frames: int
     calibration: bool = False
+    objects: dict[int, tuple[float, int]] = field(default_factory=dict)  # GT id -> (mean best IoU, frames)
 
 
 @dataclass
@@ -81,6 +82,22 @@ class SegReport:
     missing: list[str] = field(default_factory=list)  # methods whose arrays the store lacks, and why
     seconds_pipeline: float = 0.0
     seconds_scoring: float = 0.0
+    gt_names: dict[int, str] = field(default_factory=dict)
+
+    def object_table(self) -> str:
+        """Per ground-truth object, each method's mean best IoU: which objects a method finds."""
+        ids = sorted({i for s in self.scores for i in s.objects})
+        shown = [s for s in self.scores if not s.calibration and s.objects]
+        if not ids or not shown:
+            return ""
+        head = ["object IoU (FG-MSC terms)", *(self.gt_names.get(i, f"id {i}") for i in ids)]
+        rows = [head] + [
+            [s.method, *(f"{s.objects[i][0]:.2f}" if i in s.objects else "-" for i in ids)] for s in shown
+        ]
+        widths = [max(len(r[c]) for r in rows) for c in range(len(head))]
+        lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+        lines.insert(1, "  ".join("-" * w for w in widths))
+        return "\n".join(lines)
 
     def table(self) -> str:
         head = ["method", *(METRIC_TITLES[m] for m in METRICS)]
@@ -97,6 +114,8 @@ class SegReport:
         lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
         lines.insert(2, "  ".join("-" * w for w in widths))
         lines.append(PAPER_COLUMNS)
+        if self.object_table():
+            lines += ["", self.object_table()]
         lines += [f"not scored: {m}" for m in self.missing]
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
@@ -159,7 +178,13 @@ def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibratio
         v = v[np.isfinite(v)]
         mean[m] = float(v.mean()) if v.size else float("nan")
         sem[m] = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
-    return MethodScore(method, array, mean, sem, len(gt), calibration)
+    found: dict[int, list[float]] = {}
+    for g, p in zip(gt, pred):
+        p = p if p.shape == g.shape else upsample_labels(p, g.shape)
+        for i, iou in object_ious(g, p).items():
+            found.setdefault(i, []).append(iou)
+    objects = {i: (float(np.mean(v)), len(v)) for i, v in sorted(found.items())}
+    return MethodScore(method, array, mean, sem, len(gt), calibration, objects)
 
 
 def score_store(
@@ -242,6 +267,12 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
                 + [f"{s.mean[m]:.4f}" for m in METRICS]
                 + [f"{s.sem[m]:.4f}" for m in METRICS]
             )
+    with (out_dir / "seg_objects.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["dataset", "method", "object_id", "object", "frames", "mean_best_iou"])
+        for s in report.scores:
+            for i, (iou, n) in s.objects.items():
+                w.writerow([report.dataset, s.method, i, report.gt_names.get(i, ""), n, f"{iou:.4f}"])
     import matplotlib
 
     matplotlib.use("Agg")
@@ -268,6 +299,20 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     fig.savefig(png_path, dpi=120)
     plt.close(fig)
     return csv_path, png_path
+
+
+def dataset_gt_names(config) -> dict[int, str]:
+    """GT id -> object name from a built-in dataset's GT sidecar, when there is one."""
+    import zarr
+
+    from pipeline.builtin.writer import GT_STORE
+
+    root = config.dataset.settings.get("root")
+    path = Path(str(root)) / GT_STORE if root else None
+    if path is None or not path.exists():
+        return {}
+    names = dict(zarr.open_group(str(path), mode="r").attrs).get("names", {})
+    return {int(k): str(v) for k, v in names.items()}
 
 
 def eval_seg(
@@ -299,7 +344,9 @@ def eval_seg(
     rows, scores, missing = score_store(
         store, frames, background_ids=background_ids, params=config.params, calibration=calibration
     )
-    report = SegReport(dataset, store, rows, scores, missing, t1 - t0, time.perf_counter() - t1)
+    report = SegReport(
+        dataset, store, rows, scores, missing, t1 - t0, time.perf_counter() - t1, dataset_gt_names(config)
+    )
     csv_path, png_path = write_outputs(report, out_dir or EVAL_DIR / dataset)
     echo(report.table())
     echo(f"wrote {csv_path} and {png_path}")

@@ -83,6 +83,16 @@ def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighte
     return float(best.mean())
 
 
+def object_ious(gt: np.ndarray, pred: np.ndarray) -> dict[int, float]:
+    """Best IoU of each ground-truth object (id > 0) with a whole predicted segment:
+    the per-object terms of FG-MSC, to see which objects a method finds."""
+    g, p = _pair(gt, pred, foreground=False)
+    c = contingency_matrix(g, p).astype(np.float64)
+    gt_ids = np.unique(g)
+    best = (c / (c.sum(axis=1)[:, None] + c.sum(axis=0)[None, :] - c)).max(axis=1)
+    return {int(i): float(b) for i, b in zip(gt_ids, best) if i != 0}
+
+
 def msc(gt: np.ndarray, pred: np.ndarray, foreground: bool = False) -> float:
     """Mean segmentation covering (unweighted), as in the paper's appendix."""
     return covering(gt, pred, foreground=foreground, weighted=False)

@@ -96,6 +96,11 @@ def test_outputs_and_table(seg_run):
     assert (tmp / "out" / "seg.png").stat().st_size > 1000
     text = "\n".join(lines)
     assert "FG-ARI" in text and "MaskCut" in text and "wall time" in text
+    assert "object IoU" in text and "shape_1" in text  # per-object table, names from the GT sidecar
+    objects = list(csv.DictReader((tmp / "out" / "seg_objects.csv").open()))
+    soft = [r for r in objects if r["method"] == "SOFT"]
+    assert soft and all(0 <= float(r["mean_best_iou"]) <= 1 for r in soft)
+    assert {r["object"] for r in soft} <= {f"shape_{k}" for k in range(1, 7)}
 
 
 def test_cli_reuses_the_fresh_store(seg_run, capsys):

@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.metrics import ari, covering, frame_scores, mean_scores, msc, upsample_labels
+from pipeline.metrics import ari, covering, frame_scores, mean_scores, msc, object_ious, upsample_labels
 
 
 def _random_map(seed: int = 0, k: int = 4) -> np.ndarray:
@@ -94,3 +94,11 @@ def test_patch_predictions_are_upsampled_and_shapes_checked():
     assert frame_scores(gt, np.array([[4, 5], [6, 4]]))["msc"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="differ in shape"):
         ari(gt, gt[:4])
+
+
+def test_object_ious_are_the_fg_msc_terms_by_hand():
+    gt = np.array([[0, 0, 0, 1, 1, 1, 2, 2]])
+    pred = np.array([[3, 3, 4, 4, 4, 4, 4, 5]])
+    ious = object_ious(gt, pred)
+    assert ious == pytest.approx({1: 3 / 5, 2: 1 / 2})
+    assert np.mean(list(ious.values())) == pytest.approx(covering(gt, pred, foreground=True))
