@@ -9,10 +9,12 @@ logits gives 0.73 with two labels; a fixed logit scale would make the unary weak
 labels are added (e/(e+L-1)), so we hold that probability fixed instead. The unary is -log p. Pairwise terms (Krähenbühl & Koltun 2011, pydensecrf2):
 
     Gaussian  (smoothness):  sxy = gauss_sxy  = 3,  compat = gauss_compat = 7
-    bilateral (appearance):  sxy = bilat_sxy  = 50, srgb = bilat_srgb = 5, compat = bilat_compat = 10
+    bilateral (appearance):  sxy = bilat_sxy  = 50, srgb = bilat_srgb = 10, compat = bilat_compat = 10
     mean-field iterations:   n_iter = 10
 
-(all MaskCut's values; sxy in pixels, srgb in 0..255 intensity units). Amir et al.'s
+(MaskCut's values except `bilat_srgb`: 10 instead of 5, which raised FG-MSC on all three
+tuning scenes, by 0.01-0.02, and 15-20 lowered it on mw_hammer; sxy in pixels, srgb in
+0..255 intensity units). Amir et al.'s
 co-segmentation itself refines with GrabCut, which has no multi-label form.
 Label 0 (background) takes part like any other label. Frames with no object stay 0.
 `enabled=false` skips the stage (downstream stages then use the patch labels).
@@ -40,7 +42,7 @@ class Params:
     gauss_sxy: float = param(3.0, help="Gaussian kernel spatial std, pixels")
     gauss_compat: float = param(7.0, help="Gaussian kernel weight")
     bilat_sxy: float = param(50.0, help="bilateral kernel spatial std, pixels")
-    bilat_srgb: float = param(5.0, help="bilateral kernel colour std, 0..255 units")
+    bilat_srgb: float = param(10.0, help="bilateral kernel colour std, 0..255 units (MaskCut: 5)")
     bilat_compat: float = param(10.0, help="bilateral kernel weight")
 
     def __post_init__(self) -> None:
@@ -105,6 +107,6 @@ STAGE = Stage(
     reads=("frames/image", "cluster/labels"),
     writes=("refine/masks",),
     compute=compute,
-    version="1",
+    version="2",
     doc="Multi-label dense CRF from upsampled patch labels to pixel masks.",
 )
