@@ -93,3 +93,38 @@ def test_bad_input_and_params():
     with pytest.raises(ConfigError):
         MaskCutParams(mask_out="drop")
     assert STAGE.reads == ("attend/keys", "attend/grid_shape")
+
+
+def test_tau_rule_follows_the_frames_cosine_level():
+    """Keys sharing a large common component (cosines 0.7-1.0, as DINOv2's): CutLER's fixed 0.15
+    makes the graph complete and finds nothing useful; the frame-mean rule recovers both objects."""
+    from stages.maskcut import frame_labels, frame_tau
+    from stages.odin import unit_rows
+
+    truth = two_objects()
+    rng = np.random.default_rng(3)
+    keys = scene_keys(truth) * 0.15 + 4.0 * rng.normal(size=12)  # a shared offset dominates every key
+    u = unit_rows(keys.astype(np.float64))
+    cos = u @ u.T
+    off = ~np.eye(u.shape[0], dtype=bool)
+    assert cos[off].min() > 0.6
+    assert frame_tau(MaskCutParams(), u) == pytest.approx(cos[off].mean())
+    assert frame_tau(MaskCutParams(tau_rule="fixed", tau=0.15), u) == 0.15
+    adaptive = frame_labels(MaskCutParams(), keys.astype(np.float32), (10, 10))
+    assert adjusted_rand_score(truth.reshape(-1), np.where(adaptive <= 2, adaptive, 0).reshape(-1)) == 1.0
+    fixed = frame_labels(MaskCutParams(tau_rule="fixed", tau=0.15), keys.astype(np.float32), (10, 10))
+    assert adjusted_rand_score(truth.reshape(-1), fixed.reshape(-1)) < 0.5
+
+
+def test_tiny_and_overlapping_cuts_are_rejected():
+    from stages.maskcut import frame_labels
+
+    truth = two_objects()
+    truth[0, 9] = 3  # a one-patch object: below min_area = 2 % of 100 patches
+    keys = scene_keys(truth).astype(np.float32)
+    kept = frame_labels(MaskCutParams(min_area=0.0, max_objects=3), keys, (10, 10))
+    rejected = frame_labels(MaskCutParams(min_area=0.02, max_objects=3), keys, (10, 10))
+    assert (rejected > 0).sum() <= (kept > 0).sum()
+    assert rejected[0, 9] == 0
+    for obj in range(1, rejected.max() + 1):
+        assert (rejected == obj).sum() >= 2  # no object below the size floor

@@ -60,3 +60,22 @@ def test_bad_input_and_params():
     with pytest.raises(ConfigError):
         OdinParams(k_min=5, k_max=3)
     assert STAGE.writes == ("odin/labels", "odin/n_objects")
+
+
+def test_k_rule_is_softs_own():
+    """ODIN's k comes from the same rule and defaults as SOFT's cluster stage (a fair baseline)."""
+    from stages.cluster import Params as ClusterParams
+    from stages.odin import OdinParams, frame_labels, unit_rows
+    from stages.spectral import choose_k
+
+    p, c = OdinParams(), ClusterParams()
+    assert (p.k_min, p.k_max, p.knn_fraction) == (c.k_min, c.k_max, c.knn_fraction)
+    rng = np.random.default_rng(0)
+    keys = (rng.normal(size=(4, 16))[np.repeat(np.arange(4), 16)] + 0.3 * rng.normal(size=(64, 16))).astype(
+        np.float32
+    )
+    u = unit_rows(keys)
+    a = np.clip(u @ u.T, 0.0, None).astype(np.float64)
+    np.fill_diagonal(a, 0.0)
+    k, _, _ = choose_k(a, c.k_min, c.k_max, c.knn_fraction)
+    assert frame_labels(p, keys).max() == k
