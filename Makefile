@@ -13,7 +13,7 @@ export PYTHONUNBUFFERED := 1
 PYTHON312 := $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
 	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 
-.PHONY: install features data test lint format bench bench-ingest bench-data export eval-seg eval-bc clean-stores
+.PHONY: install features data test lint format bench bench-ingest bench-data export eval-seg eval-probe eval-bc clean-stores
 
 install: $(STAMP)
 
@@ -42,6 +42,9 @@ export: $(STAMP)
 
 eval-seg: $(STAMP)
 	$(VENV)/bin/soft eval-seg --dataset $(DATASET) $(ARGS)
+
+eval-probe: $(STAMP)
+	$(VENV)/bin/soft eval-probe --dataset $(DATASET) $(ARGS)
 
 eval-bc: $(STAMP)
 	$(VENV)/bin/soft eval-bc --dataset $(DATASET) $(ARGS)

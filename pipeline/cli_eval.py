@@ -48,6 +48,21 @@ def _bc(args: argparse.Namespace) -> int:
     return 0
 
 
+def _probe(args: argparse.Namespace) -> int:
+    from pipeline.eval_probe import eval_probe
+
+    eval_probe(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
+        folds=args.folds,
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
 def add_parser(subparsers) -> None:
     s = subparsers.add_parser(
         "eval-seg", help="segmentation metrics (ARI, FG-ARI, MSC) of SOFT, ODIN, MaskCut vs ground truth"
@@ -70,6 +85,20 @@ def add_parser(subparsers) -> None:
     )
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=_seg)
+
+    pr = subparsers.add_parser(
+        "eval-probe", help="held-out linear probes: action and object positions per feature set (seconds)"
+    )
+    pr.add_argument(
+        "--dataset", default="mw_hammer", help="registry name of a dataset with actions and state"
+    )
+    pr.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    pr.add_argument("--feature-sets", default="soft,flat_cls,flat_pool", help="comma-separated")
+    pr.add_argument("--folds", type=int, default=5, help="episode-wise folds (default 5)")
+    pr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    pr.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.set_defaults(func=_probe)
 
     b = subparsers.add_parser("eval-bc", help="behaviour-cloning success in the simulator per feature set")
     b.add_argument("--dataset", default="mw_hammer", help="mw_hammer, mw_hammer_mcap or sim_pickupcup")

@@ -1,0 +1,241 @@
+"""`soft eval-probe`: what each feature set knows, in seconds, before hours of rollouts.
+
+Two linear read-outs per feature set, each scored on demonstrations it was not fitted
+on (episode-wise K-fold, K = min(5, episodes)):
+
+- **action**: ridge regression feature -> action, alone and with the proprioceptive
+  state appended (``+state``), as held-out R² (1 - MSE / variance, averaged over
+  action dimensions). It is the offline half of behaviour cloning: a feature set whose
+  probe cannot predict the expert's action will not clone it.
+- **objects**: ridge regression feature -> the image-plane centroid (row, col) of each
+  ground-truth object, on the frames where the object is visible (at least 20 pixels),
+  as the held-out mean error in pixels, next to the error of always predicting the
+  training mean (what a feature set that knows nothing scores). Needs a store with
+  ``ground_truth/masks``; the gripper is one of the objects of every built-in dataset.
+
+``state`` (the proprioceptive state alone) is a row of its own: the blind baseline.
+Ridge's penalty is chosen per fold by efficient leave-one-out (scikit-learn's
+`RidgeCV`) on standardised inputs (constant dimensions are left at scale 1, so they
+cannot blow up). Outputs: a table, and ``probe.csv`` under ``data/eval/<dataset>/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.config import ConfigError
+
+DEFAULT_SETS = ("soft", "flat_cls", "flat_pool")
+STATE_ONLY = "state"
+MIN_PIXELS = 20  # an object smaller than this in a frame has no centroid worth probing
+ALPHAS = np.logspace(-2, 4, 7)
+EVAL_DIR = Path("data/eval")
+
+
+@dataclass
+class ProbeRow:
+    feature_set: str
+    dims: int
+    action_r2: float
+    action_state_r2: float
+    object_error_px: dict[int, float] = field(default_factory=dict)
+    object_baseline_px: dict[int, float] = field(default_factory=dict)
+
+
+@dataclass
+class ProbeReport:
+    dataset: str
+    store: Path
+    n_episodes: int
+    n_folds: int
+    rows: list[ProbeRow]
+    gt_names: dict[int, str]
+    seconds: float
+
+    def table(self) -> str:
+        ids = sorted({i for r in self.rows for i in r.object_error_px})
+        head = ["feature set", "dims", "action R²", "action R² +state"]
+        head += [f"{self.gt_names.get(i, f'id {i}')} px" for i in ids]
+        rows = [head]
+        for r in self.rows:
+            cells = [r.feature_set, str(r.dims), f"{r.action_r2:.3f}", f"{r.action_state_r2:.3f}"]
+            cells += [f"{r.object_error_px[i]:.1f}" if i in r.object_error_px else "-" for i in ids]
+            rows.append(cells)
+        if ids:
+            base = next((r for r in self.rows if r.object_baseline_px), None)
+            if base is not None:
+                rows.append(
+                    ["(predict the mean)", "", "", "", *(f"{base.object_baseline_px[i]:.1f}" for i in ids)]
+                )
+        widths = [max(len(r[c]) for r in rows) for c in range(len(head))]
+        lines = [
+            f"Linear probes, {self.dataset}: {self.n_episodes} episodes, {self.n_folds}-fold by episode "
+            "(held-out R², higher is better; object centroid error in pixels, lower is better)"
+        ]
+        lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
+        lines.insert(2, "  ".join("-" * w for w in widths))
+        lines.append(f"wall time {self.seconds:.1f} s")
+        return "\n".join(lines)
+
+
+def object_centroids(masks: np.ndarray) -> dict[int, np.ndarray]:
+    """GT id -> (F, 2) centroid (row, col) in pixels of each frame; NaN where the object is (nearly) absent."""
+    f, h, w = masks.shape
+    rows = np.arange(h, dtype=np.float64)[:, None]
+    cols = np.arange(w, dtype=np.float64)[None, :]
+    out: dict[int, np.ndarray] = {}
+    for i in (int(v) for v in np.unique(masks) if v != 0):
+        c = np.full((f, 2), np.nan)
+        for t in range(f):
+            m = masks[t] == i
+            n = m.sum()
+            if n >= MIN_PIXELS:
+                c[t] = ((rows * m).sum() / n, (cols * m).sum() / n)
+        out[i] = c
+    return out
+
+
+def _folds(groups: np.ndarray, k: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    from sklearn.model_selection import GroupKFold
+
+    return list(GroupKFold(n_splits=k).split(np.zeros(groups.size), groups=groups))
+
+
+def _ridge_predict(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray) -> np.ndarray:
+    from sklearn.linear_model import RidgeCV
+    from sklearn.pipeline import make_pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    model = make_pipeline(StandardScaler(), RidgeCV(alphas=ALPHAS))
+    return model.fit(x_train, y_train).predict(x_test)
+
+
+def held_out_r2(x: np.ndarray, y: np.ndarray, folds) -> float:
+    """Pooled held-out R² over folds, averaged over target dimensions (constant dimensions skipped)."""
+    pred = np.zeros_like(y, dtype=np.float64)
+    for train, test in folds:
+        pred[test] = _ridge_predict(x[train], y[train], x[test])
+    var = y.var(axis=0)
+    ok = var > 1e-12
+    if not ok.any():
+        return float("nan")
+    return float(np.mean(1.0 - ((pred - y) ** 2).mean(axis=0)[ok] / var[ok]))
+
+
+def held_out_error(x: np.ndarray, y: np.ndarray, folds) -> tuple[float, float]:
+    """Mean Euclidean error of the held-out ridge prediction, and of predicting the training mean."""
+    err, base = [], []
+    for train, test in folds:
+        if train.size < 2 or test.size == 0:
+            continue
+        pred = _ridge_predict(x[train], y[train], x[test])
+        err.append(np.linalg.norm(pred - y[test], axis=1))
+        base.append(np.linalg.norm(y[train].mean(axis=0) - y[test], axis=1))
+    if not err:
+        return float("nan"), float("nan")
+    return float(np.concatenate(err).mean()), float(np.concatenate(base).mean())
+
+
+def probe_store(
+    store_path: Path | str, feature_sets: Sequence[str] = DEFAULT_SETS, folds: int = 5
+) -> tuple[int, int, list[ProbeRow]]:
+    """Probe every feature set of a finished store; (episodes, folds, rows)."""
+    from pipeline.loader import FeatureStore
+
+    fs = FeatureStore(store_path)
+    if not fs.has_state():
+        raise ConfigError(f"{fs.path}: the store has no frames/state; the probes need proprioception")
+    base = fs.episodes(feature_sets[0] if feature_sets else "flat_cls", state=True)
+    n_eps = len(base)
+    if n_eps < 2:
+        raise ConfigError(
+            f"{fs.path}: {n_eps} episode(s); probes hold out whole episodes and need at least 2"
+        )
+    k = min(folds, n_eps)
+    groups = np.concatenate([np.full(len(e.action), e.index) for e in base])
+    action = np.concatenate([e.action for e in base]).astype(np.float64)
+    state = np.concatenate([e.state for e in base]).astype(np.float64)
+    frames = np.concatenate([e.start + np.arange(len(e.action)) for e in base])
+    split = _folds(groups, k)
+    centroids = (
+        object_centroids(np.asarray(fs.array("ground_truth/masks"))[frames])
+        if "ground_truth/masks" in fs.present_arrays()
+        else {}
+    )
+
+    def row(name: str, x: np.ndarray) -> ProbeRow:
+        r = ProbeRow(name, x.shape[1], held_out_r2(x, action, split), float("nan"))
+        r.action_state_r2 = (
+            r.action_r2 if name == STATE_ONLY else held_out_r2(np.concatenate([x, state], 1), action, split)
+        )
+        for i, c in centroids.items():
+            seen = np.isfinite(c[:, 0])
+            if seen.sum() < 2 * k:
+                continue
+            sub = _folds(groups[seen], min(k, len(np.unique(groups[seen]))))
+            r.object_error_px[i], r.object_baseline_px[i] = held_out_error(x[seen], c[seen], sub)
+        return r
+
+    rows = [row(STATE_ONLY, state)]
+    for name in feature_sets:
+        eps = fs.episodes(name, state=False)
+        x = np.concatenate([e.features.reshape(len(e.features), -1) for e in eps]).astype(np.float64)
+        rows.append(row(name, x))
+    return n_eps, k, rows
+
+
+def eval_probe(
+    dataset: str,
+    *,
+    store: Path | None = None,
+    feature_sets: Sequence[str] = DEFAULT_SETS,
+    folds: int = 5,
+    overrides: Sequence[str] = (),
+    out_dir: Path | None = None,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> ProbeReport:
+    """Bring `dataset`'s store up to date, probe its feature sets, print the table, write probe.csv."""
+    from pipeline.cli import default_store
+    from pipeline.config import build_config
+    from pipeline.dataset_source import open_source
+    from pipeline.eval_seg import dataset_gt_names
+    from pipeline.registry import all_stages
+    from pipeline.runner import run
+
+    t0 = time.perf_counter()
+    config = build_config(dataset, list(all_stages()), list(overrides))
+    store = Path(store) if store else default_store(dataset)
+    run(config, store, open_source(config.dataset, progress=progress), progress=progress, echo=echo)
+    n_eps, k, rows = probe_store(store, feature_sets, folds)
+    report = ProbeReport(dataset, store, n_eps, k, rows, dataset_gt_names(config), time.perf_counter() - t0)
+    out = out_dir or EVAL_DIR / dataset
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "probe.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["dataset", "feature_set", "dims", "target", "metric", "value", "mean_baseline"])
+        for r in rows:
+            w.writerow([dataset, r.feature_set, r.dims, "action", "r2", f"{r.action_r2:.4f}", ""])
+            w.writerow([dataset, r.feature_set, r.dims, "action+state", "r2", f"{r.action_state_r2:.4f}", ""])
+            for i, e in r.object_error_px.items():
+                name = report.gt_names.get(i, f"id {i}")
+                w.writerow(
+                    [
+                        dataset,
+                        r.feature_set,
+                        r.dims,
+                        f"{name} centroid",
+                        "px",
+                        f"{e:.2f}",
+                        f"{r.object_baseline_px[i]:.2f}",
+                    ]
+                )
+    echo(report.table())
+    echo(f"wrote {out / 'probe.csv'}")
+    return report
