@@ -36,6 +36,8 @@ import numpy as np
 import torch
 
 from pipeline.config import ConfigError, DatasetEntry
+from pipeline.eval_common import up_to_date_store
+from pipeline.tables import aligned
 
 EVAL_SEED_BASE = 1000
 DEFAULT_SETS = ("soft", "flat_cls", "flat_pool")
@@ -233,13 +235,11 @@ class BCReport:
             m, se = self.summary(fs, self.demos)
             sps = np.mean([r.seconds_per_step for r in self.results if r.feature_set == fs])
             rows.append((fs, f"{m:.1f} ± {se:.1f}", f"{sps:.2f}"))
-        widths = [max(len(r[i]) for r in rows) for i in range(3)]
         lines = [
             f"Behaviour cloning success, {self.episodes} episodes x {self.seeds} seed(s), "
-            f"max {self.max_steps} steps, input: feature{' + state' if self.with_state else ''}"
+            f"max {self.max_steps} steps, input: feature{' + state' if self.with_state else ''}",
+            *aligned(rows),
         ]
-        lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-        lines.insert(2, "  ".join("-" * w for w in widths))
         if len(self.demo_counts()) > 1:
             for fs in self.feature_sets():
                 pts = ", ".join(f"{n}: {self.summary(fs, n)[0]:.1f}" for n in self.demo_counts())
@@ -296,21 +296,17 @@ def eval_bc(
     echo: Callable[[str], None] = print,
 ) -> BCReport:
     """Train and roll out BC policies per feature set and seed; print, save CSV and plot."""
-    from pipeline.cli import default_store
     from pipeline.config import build_config
-    from pipeline.dataset_source import open_source
     from pipeline.loader import FeatureStore
     from pipeline.online import OnlineFeatures
     from pipeline.registry import all_stages
-    from pipeline.runner import run
 
     t0 = time.perf_counter()
     config = build_config(dataset, list(all_stages()), list(overrides))
     simulator = simulator_for(config.dataset)  # before any work: a dataset without a simulator fails here
     if demos < 1 or episodes < 1 or seeds < 1:
         raise ConfigError("eval-bc: --demos, --episodes and --seeds must be >= 1")
-    store = Path(store) if store else default_store(dataset)
-    run(config, store, open_source(config.dataset, progress=progress), progress=progress, echo=echo)
+    store = up_to_date_store(config, store, progress=progress, echo=echo)
     t_pipe = time.perf_counter() - t0
     fs = FeatureStore(store)
     for name in feature_sets:

@@ -30,6 +30,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import ConfigError
+from pipeline.eval_common import dataset_gt_names, up_to_date_store
+from pipeline.tables import aligned
 
 DEFAULT_SETS = ("soft", "flat_cls", "flat_pool")
 STATE_ONLY = "state"
@@ -73,14 +75,12 @@ class ProbeReport:
                 rows.append(
                     ["(predict the mean)", "", "", "", *(f"{base.object_baseline_px[i]:.1f}" for i in ids)]
                 )
-        widths = [max(len(r[c]) for r in rows) for c in range(len(head))]
         lines = [
             f"Linear probes, {self.dataset}: {self.n_episodes} episodes, {self.n_folds}-fold by episode "
-            "(held-out R², higher is better; object centroid error in pixels, lower is better)"
+            "(held-out R², higher is better; object centroid error in pixels, lower is better)",
+            *aligned(rows),
+            f"wall time {self.seconds:.1f} s",
         ]
-        lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-        lines.insert(2, "  ".join("-" * w for w in widths))
-        lines.append(f"wall time {self.seconds:.1f} s")
         return "\n".join(lines)
 
 
@@ -151,7 +151,9 @@ def probe_store(
     fs = FeatureStore(store_path)
     if not fs.has_state():
         raise ConfigError(f"{fs.path}: the store has no frames/state; the probes need proprioception")
-    base = fs.episodes(feature_sets[0] if feature_sets else "flat_cls", state=True)
+    # each feature set's episodes are read once; the first also gives actions and states
+    per_set = {name: fs.episodes(name, state=(i == 0)) for i, name in enumerate(feature_sets)}
+    base = next(iter(per_set.values())) if per_set else fs.episodes("flat_cls", state=True)
     n_eps = len(base)
     if n_eps < 2:
         raise ConfigError(
@@ -183,8 +185,7 @@ def probe_store(
         return r
 
     rows = [row(STATE_ONLY, state)]
-    for name in feature_sets:
-        eps = fs.episodes(name, state=False)
+    for name, eps in per_set.items():
         x = np.concatenate([e.features.reshape(len(e.features), -1) for e in eps]).astype(np.float64)
         rows.append(row(name, x))
     return n_eps, k, rows
@@ -202,17 +203,12 @@ def eval_probe(
     echo: Callable[[str], None] = print,
 ) -> ProbeReport:
     """Bring `dataset`'s store up to date, probe its feature sets, print the table, write probe.csv."""
-    from pipeline.cli import default_store
     from pipeline.config import build_config
-    from pipeline.dataset_source import open_source
-    from pipeline.eval_seg import dataset_gt_names
     from pipeline.registry import all_stages
-    from pipeline.runner import run
 
     t0 = time.perf_counter()
     config = build_config(dataset, list(all_stages()), list(overrides))
-    store = Path(store) if store else default_store(dataset)
-    run(config, store, open_source(config.dataset, progress=progress), progress=progress, echo=echo)
+    store = up_to_date_store(config, store, progress=progress, echo=echo)
     n_eps, k, rows = probe_store(store, feature_sets, folds)
     report = ProbeReport(dataset, store, n_eps, k, rows, dataset_gt_names(config), time.perf_counter() - t0)
     out = out_dir or EVAL_DIR / dataset

@@ -40,7 +40,9 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import ConfigError
+from pipeline.eval_common import dataset_gt_names, up_to_date_store
 from pipeline.metrics import frame_scores, object_ious, upsample_labels
+from pipeline.tables import aligned
 
 METHODS: tuple[tuple[str, str], ...] = (
     ("SOFT", "refine/masks"),
@@ -94,10 +96,7 @@ class SegReport:
         rows = [head] + [
             [s.method, *(f"{s.objects[i][0]:.2f}" if i in s.objects else "-" for i in ids)] for s in shown
         ]
-        widths = [max(len(r[c]) for r in rows) for c in range(len(head))]
-        lines = ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-        lines.insert(1, "  ".join("-" * w for w in widths))
-        return "\n".join(lines)
+        return "\n".join(aligned(rows))
 
     def table(self) -> str:
         head = ["method", *(METRIC_TITLES[m] for m in METRICS)]
@@ -106,16 +105,15 @@ class SegReport:
             if s.calibration and (i == 0 or not self.scores[i - 1].calibration):
                 rows.append(["calibration (oracles):", *([""] * len(METRICS))])
             rows.append([s.method, *(f"{s.mean[m]:.3f} ± {s.sem[m]:.3f}" for m in METRICS)])
-        widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
         lines = [
             f"Segmentation, {self.dataset}: {len(self.frames)} frames evenly spaced over the store, "
-            "reference frames excluded (mean ± standard error)"
+            "reference frames excluded (mean ± standard error)",
+            *aligned(rows),
+            PAPER_COLUMNS,
         ]
-        lines += ["  ".join(c.ljust(w) for c, w in zip(r, widths)) for r in rows]
-        lines.insert(2, "  ".join("-" * w for w in widths))
-        lines.append(PAPER_COLUMNS)
-        if self.object_table():
-            lines += ["", self.object_table()]
+        objects = self.object_table()
+        if objects:
+            lines += ["", objects]
         lines += [f"not scored: {m}" for m in self.missing]
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
@@ -171,18 +169,18 @@ def map_background(gt: np.ndarray, background_ids: Sequence[int]) -> np.ndarray:
 
 
 def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibration: bool) -> MethodScore:
-    per = [frame_scores(g, p) for g, p in zip(gt, pred)]
+    per, found = [], {}
+    for g, p in zip(gt, pred):
+        p = p if p.shape == g.shape else upsample_labels(p, g.shape)  # once, for both scorings
+        per.append(frame_scores(g, p))
+        for i, iou in object_ious(g, p).items():
+            found.setdefault(i, []).append(iou)
     mean, sem = {}, {}
     for m in METRICS:
         v = np.array([r[m] for r in per], dtype=np.float64)
         v = v[np.isfinite(v)]
         mean[m] = float(v.mean()) if v.size else float("nan")
         sem[m] = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
-    found: dict[int, list[float]] = {}
-    for g, p in zip(gt, pred):
-        p = p if p.shape == g.shape else upsample_labels(p, g.shape)
-        for i, iou in object_ious(g, p).items():
-            found.setdefault(i, []).append(iou)
     objects = {i: (float(np.mean(v)), len(v)) for i, v in sorted(found.items())}
     return MethodScore(method, array, mean, sem, len(gt), calibration, objects)
 
@@ -301,20 +299,6 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     return csv_path, png_path
 
 
-def dataset_gt_names(config) -> dict[int, str]:
-    """GT id -> object name from a built-in dataset's GT sidecar, when there is one."""
-    import zarr
-
-    from pipeline.builtin.writer import GT_STORE
-
-    root = config.dataset.settings.get("root")
-    path = Path(str(root)) / GT_STORE if root else None
-    if path is None or not path.exists():
-        return {}
-    names = dict(zarr.open_group(str(path), mode="r").attrs).get("names", {})
-    return {int(k): str(v) for k, v in names.items()}
-
-
 def eval_seg(
     dataset: str,
     *,
@@ -329,17 +313,12 @@ def eval_seg(
     calibration: bool = True,
 ) -> SegReport:
     """Run the pipeline on `dataset`'s store, score its segmentations, write CSV and plot."""
-    from pipeline.cli import default_store
     from pipeline.config import build_config
-    from pipeline.dataset_source import open_source
     from pipeline.registry import all_stages
-    from pipeline.runner import run
 
     t0 = time.perf_counter()
     config = build_config(dataset, list(all_stages()), list(overrides))
-    store = Path(store) if store else default_store(dataset)
-    source = open_source(config.dataset, progress=progress)
-    run(config, store, source, scheduler=scheduler, progress=progress, echo=echo)
+    store = up_to_date_store(config, store, scheduler=scheduler, progress=progress, echo=echo)
     t1 = time.perf_counter()
     rows, scores, missing = score_store(
         store, frames, background_ids=background_ids, params=config.params, calibration=calibration

@@ -61,6 +61,14 @@ def ari(gt: np.ndarray, pred: np.ndarray, foreground: bool = False) -> float:
     return float(adjusted_rand_score(g, p))
 
 
+def _best_ious(gt: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(GT ids, each GT segment's best IoU with a whole predicted segment, GT segment sizes)."""
+    g, p = _pair(gt, pred, foreground=False)
+    c = contingency_matrix(g, p).astype(np.float64)  # (GT segments, predicted segments)
+    gt_size, pred_size = c.sum(axis=1), c.sum(axis=0)
+    return np.unique(g), (c / (gt_size[:, None] + pred_size[None, :] - c)).max(axis=1), gt_size
+
+
 def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighted: bool = False) -> float:
     """Segmentation covering of `gt` by `pred`: mean over GT segments of the best IoU.
 
@@ -68,11 +76,7 @@ def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighte
     segment by its pixel count (SC). `foreground`: background (GT 0) is not a
     segment to cover, but predicted segments keep all their pixels (Genesis).
     """
-    g, p = _pair(gt, pred, foreground=False)
-    c = contingency_matrix(g, p).astype(np.float64)  # (GT segments, predicted segments)
-    gt_ids = np.unique(g)
-    gt_size, pred_size = c.sum(axis=1), c.sum(axis=0)
-    best = (c / (gt_size[:, None] + pred_size[None, :] - c)).max(axis=1)
+    gt_ids, best, gt_size = _best_ious(gt, pred)
     if foreground:
         fg = gt_ids != 0
         best, gt_size = best[fg], gt_size[fg]
@@ -86,10 +90,7 @@ def covering(gt: np.ndarray, pred: np.ndarray, foreground: bool = False, weighte
 def object_ious(gt: np.ndarray, pred: np.ndarray) -> dict[int, float]:
     """Best IoU of each ground-truth object (id > 0) with a whole predicted segment:
     the per-object terms of FG-MSC, to see which objects a method finds."""
-    g, p = _pair(gt, pred, foreground=False)
-    c = contingency_matrix(g, p).astype(np.float64)
-    gt_ids = np.unique(g)
-    best = (c / (c.sum(axis=1)[:, None] + c.sum(axis=0)[None, :] - c)).max(axis=1)
+    gt_ids, best, _ = _best_ious(gt, pred)
     return {int(i): float(b) for i, b in zip(gt_ids, best) if i != 0}
 
 

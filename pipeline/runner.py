@@ -28,6 +28,7 @@ from pipeline.scheduling import check_scheduler, execute_graph
 from pipeline.sources.base import Source, SourceIndex
 from pipeline.stage import FitContext, Stage
 from pipeline.store import Store, write_small_array
+from pipeline.tables import aligned
 from pipeline.tasks import SOURCE_PREFIX, ChunkJob, FitJob, run_chunk, run_fit
 from schemas import SCHEMA_VERSION, SPECS
 
@@ -85,9 +86,7 @@ class RunReport:
         rows = [("stage", "status", "chunks", "frames", "seconds")]
         for r in self.stages:
             rows.append((r.stage, r.status, str(r.chunks_run), str(r.frames), f"{r.seconds:.1f}"))
-        widths = [max(len(row[i]) for row in rows) for i in range(5)]
-        lines = ["  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows]
-        lines.insert(1, "  ".join("-" * w for w in widths))
+        lines = aligned(rows)
         lines += [f"{r.stage}: {r.note}" for r in self.stages if r.note]
         lines.append(f"total {self.seconds:.1f} s, store {self.store}")
         if self.dropped_frames:

@@ -82,7 +82,7 @@ def soft_labels(
         pi = p
         if k is not None:
             ki = int(max(1, k[i]))
-            pi = dataclasses.replace(p, k_min=ki, k_max=max(ki, 1))
+            pi = dataclasses.replace(p, k_min=ki, k_max=ki)
         lab, _ = cluster.cluster_frame(np.asarray(rollout[i], np.float32), keep[i], grid[0], grid[1], pi)
         out.append(lab.reshape(grid))
     return np.stack(out)

@@ -197,12 +197,12 @@ def held_out_scores(keys: np.ndarray, frame: np.ndarray, fg: np.ndarray, top_k: 
     t = torch.from_numpy(keys)
     out = np.zeros(keys.shape[0], dtype=np.float32)
     for f in np.unique(frame):
-        rows = np.flatnonzero(frame == f)
+        own = frame == f
+        rows = np.flatnonzero(own)
         sims = t[rows] @ t.T
-        sims[:, torch.from_numpy(frame == f)] = -np.inf
         parts = []
         for sel in (~fg, fg):
-            cols = torch.from_numpy(np.flatnonzero(sel & (frame != f)))
+            cols = torch.from_numpy(np.flatnonzero(sel & ~own))  # other frames' keys only
             k = min(top_k, int(cols.numel()))
             if k == 0:  # one frame holds every fg (or bg) key: nothing to compare with
                 parts.append(torch.zeros(rows.size))
@@ -274,8 +274,7 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     score = np.zeros((n_frames, n), dtype=np.float32)
     for i in range(n_frames):
         score[i] = backgroundness(keys[i], fg_keys, bg_keys, p.top_k)
-    threshold = float(np.asarray(state["threshold"]).reshape(-1)[0]) if "threshold" in state else p.threshold
-    keep = score <= threshold
+    keep = score <= float(np.asarray(state["threshold"]).reshape(-1)[0])  # fit chose it (rule or fixed)
     if artifact is not None:
         keep &= ~np.asarray(artifact, dtype=bool)
     return {"background/score": score, "background/keep": keep}

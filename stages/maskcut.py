@@ -22,8 +22,8 @@ nothing; the next iteration cuts again. Labels are 1..n in order of discovery, 0
 background.
 
 tau: CutLER's 0.15 is its value for DINO ViT-B/8 keys and is backbone-specific. The
-last-layer keys of the embedded DINOv2-S/14 have pairwise cosines of 0.76-0.99 (mean
-0.89-0.90 on the built-in scenes), so at 0.15 the graph is complete and every cut is
+last-layer keys of the embedded DINOv2-S/14 have pairwise cosines of 0.76-0.99 (10th-90th
+percentile, mean 0.89-0.90 on the tuning scenes), so at 0.15 the graph is complete and every cut is
 arbitrary. ``tau_rule="mean"`` (default) sets tau per frame to the frame's mean pairwise
 key cosine: an edge then means "more alike than a random pair of patches of this
 frame", which needs no per-backbone constant. ``tau_rule="fixed"`` uses `tau` as given.
