@@ -9,7 +9,7 @@ the first successful step.
 Camera: a look-at camera added here (not one of Meta-World's, whose corner views
 render upside down) that frames hammer, nail box and gripper; upright, 224x224.
 
-Frames: ``observation.image`` (224,224,3) video; ``observation.state`` (4,) =
+Frames: ``observation.image`` (224,224,3) lossless PNG (LeRobot image feature); ``observation.state`` (4,) =
 hand xyz + gripper opening (Meta-World obs[0:4]); ``action`` (4,) = the expert's
 action (dx, dy, dz mocap delta in [-1,1], gripper effort); fps 80 (Meta-World's
 control period is 5 x 2.5 ms).
@@ -18,7 +18,9 @@ GT ids (sidecar zarr ``masks``), by the built-in convention that scene furniture
 background: 0 background (floor, sky, table top and its retaining walls), 1 hammer,
 2 nail box (box + nail), 3 gripper (wrist link, fingers, pads), 4 robot arm
 (pedestal, links, head). The store also holds
-``hammer_pos`` (F,3) f32, the hammer body's world position per frame, and attrs
+``hammer_pos`` (F,3) f32, the hammer body's world position per frame,
+``object_state`` (F,14) f32, Meta-World's object observation (hammer xyz + quaternion,
+nail xyz + quaternion, obs[4:18]; the oracle policy's input in eval-bc), and attrs
 ``camera`` (lookat/distance/azimuth/elevation/fovy) to project it.
 """
 
@@ -66,6 +68,11 @@ def _set_hammer_start(env: Any, rng: np.random.Generator) -> None:
     env._freeze_rand_vec = True
 
 
+def object_state(obs: np.ndarray) -> np.ndarray:
+    """The privileged object state (hammer and nail pose) from a Meta-World observation."""
+    return np.asarray(obs[4:18], np.float32)
+
+
 def episode_rng(seed: int, episode: int) -> np.random.Generator:
     return np.random.default_rng((seed, episode))
 
@@ -101,7 +108,7 @@ def rollout(sim: Simulator, seed: int, episode: int) -> writer.Item:
 
     policy = SawyerHammerV3Policy()
     obs = sim.reset(episode_rng(seed, episode))
-    images, masks, actions, states, hpos = [], [], [], [], []
+    images, masks, actions, states, hpos, objs = [], [], [], [], [], []
     for _ in range(MAX_STEPS):
         rgb, mask = sim.observe()
         action = np.clip(policy.get_action(obs), -1, 1).astype(np.float32)
@@ -110,6 +117,7 @@ def rollout(sim: Simulator, seed: int, episode: int) -> writer.Item:
         actions.append(action)
         states.append(obs[:4].astype(np.float32))
         hpos.append(sim.hammer_pos())
+        objs.append(object_state(obs))
         obs, _, _, truncated, info = sim.env.step(action)
         if info["success"]:
             return writer.Item(
@@ -118,7 +126,7 @@ def rollout(sim: Simulator, seed: int, episode: int) -> writer.Item:
                 actions=np.stack(actions),
                 states=np.stack(states),
                 task=TASK,
-                extra={"hammer_pos": np.stack(hpos)},
+                extra={"hammer_pos": np.stack(hpos), "object_state": np.stack(objs)},
             )
         if truncated:
             break
@@ -146,6 +154,7 @@ def spec(options: dict[str, Any], generator: str = NAME) -> writer.Spec:
                 "fovy": 45.0,
             },
             "hammer_pos": "hammer body world position (x,y,z) per frame, metres",
+            "object_state": "Meta-World obs[4:18]: hammer xyz + quaternion, nail xyz + quaternion",
         },
     )
 
@@ -225,6 +234,10 @@ class HammerImageEnv(gym.Env):
 
     def render(self) -> np.ndarray:
         return self._last_rgb
+
+    def object_state(self) -> np.ndarray:
+        """The privileged object state of the current step (what the dataset stores as object_state)."""
+        return object_state(self._raw)
 
     def close(self) -> None:
         self.sim.close()

@@ -14,7 +14,8 @@ action (4,) in [-1,1] = (dx, dy, dz) hand velocity (x ACTION_SCALE m per step)
 after MAX_STEPS. `expert_action()` is the scripted expert (privileged state).
 
 Dataset: episode i uses reset(seed=hash(seed, i)); only successful episodes are
-kept; fps 50 (10 x 2 ms physics steps per control step). GT ids (furniture is
+kept; frames are lossless PNG (LeRobot image features); the GT sidecar also holds
+``object_state`` (F,6) f32, both cups' positions (the oracle policy's input); fps 50 (10 x 2 ms physics steps per control step). GT ids (furniture is
 background): 0 background (floor, table), 1 target_cup, 2 distractor_cup, 3 gripper
 (fingers, palm and arm link).
 """
@@ -166,6 +167,10 @@ class PickupCupEnv(gym.Env):
     def grip_closed(self) -> float:
         return float(self.data.joint("left").qpos[0] + self.data.joint("right").qpos[0]) / (2 * FINGER_TRAVEL)
 
+    def object_state(self) -> np.ndarray:
+        """Privileged object state: target cup xyz + distractor cup xyz (the oracle policy's input)."""
+        return np.concatenate([self.cup_pos("target_cup"), self.cup_pos("distractor_cup")]).astype(np.float32)
+
     def _state(self) -> np.ndarray:
         return np.array([*self.hand_pos(), self.grip_closed()], dtype=np.float32)
 
@@ -256,7 +261,7 @@ class PickupCupEnv(gym.Env):
 
 def rollout(env: PickupCupEnv, seed: int, episode: int) -> writer.Item:
     env.reset(seed=int(np.random.SeedSequence((seed, episode)).generate_state(1)[0]))
-    images, masks, actions, states = [], [], [], []
+    images, masks, actions, states, objs = [], [], [], [], []
     for _ in range(env.max_steps):
         rgb, mask = env.render_with_mask()
         action = env.expert_action()
@@ -264,9 +269,17 @@ def rollout(env: PickupCupEnv, seed: int, episode: int) -> writer.Item:
         masks.append(mask)
         actions.append(action)
         states.append(env._state())
+        objs.append(env.object_state())
         _, _, terminated, truncated, _ = env.step(action)
         if terminated:
-            return writer.Item(np.stack(images), np.stack(masks), np.stack(actions), np.stack(states), TASK)
+            return writer.Item(
+                np.stack(images),
+                np.stack(masks),
+                np.stack(actions),
+                np.stack(states),
+                TASK,
+                extra={"object_state": np.stack(objs)},
+            )
         if truncated:
             break
     return writer.Item.failed()
@@ -284,6 +297,7 @@ def spec(options: dict[str, Any]) -> writer.Spec:
         gt_names=GT_NAMES,
         options=options,
         robot_type="mocap_gripper",
+        gt_attrs={"object_state": "target cup xyz + distractor cup xyz per frame, metres"},
     )
 
 

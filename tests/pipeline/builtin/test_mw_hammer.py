@@ -106,3 +106,26 @@ def test_make_env_rolls_out_the_expert():
         assert terminated and info["is_success"]
     finally:
         env.close()
+
+
+def test_training_frames_are_bit_identical_to_the_simulator_renders(hammer_ds):
+    """Frames are stored losslessly: what a policy trains on is what the simulator renders at rollout."""
+    from pipeline.sources import make_source
+
+    marker = json.loads((hammer_ds / MARKER).read_text())
+    assert marker["frame_format"] == "png"
+    src = make_source("lerobot", {"root": str(hammer_ds)})
+    index = src.scan()
+    stored = src.read(0, int(index.episode_bounds()[1][0]))
+    sim = mw_hammer.Simulator()
+    try:
+        attempt = 0
+        while not (item := mw_hammer.rollout(sim, 0, attempt)).success:  # dataset episode 0
+            attempt += 1
+    finally:
+        sim.close()
+    assert stored["image"].shape == item.images.shape
+    assert np.array_equal(stored["image"], item.images)
+    assert np.array_equal(stored["action"], item.actions)
+    gt = zarr.open_group(str(hammer_ds / GT_STORE), mode="r")
+    assert np.array_equal(gt["object_state"][: len(item.images)], item.extra["object_state"])

@@ -106,3 +106,21 @@ def test_dataset_with_another_ground_truth_convention_is_refused_then_regenerate
     assert writer.read_marker(root)["gt_names"] == {"1": "square"}  # untouched
     writer.build(root, old, _item, 3, progress=False, force=True)
     assert writer.read_marker(root)["gt_names"] == {"1": "square", "2": "table"}
+
+
+def test_dataset_with_video_frames_is_refused_then_regenerated(tmp_path):
+    """A dataset written before frames were lossless (no frame_format in the marker) is not reused."""
+    import json
+
+    root = tmp_path / "ds"
+    writer.build(root, _spec(), _item, 3, progress=False)
+    marker = writer.read_marker(root)
+    assert marker["frame_format"] == "png"
+    del marker["frame_format"]
+    (root / writer.MARKER).write_text(json.dumps(marker))
+    with pytest.raises(writer.DatasetExistsError, match="lossy video"):
+        writer.build(root, _spec(), _item, 3, progress=False)
+    assert "frame_format" not in writer.read_marker(root)  # untouched
+    writer.build(root, _spec(), _item, 3, progress=False, force=True)
+    assert writer.read_marker(root)["frame_format"] == "png"
+    assert not (root / "images").exists()
