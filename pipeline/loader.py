@@ -50,6 +50,7 @@ from schemas import SPECS
 
 FEATURE_SETS: dict[str, str] = {
     "soft": "bind/vector",
+    "soft_geom": "bind/vector_geom",
     "flat_cls": "flat_cls/vector",
     "flat_pool": "flat_pool/vector",
 }

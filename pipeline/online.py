@@ -12,12 +12,14 @@ store's own values (up to the float rounding of a different batch size in
 ``attend``; see docs/eval.md).
 
 Stages the feature set does not depend on are not run (odin, maskcut for
-``soft``). ``skip`` leaves further stages out as if disabled: their arrays are
+``soft``), and neither is the attention rollout when nothing needed reads it
+(``flat_cls``, ``flat_pool``). ``skip`` leaves further stages out as if disabled: their arrays are
 absent and downstream ``optional_reads`` are missing, exactly as the runner
-does. ``skip=("refine",)`` is how eval-bc runs ``soft``: describe uses the CRF
-masks only for slot geometry, so ``bind/vector`` does not change (the tests
-check this), and the dense CRF is the costliest per-frame step after the
-backbone.
+does. ``skip=("refine",)`` is how eval-bc runs ``soft`` and ``soft_geom``: describe
+uses the CRF masks only for its own slot geometry, which neither vector reads
+(``soft_geom``'s geometry is on the patch grid), so the vectors do not change
+(the tests check this), and the dense CRF is the costliest per-frame step after
+the backbone.
 """
 
 from __future__ import annotations
@@ -31,19 +33,13 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, fingerprint_params, override
+from pipeline.loader import FEATURE_SETS
 from pipeline.registry import all_stages
 from pipeline.runner import is_enabled
 from pipeline.stage import Stage
 from pipeline.store import Store, open_root
 from pipeline.tasks import SOURCE_PREFIX, read_fit_state
 from schemas import SPECS
-
-# Feature sets a policy can be trained on: name -> store array (one vector per frame).
-FEATURE_SETS: dict[str, str] = {
-    "soft": "bind/vector",
-    "flat_cls": "flat_cls/vector",
-    "flat_pool": "flat_pool/vector",
-}
 
 
 def feature_array(feature_set: str) -> str:
@@ -167,6 +163,7 @@ class OnlineFeatures:
             )
         self.stages = self._needed(target, by_name, active)
         self._check_published()
+        self.config = _without_unread_rollout(self.config, self.stages)
         self.state = {s.name: read_fit_state(str(self.store_path), s.name) for s in self.stages if s.fit}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
@@ -269,6 +266,17 @@ class OnlineFeatures:
         if state is not None:
             src["state"] = np.asarray(state, np.float32).reshape(1, -1)
         return self.vectors(np.asarray(image)[None], **src)[0]
+
+
+def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
+    """Skip the attention rollout when no needed stage reads it (flat feature sets): it changes no
+    other attend array and costs about a quarter of attend's time per frame."""
+    reads = {r for s in stages for r in (*s.reads, *s.optional_reads)}
+    if "attend/rollout" in reads or "attend" not in config.stage_params:
+        return config
+    params = dict(config.stage_params)
+    params["attend"] = dataclasses.replace(params["attend"], rollout_dtype="none")
+    return dataclasses.replace(config, stage_params=params)
 
 
 def _jsonable(obj: Any) -> Any:

@@ -11,6 +11,14 @@ no match is zero-filled with present=False. As in the paper there is no
 distance limit by default, so when an object is missing a distractor may take
 its place; `max_distance` > 0 rejects matches farther than that.
 
+A second vector, ``bind/vector_geom`` (feature set ``soft_geom``), is what a
+policy can use more easily: per bound slot, the slot feature, a presence flag
+and the object's geometry on the patch grid (centroid, area, box; from
+``cluster/labels``, so it needs no CRF). A missing slot is filled with the
+reference object's mean feature and mean geometry, with presence 0, so an
+object that drops out for a frame moves the input by one flag instead of
+jumping to zero (a DINOv2 slot's norm is in the tens).
+
 k*: the `k_star` parameter, or (0, the default) the most common non-zero object
 count over the reference demo's frames, ties broken towards more objects. The
 running means start from the first reference frame holding at least k* objects
@@ -27,6 +35,10 @@ from scipy.spatial.distance import cdist
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, FitContext, Stage, param
+from stages.describe import geometry, slot_label_ids
+
+# per bound slot in bind/vector_geom: feature (D), then these
+GEOMETRY = ("present", "centroid_row", "centroid_col", "area", "box_r0", "box_c0", "box_r1", "box_c1")
 
 
 @dataclass(frozen=True)
@@ -98,10 +110,21 @@ def _k_star(params: BindParams, counts: np.ndarray, episode: str) -> int:
     return int(values[freq == freq.max()].max())
 
 
+def patch_geometry(labels: np.ndarray, n_slots: int) -> np.ndarray:
+    """(F, K, 7) centroid, area and box on the patch grid of each describe slot (zero when unused)."""
+    out = np.zeros((len(labels), n_slots, len(GEOMETRY) - 1), np.float32)
+    for i, label_map in enumerate(labels):
+        ids = slot_label_ids(label_map, n_slots)
+        centroid, area, bbox = geometry(label_map, ids)
+        out[i, : len(ids)] = np.concatenate([centroid, area[:, None], bbox], axis=1)
+    return out
+
+
 def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
     slots = inputs["describe/slots"].astype(np.float32)
     valid = inputs["describe/valid"].astype(bool)
     area = inputs["describe/area"]
+    geom = patch_geometry(inputs["cluster/labels"], slots.shape[1]).astype(np.float64)
     episodes = np.unique(inputs["frames/episode_index"])
     episode = ",".join(str(e) for e in episodes)
     counts = valid.sum(axis=1)
@@ -110,23 +133,26 @@ def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
     first = np.nonzero(valid[start])[0]
     first = np.sort(first[np.argsort(-area[start, first], kind="stable")[:k]])
     mean = slots[start, first].astype(np.float64)
+    mean_geom = geom[start, first].copy()
     n = np.ones(k, np.int64)
     for t in range(len(slots)):
         if t == start:
             continue
-        x = slots[t, valid[t]].astype(np.float64)
-        r, c = _match(mean, x)
+        idx = np.nonzero(valid[t])[0]
+        r, c = _match(mean, slots[t, idx].astype(np.float64))
         n[r] += 1
-        mean[r] += (x[c] - mean[r]) / n[r, None]
+        mean[r] += (slots[t, idx[c]] - mean[r]) / n[r, None]
+        mean_geom[r] += (geom[t, idx[c]] - mean_geom[r]) / n[r, None]
     return {
         "reference": mean.astype(np.float32),
+        "reference_geometry": mean_geom.astype(np.float32),
         "matched_frames": n,
         "episode": episodes.astype(np.int64),
     }
 
 
 def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    if "reference" not in state:
+    if "reference" not in state or "reference_geometry" not in state:
         raise ValueError("bind: no fitted reference slots in the state; run bind's fit first")
     reference = np.asarray(state["reference"], np.float32)
     slots = inputs["describe/slots"]
@@ -142,23 +168,32 @@ def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.n
         r, c = _match(reference, slots[i, idx].astype(np.float32), params.max_distance)
         assignment[i, r] = idx[c]
         bound[i, r] = slots[i, idx[c]]
+    present = assignment >= 0
+    geom = patch_geometry(inputs["cluster/labels"], slots.shape[1])
+    rows = np.arange(f)[:, None]
+    bound_geom = np.where(
+        present[..., None], geom[rows, np.maximum(assignment, 0)], state["reference_geometry"]
+    )
+    filled = np.where(present[..., None], bound, reference)
+    with_geom = np.concatenate([filled, present[..., None].astype(np.float32), bound_geom], axis=2)
     return {
         "bind/slots": bound,
         "bind/vector": bound.reshape(f, k * d),
+        "bind/vector_geom": with_geom.reshape(f, -1).astype(np.float32),
         "bind/assignment": assignment,
-        "bind/present": assignment >= 0,
+        "bind/present": present,
     }
 
 
 STAGE = Stage(
     name="bind",
     params=BindParams,
-    reads=("describe/slots", "describe/valid"),
-    writes=("bind/slots", "bind/vector", "bind/assignment", "bind/present"),
+    reads=("describe/slots", "describe/valid", "cluster/labels"),
+    writes=("bind/slots", "bind/vector", "bind/vector_geom", "bind/assignment", "bind/present"),
     compute=compute,
-    version="1",
+    version="2",
     fit=fit,
-    fit_reads=("describe/slots", "describe/valid", "describe/area", "frames/episode_index"),
+    fit_reads=("describe/slots", "describe/valid", "describe/area", "cluster/labels", "frames/episode_index"),
     select_fit_frames=select_fit_frames,
     doc="Hungarian binding of slots to a reference demo's mean slots; fixed k*·D vector",
 )

@@ -30,7 +30,7 @@ class DescribeParams:
             raise ConfigError(f"describe.max_slots must be >= 1, got {self.max_slots}")
 
 
-def _geometry(label_map: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, ...]:
+def geometry(label_map: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, ...]:
     """Centroid (row, col), area fraction and bbox (r0, c0, r1, c1) in [0, 1] of each id in a label map.
 
     Pixel (or patch) i spans [i, i+1) in grid units, so the centroid uses cell
@@ -50,6 +50,15 @@ def _geometry(label_map: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, ...]:
         area[s] = rows.size / (h * w)
         bbox[s] = (rows.min() / h, cols.min() / w, (rows.max() + 1) / h, (cols.max() + 1) / w)
     return centroid, area, bbox
+
+
+def slot_label_ids(label_map: np.ndarray, k: int) -> np.ndarray:
+    """The cluster ids that get a slot, in slot order: all objects, or the K largest, in label order."""
+    flat = label_map.reshape(-1).astype(np.int64)
+    ids, counts = np.unique(flat[flat > 0], return_counts=True)
+    if ids.size > k:
+        ids = np.sort(ids[np.argsort(-counts, kind="stable")[:k]])
+    return ids
 
 
 def _check(inputs: Arrays) -> None:
@@ -87,19 +96,17 @@ def compute(params: DescribeParams, inputs: Arrays, state: Arrays) -> dict[str, 
     }
     for i in range(f):
         flat = labels[i].reshape(-1).astype(np.int64)
-        ids, counts = np.unique(flat[flat > 0], return_counts=True)
+        ids = slot_label_ids(labels[i], k)
         if ids.size == 0:
             continue
-        if ids.size > k:  # keep the K largest, still in label order
-            ids = np.sort(ids[np.argsort(-counts, kind="stable")[:k]])
         n = ids.size
         x = feats[i].astype(np.float32)
         for s, j in enumerate(ids):
             out["describe/slots"][i, s] = x[flat == j].mean(axis=0)
         out["describe/valid"][i, :n] = True
-        geom = _geometry(labels[i], ids)
+        geom = geometry(labels[i], ids)
         if masks is not None:  # pixel geometry where the CRF kept the object
-            pix = _geometry(masks[i], ids)
+            pix = geometry(masks[i], ids)
             kept = pix[1] > 0
             geom = tuple(np.where(kept.reshape(-1, *([1] * (g.ndim - 1))), p, g) for p, g in zip(pix, geom))
         out["describe/centroid"][i, :n], out["describe/area"][i, :n], out["describe/bbox"][i, :n] = geom

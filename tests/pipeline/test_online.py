@@ -15,9 +15,11 @@ from pipeline.runner import run
 
 pytestmark = pytest.mark.integration
 
-# attend.batch_size=1: the store's backbone passes are then the same single-frame passes as online,
-# so values are bit-identical (a larger batch changes float rounding; docs/eval.md).
-SETS = ["ingest.size=112", "run.chunk_frames=4", "attend.batch_size=1"]
+# The store's backbone runs its 6 frames as one batch (attend.batch_size 16, chunks of 6); online
+# runs them one at a time or in other batches, and the values must still be bit-identical. At the
+# default 224 px the CPU kernels give every frame the same result in any batch; at 112 px some
+# float16 roundings differ between batch sizes (docs/eval.md).
+SETS = ["run.chunk_frames=6"]
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +36,14 @@ def shapes_store(tmp_path_factory):
 
 
 @pytest.mark.parametrize(
-    ("feature_set", "skip"), [("soft", ()), ("soft", ("refine",)), ("flat_cls", ()), ("flat_pool", ())]
+    ("feature_set", "skip"),
+    [
+        ("soft", ()),
+        ("soft", ("refine",)),
+        ("soft_geom", ("refine",)),
+        ("flat_cls", ()),
+        ("flat_pool", ()),
+    ],
 )
 def test_online_equals_store(shapes_store, feature_set, skip):
     store, source = shapes_store
@@ -58,6 +67,29 @@ def test_online_equals_store(shapes_store, feature_set, skip):
         assert np.abs(got).sum() > 0  # slots were found, not all zero-filled
 
 
+@pytest.mark.parametrize("batch", [2, 4, 6])
+@pytest.mark.parametrize("feature_set", ["soft_geom", "flat_pool"])
+def test_online_equals_store_whatever_the_batch_size(shapes_store, feature_set, batch):
+    """eval-bc batches frames of several environments; the vectors must not depend on the batch."""
+    store, source = shapes_store
+    raw = source.read(0, 6)
+    online = OnlineFeatures(store, feature_set, skip=("refine",) if feature_set == "soft_geom" else ())
+    got = np.concatenate(
+        [
+            online.vectors(raw["image"][i : i + batch], state=raw["state"][i : i + batch])
+            for i in range(0, 6, batch)
+        ]
+    )
+    stored = zarr.open_group(str(store), mode="r")[feature_array(feature_set)][...]
+    np.testing.assert_array_equal(got, stored)
+
+
+def test_flat_sets_skip_the_rollout(shapes_store):
+    store, _ = shapes_store
+    assert OnlineFeatures(store, "flat_cls").config.params("attend").rollout_dtype == "none"
+    assert OnlineFeatures(store, "soft").config.params("attend").rollout_dtype != "none"
+
+
 def test_only_needed_stages_run_and_fit_state_is_the_stores(shapes_store):
     store, _ = shapes_store
     online = OnlineFeatures(store, "soft", skip=("refine",))
@@ -71,8 +103,8 @@ def test_only_needed_stages_run_and_fit_state_is_the_stores(shapes_store):
 def test_config_rebuilt_from_store(shapes_store):
     store, _ = shapes_store
     config = config_from_store(store)
-    assert config.params("ingest").size == 112
-    assert config.params("attend").batch_size == 1
+    assert config.params("ingest").size == 224
+    assert config.run.chunk_frames == 6
     assert isinstance(config.params("background").heads, tuple)
     assert config.dataset.name == "tiny_shapes"
 

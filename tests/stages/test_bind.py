@@ -5,7 +5,7 @@ from pipeline.stage import FitContext
 from schemas.specs import spec
 from stages.bind import STAGE, BindParams, compute, fit, select_fit_frames
 
-D, K = 16, 5
+D, K, GRID = 16, 5, 8
 
 
 def _objects(n: int, seed: int = 0) -> np.ndarray:
@@ -22,6 +22,7 @@ def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, dis
     slots = np.zeros((n_frames, K, D), np.float32)
     valid = np.zeros((n_frames, K), bool)
     ident = np.full((n_frames, K), -1)
+    labels = np.zeros((n_frames, GRID, GRID), np.int8)  # object j fills row j, columns 0..j; distractor row 7
     for t in range(n_frames):
         ids = [j for j in range(len(protos)) if rng.random() >= drop]
         if distractor:
@@ -33,11 +34,16 @@ def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, dis
             slots[t, s] = base + rng.normal(scale=0.1, size=D)
             valid[t, s] = True
             ident[t, s] = j
+            if j >= 0:
+                labels[t, j, : j + 1] = s + 1
+            else:
+                labels[t, GRID - 1, :] = s + 1
     area = valid.astype(np.float32) / K
     inputs = {
         "describe/slots": slots,
         "describe/valid": valid,
         "describe/area": area,
+        "cluster/labels": labels,
         "frames/episode_index": np.full(n_frames, 7, np.int64),
     }
     return inputs, ident
@@ -117,10 +123,16 @@ def test_max_distance_keeps_a_distractor_out_of_a_missing_slot():
 def test_empty_frame_binds_nothing():
     protos = _objects(2)
     state = fit(BindParams(), _frames(protos, 5, seed=4)[0])
-    inputs = {"describe/slots": np.zeros((1, K, D), np.float32), "describe/valid": np.zeros((1, K), bool)}
+    inputs = {
+        "describe/slots": np.zeros((1, K, D), np.float32),
+        "describe/valid": np.zeros((1, K), bool),
+        "cluster/labels": np.zeros((1, GRID, GRID), np.int8),
+    }
     out = compute(BindParams(), inputs, state)
     assert not out["bind/present"].any()
     assert np.all(out["bind/vector"] == 0)
+    k = len(state["reference"])
+    np.testing.assert_array_equal(out["bind/vector_geom"].reshape(k, D + 8)[:, :D], state["reference"])
 
 
 def test_explicit_k_star_and_errors():
@@ -155,3 +167,30 @@ def test_stage_declaration():
     assert STAGE.fit is fit and STAGE.select_fit_frames is select_fit_frames
     for name in STAGE.writes:
         assert spec(name).stage == "bind"
+
+
+def test_geometry_vector_has_presence_patch_geometry_and_fills_missing_with_the_reference():
+    protos = _objects(3)
+    inputs, _ = _frames(protos, 20, seed=1)
+    state = fit(BindParams(), inputs)
+    test, ident = _frames(protos, 30, seed=4, drop=0.3)
+    out = compute(BindParams(), test, state)
+    k = state["reference"].shape[0]
+    v = out["bind/vector_geom"].reshape(30, k, D + 8)
+    present = out["bind/present"]
+    assert (~present).any() and present.any()
+    np.testing.assert_array_equal(v[..., D], present.astype(np.float32))
+    # present: the frame's own slot and its patch-grid geometry (object j: row j, columns 0..j)
+    for t, b in zip(*np.nonzero(present)):
+        j = ident[t, out["bind/assignment"][t, b]]
+        np.testing.assert_array_equal(v[t, b, :D], test["describe/slots"][t, out["bind/assignment"][t, b]])
+        cy, cx, area = v[t, b, D + 1 : D + 4]
+        assert cy == pytest.approx((j + 0.5) / GRID) and cx == pytest.approx((j + 1) / 2 / GRID)
+        assert area == pytest.approx((j + 1) / GRID**2)
+    # missing: the reference slot and the reference's mean geometry, not zeros
+    t, b = np.argwhere(~present)[0]
+    np.testing.assert_array_equal(v[t, b, :D], state["reference"][b])
+    np.testing.assert_array_equal(v[t, b, D + 1 :], state["reference_geometry"][b])
+    assert np.abs(v[t, b, :D]).sum() > 0
+    # the paper's vector stays zero-filled
+    assert np.all(out["bind/slots"][t, b] == 0)
