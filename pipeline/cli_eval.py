@@ -28,19 +28,32 @@ def _seg(args: argparse.Namespace) -> int:
 
 
 def _bc(args: argparse.Namespace) -> int:
-    from pipeline.eval_bc import TrainSettings, eval_bc
+    import dataclasses
 
+    from pipeline.eval_bc import Protocol, eval_bc
+
+    base = Protocol.quick() if args.quick else Protocol()
+    given = {
+        "demos": args.demos,
+        "seeds": args.seeds,
+        "screen": args.screen,
+        "fresh": args.fresh,
+        "horizon": args.horizon,
+        "envs": args.envs,
+    }
+    protocol = dataclasses.replace(
+        base, with_state=not args.no_state, **{k: v for k, v in given.items() if v is not None}
+    )
+    train = {"steps": args.train_steps, "checkpoints": args.checkpoints}
+    train = {k: v for k, v in train.items() if v is not None}
+    if train:
+        protocol = dataclasses.replace(protocol, train=dataclasses.replace(protocol.train, **train))
     eval_bc(
         args.dataset,
         store=Path(args.store) if args.store else None,
-        demos=args.demos,
-        episodes=args.episodes,
-        seeds=args.seeds,
+        protocol=protocol,
         feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
-        curve=_ints(args.curve),
-        max_steps=args.max_steps,
-        with_state=args.with_state,
-        train=TrainSettings(steps=args.train_steps),
+        calibration=not args.no_calibration,
         overrides=args.set,
         out_dir=Path(args.out) if args.out else None,
         progress=not args.no_progress,
@@ -103,14 +116,24 @@ def add_parser(subparsers) -> None:
     b = subparsers.add_parser("eval-bc", help="behaviour-cloning success in the simulator per feature set")
     b.add_argument("--dataset", default="mw_hammer", help="mw_hammer, mw_hammer_mcap or sim_pickupcup")
     b.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
-    b.add_argument("--demos", type=int, default=10, help="training demonstrations (default 10)")
-    b.add_argument("--episodes", type=int, default=50, help="rollout episodes per seed (default 50)")
-    b.add_argument("--seeds", type=int, default=3, help="seeds (demo draw, policy init, scenes; default 3)")
-    b.add_argument("--feature-sets", default="soft,flat_cls,flat_pool", help="comma-separated")
-    b.add_argument("--curve", default="", help="also these demo counts for the plot, e.g. 1,5,10")
-    b.add_argument("--max-steps", type=int, help="episode step limit (default 1.5 x the longest demo)")
-    b.add_argument("--with-state", action="store_true", help="append proprioceptive state to the input")
-    b.add_argument("--train-steps", type=int, default=2000, help="gradient steps per policy (default 2000)")
+    b.add_argument(
+        "--demos", type=int, help="training demonstrations (default: mw_hammer 10, sim_pickupcup 100)"
+    )
+    b.add_argument("--seeds", type=int, help="seeds: demo draw, policy init, scenes (default 3; --quick 1)")
+    b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 5; --quick 3)")
+    b.add_argument(
+        "--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 20; --quick 10)"
+    )
+    b.add_argument(
+        "--horizon", type=int, help="episode step limit (default 3 x the longest demo, at most 500)"
+    )
+    b.add_argument("--envs", type=int, help="environments stepped in lockstep (default 8)")
+    b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
+    b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 4; --quick 2)")
+    b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
+    b.add_argument("--no-calibration", action="store_true", help="leave out the blind and oracle rows")
+    b.add_argument("--no-state", action="store_true", help="feature only, no proprioception (paper eq. 2)")
+    b.add_argument("--quick", action="store_true", help="one seed, fewer steps and scenes: under 20 min")
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     b.add_argument("--out", help="output folder (default data/eval/<dataset>)")
     b.add_argument("--no-progress", action="store_true")

@@ -1,31 +1,35 @@
-"""`soft eval-bc`: behaviour cloning on a feature set, rolled out in the simulator (paper Table II).
+"""`soft eval-bc`: behaviour cloning per feature set, rolled out in the simulator (paper Table II).
 
-For each seed and feature set (``soft`` = bind/vector, ``flat_cls``,
-``flat_pool``): an MLP policy ``a = g_phi(feature)`` (paper eq. 2; with
-``with_state`` the proprioceptive state is appended, as R3M/LIV evaluations do)
-is trained with squared-error loss on `demos` demonstrations of the store
-(a seeded draw of episodes), then rolled out for `episodes` episodes in the
-same simulator the dataset was generated with. Every step's observation goes
-through `pipeline.online.OnlineFeatures`: the stage code of the runner, one
-frame at a time, with the store's configuration and fit state (background
-reference keys, bind reference slots); ``soft`` leaves out the CRF (refine),
-which ``bind/vector`` does not depend on.
+The protocol follows R3M's evaluation, which the paper follows, where it matters
+(docs/eval.md says what differs and why):
 
-Evaluation scenes never repeat the demonstrations': mw_hammer episode e of seed
-s draws the hammer with ``rng((1000 + s, e))`` (the dataset used ``rng((seed, e))``
-with seed 0), sim_pickupcup likewise with ``SeedSequence((1000 + s, e))``.
+- input: the feature vector plus the proprioceptive state (``--no-state``: the
+  feature alone, the paper's eq. 2);
+- policy: BatchNorm on the input, MLP 256-256, Adam lr 1e-3, batch 32, 20k
+  steps, checkpoints at evenly spaced steps (`pipeline.bc_policy`);
+- per seed (demo draw, policy init, scenes): every checkpoint runs on the same
+  `screen` scenes; the best one (ties: the later) then runs on `fresh` scenes it
+  has never seen. The table reports both: best-of-checkpoints, comparable with
+  R3M and the paper, which report the best of their evaluations, and biased
+  upwards by the choice; and the fresh-scene rate, which is not;
+- 95% intervals: Wilson on the successes pooled over seeds; the per-seed rates
+  are listed beside them;
+- calibration rows: ``blind`` (state only) and ``oracle`` (state + the
+  simulator's object state). An oracle that fails means a broken harness, not
+  a weak representation; the table says so.
 
-Success rate per seed = successes / episodes; the table gives the mean over
-seeds with its standard error (std over seeds / sqrt(seeds); with one seed the
-binomial standard error sqrt(p(1-p)/episodes)). ``curve`` adds success vs the
-number of demonstrations (e.g. 1, 5, 10). Outputs under data/eval/<dataset>/:
-bc.csv (one row per feature set, demos, seed), bc.png.
+Rollouts step `envs` environments in lockstep and batch the backbone across them
+(`pipeline.bc_rollout`). Image feature sets go through `pipeline.online`, the
+runner's stage code with the store's fit state; soft sets skip the CRF, flat
+sets skip the rollout too. Outputs under data/eval/<dataset>/: bc.csv (one row
+per feature set and seed), bc_episodes.csv (every episode, with its steps),
+bc.png.
 """
 
 from __future__ import annotations
 
 import csv
-import math
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -33,350 +37,411 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from pipeline.config import ConfigError, DatasetEntry
+from pipeline.bc_policy import Checkpoint, TrainSettings, train_policy
+from pipeline.bc_rollout import (
+    FRESH_BASE,
+    SCREEN_BASE,
+    Featurizer,
+    Job,
+    Outcome,
+    RolloutEnv,
+    Scene,
+    run_lockstep,
+    simulator_for,
+    supported_datasets,
+)
+from pipeline.config import ConfigError
 from pipeline.eval_common import up_to_date_store
+from pipeline.intervals import wilson
 from pipeline.tables import aligned
 
-EVAL_SEED_BASE = 1000
-DEFAULT_SETS = ("soft", "flat_cls", "flat_pool")
+__all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_datasets", "train_policy"]
+
+DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
+CALIBRATION_SETS = ("blind", "oracle")
 EVAL_DIR = Path("data/eval")
-# generator of a built-in dataset -> the simulator its demonstrations came from
-ROLLOUT_GENERATORS = {
-    "mw_hammer": "mw_hammer",
-    "mw_hammer_mcap": "mw_hammer",
-    "sim_pickupcup": "sim_pickupcup",
-}
 # feature set -> stages the online computation leaves out (they do not change that feature set)
-ONLINE_SKIP = {"soft": ("refine",)}
+ONLINE_SKIP = {"soft": ("refine",), "soft_geom": ("refine",)}
+DEFAULT_DEMOS = {"mw_hammer": 10, "sim_pickupcup": 100}  # the paper's Table II settings
+HORIZON_CAP = 500  # R3M's horizon
+HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped
 
 
-# --- simulators ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Protocol:
+    demos: int | None = None  # None: DEFAULT_DEMOS of the simulator
+    seeds: int = 3
+    screen: int = 5  # scenes per checkpoint, shared by checkpoints and feature sets
+    fresh: int = 20  # scenes for the chosen checkpoint
+    horizon: int | None = None  # None: HORIZON_FACTOR x the longest demo, at most HORIZON_CAP
+    envs: int = 8  # environments stepped in lockstep
+    with_state: bool = True
+    train: TrainSettings = field(default_factory=TrainSettings)
 
+    @classmethod
+    def quick(cls, **kw: Any) -> Protocol:
+        """One seed, two checkpoints of 5k steps, 3 + 10 scenes: a check in under 20 minutes."""
+        base = cls(seeds=1, screen=3, fresh=10, train=TrainSettings(steps=5000, checkpoints=2))
+        return dataclasses.replace(base, **kw)
 
-def supported_datasets() -> list[str]:
-    """Registry names whose simulator eval-bc can roll out."""
-    from pipeline.config import known_datasets, load_dataset
-
-    out = []
-    for name in known_datasets():
-        try:
-            entry = load_dataset(name)
-        except ConfigError:
-            continue
-        if entry.kind == "builtin" and entry.settings.get("generator") in ROLLOUT_GENERATORS:
-            out.append(name)
-    return sorted(out)
-
-
-def simulator_for(entry: DatasetEntry) -> str:
-    """The simulator of a dataset entry; ConfigError naming the datasets that have one."""
-    gen = entry.settings.get("generator") if entry.kind == "builtin" else None
-    if gen not in ROLLOUT_GENERATORS:
-        raise ConfigError(
-            f"eval-bc: dataset {entry.name!r} ({entry.kind}) has no simulator to roll a policy out in; "
-            f"datasets that support it: {', '.join(supported_datasets())}"
-        )
-    return ROLLOUT_GENERATORS[gen]
-
-
-class RolloutEnv:
-    """One simulator, reset to evaluation scene (seed, episode); observations as in the dataset."""
-
-    def __init__(self, simulator: str, seed: int, max_steps: int):
-        self.simulator, self.seed = simulator, seed
-        if simulator == "mw_hammer":
-            from pipeline.builtin.mw_hammer import HammerImageEnv
-
-            self.env: Any = HammerImageEnv(seed=EVAL_SEED_BASE + seed, max_steps=max_steps)
-        else:
-            from pipeline.builtin.sim_pickupcup import PickupCupEnv
-
-            self.env = PickupCupEnv(max_steps=max_steps)
-
-    def reset(self, episode: int) -> dict[str, np.ndarray]:
-        if self.simulator == "mw_hammer":
-            from pipeline.builtin.mw_hammer import episode_rng
-
-            obs = self.env.sim.reset(episode_rng(EVAL_SEED_BASE + self.seed, episode))
-            self.env._t = 0
-            return self.env._obs(obs)
-        s = int(np.random.SeedSequence((EVAL_SEED_BASE + self.seed, episode)).generate_state(1)[0])
-        obs, _ = self.env.reset(seed=s)
-        return obs
-
-    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
-        obs, _, terminated, truncated, info = self.env.step(np.clip(action, -1, 1).astype(np.float32))
-        return obs, bool(info.get("is_success", terminated)), bool(terminated or truncated)
-
-    def close(self) -> None:
-        self.env.close()
-
-
-# --- policy -------------------------------------------------------------------------------------
-
-
-@dataclass
-class TrainSettings:
-    hidden: tuple[int, ...] = (256, 256)
-    steps: int = 2000
-    batch_size: int = 64
-    lr: float = 1e-3
-    weight_decay: float = 1e-4
-
-
-class Policy(torch.nn.Module):
-    """g_phi: standardised input -> MLP -> action (the action scale is learned as is: [-1, 1])."""
-
-    def __init__(self, mean: np.ndarray, std: np.ndarray, action_dim: int, hidden: Sequence[int]):
-        super().__init__()
-        self.register_buffer("mean", torch.as_tensor(mean, dtype=torch.float32))
-        self.register_buffer("std", torch.as_tensor(std, dtype=torch.float32))
-        layers: list[torch.nn.Module] = []
-        width = len(mean)
-        for h in hidden:
-            layers += [torch.nn.Linear(width, h), torch.nn.ReLU()]
-            width = h
-        layers.append(torch.nn.Linear(width, action_dim))
-        self.net = torch.nn.Sequential(*layers)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x - self.mean) / self.std)
-
-    @torch.no_grad()
-    def act(self, x: np.ndarray) -> np.ndarray:
-        return self(torch.as_tensor(x, dtype=torch.float32)[None])[0].numpy()
-
-
-def train_policy(x: np.ndarray, y: np.ndarray, seed: int, settings: TrainSettings) -> tuple[Policy, float]:
-    """Fit g_phi on (x, y) with squared error; returns the policy and its final training loss."""
-    torch.manual_seed(seed)
-    rng = np.random.default_rng(seed)
-    x = np.asarray(x, np.float32)
-    y = np.asarray(y, np.float32)
-    std = x.std(axis=0)
-    policy = Policy(x.mean(axis=0), np.where(std > 1e-6, std, 1.0), y.shape[1], settings.hidden)
-    opt = torch.optim.AdamW(policy.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
-    loss = torch.zeros(())
-    # One thread for this tiny MLP: intra-op threads spin-wait between its small kernels, which on a
-    # busy machine made a 2000-step fit take minutes instead of seconds. Restored afterwards.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        for _ in range(settings.steps):
-            idx = torch.from_numpy(rng.integers(0, len(x), size=min(settings.batch_size, len(x))))
-            loss = torch.nn.functional.mse_loss(policy(xt[idx]), yt[idx])
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-    finally:
-        torch.set_num_threads(threads)
-    policy.eval()
-    return policy, float(loss.detach())
-
-
-# --- evaluation ---------------------------------------------------------------------------------
+    def check(self) -> None:
+        if min(self.seeds, self.screen, self.fresh, self.envs) < 1 or (
+            self.demos is not None and self.demos < 1
+        ):
+            raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
+        if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
+            raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
 
 
 @dataclass
 class SeedResult:
     feature_set: str
-    demos: int
     seed: int
-    successes: int
-    episodes: int
-    mean_steps: float
-    train_loss: float
+    checkpoint_steps: list[int]
+    screen_successes: list[int]  # per checkpoint, on the same `screen` scenes
+    screen_episodes: int
+    chosen_step: int
+    fresh_successes: int
+    fresh_episodes: int
+    success_steps: list[int]  # steps to success of the fresh successes
+    train_loss: float  # of the chosen checkpoint
     seconds_per_step: float
 
     @property
-    def rate(self) -> float:
-        return self.successes / self.episodes
+    def best_screen(self) -> int:
+        return max(self.screen_successes)
+
+    @property
+    def fresh_rate(self) -> float:
+        return self.fresh_successes / self.fresh_episodes
 
 
 @dataclass
 class BCReport:
     dataset: str
     store: Path
+    protocol: Protocol
     demos: int
-    episodes: int
-    seeds: int
-    max_steps: int
-    with_state: bool
+    horizon: int
     results: list[SeedResult] = field(default_factory=list)
     seconds: float = 0.0
     seconds_pipeline: float = 0.0
-
-    def summary(self, feature_set: str, demos: int) -> tuple[float, float]:
-        """(mean success rate over seeds, standard error) in percent."""
-        rs = [r for r in self.results if r.feature_set == feature_set and r.demos == demos]
-        rates = np.array([r.rate for r in rs])
-        if rates.size == 0:
-            return float("nan"), float("nan")
-        if rates.size > 1:
-            se = rates.std(ddof=1) / math.sqrt(rates.size)
-        else:
-            p = rates[0]
-            se = math.sqrt(p * (1 - p) / rs[0].episodes)
-        return 100 * float(rates.mean()), 100 * float(se)
+    seconds_train: float = 0.0
 
     def feature_sets(self) -> list[str]:
         return list(dict.fromkeys(r.feature_set for r in self.results))
 
-    def demo_counts(self) -> list[int]:
-        return sorted({r.demos for r in self.results})
+    def of(self, feature_set: str) -> list[SeedResult]:
+        return [r for r in self.results if r.feature_set == feature_set]
+
+    def fresh(self, feature_set: str) -> tuple[float, float, float]:
+        """(rate, low, high) in percent: pooled fresh successes with the Wilson 95% interval."""
+        rs = self.of(feature_set)
+        k, n = sum(r.fresh_successes for r in rs), sum(r.fresh_episodes for r in rs)
+        lo, hi = wilson(k, n)
+        return 100 * k / max(1, n), 100 * lo, 100 * hi
+
+    def best_of_checkpoints(self, feature_set: str) -> tuple[float, float, float]:
+        rs = self.of(feature_set)
+        k, n = sum(r.best_screen for r in rs), sum(r.screen_episodes for r in rs)
+        lo, hi = wilson(k, n)
+        return 100 * k / max(1, n), 100 * lo, 100 * hi
 
     def table(self) -> str:
-        col = f"{self.dataset}, {self.demos} demos (%)"
-        rows = [("feature set", col, "s/step")]
-        for fs in self.feature_sets():
-            m, se = self.summary(fs, self.demos)
-            sps = np.mean([r.seconds_per_step for r in self.results if r.feature_set == fs])
-            rows.append((fs, f"{m:.1f} ± {se:.1f}", f"{sps:.2f}"))
-        lines = [
-            f"Behaviour cloning success, {self.episodes} episodes x {self.seeds} seed(s), "
-            f"max {self.max_steps} steps, input: feature{' + state' if self.with_state else ''}",
-            *aligned(rows),
+        p = self.protocol
+        rows = [
+            (
+                "feature set",
+                "fresh scenes %",
+                "95% CI",
+                "per seed",
+                "best-of-ckpt %",
+                "chosen step",
+                "steps to success (median, max)",
+                "s/step",
+            )
         ]
-        if len(self.demo_counts()) > 1:
-            for fs in self.feature_sets():
-                pts = ", ".join(f"{n}: {self.summary(fs, n)[0]:.1f}" for n in self.demo_counts())
-                lines.append(f"{fs} success vs demos: {pts}")
-        se_note = "std over seeds / sqrt(seeds)" if self.seeds > 1 else "binomial, one seed"
-        lines.append(f"± = standard error ({se_note})")
-        lines.append(f"wall time: pipeline {self.seconds_pipeline:.1f} s, total {self.seconds:.1f} s")
+        sets = self.feature_sets()
+        for fs in sets:
+            if fs in CALIBRATION_SETS and fs == next(s for s in sets if s in CALIBRATION_SETS):
+                rows.append(("calibration:", "", "", "", "", "", "", ""))
+            rs = self.of(fs)
+            rate, lo, hi = self.fresh(fs)
+            best, _, _ = self.best_of_checkpoints(fs)
+            steps = [s for r in rs for s in r.success_steps]
+            rows.append(
+                (
+                    fs,
+                    f"{rate:.1f}",
+                    f"[{lo:.1f}, {hi:.1f}]",
+                    "/".join(f"{100 * r.fresh_rate:.0f}" for r in rs),
+                    f"{best:.1f}",
+                    "/".join(str(r.chosen_step) for r in rs),
+                    f"{np.median(steps):.0f}, {max(steps)}" if steps else "-",
+                    f"{np.mean([r.seconds_per_step for r in rs]):.3f}",
+                )
+            )
+        seeds = len({r.seed for r in self.results})
+        lines = [
+            f"Behaviour cloning, {self.dataset}: {self.demos} demos, {seeds} seed(s); per seed "
+            f"{len(p.train.checkpoint_steps())} checkpoints x {p.screen} shared scenes, then the best on "
+            f"{p.fresh} fresh scenes; horizon {self.horizon} steps; input: feature"
+            f"{' + state' if p.with_state else ''}",
+            *aligned(rows),
+            "fresh scenes % = successes of the chosen checkpoint on scenes it was not chosen on (unbiased); "
+            "95% CI = Wilson, pooled over seeds;",
+            "best-of-ckpt % = the best checkpoint's rate on the screening scenes (as R3M/the paper report; "
+            "biased upwards by the choice).",
+        ]
+        oracle = self.of("oracle")
+        if oracle and self.fresh("oracle")[0] < 80:
+            lines.append(
+                f"WARNING: the oracle-state policy succeeds only {self.fresh('oracle')[0]:.0f}% of the time: "
+                "the harness (horizon, training, simulator) is broken, these rates say little about the features"
+            )
+        lines.append(
+            f"wall time: pipeline {self.seconds_pipeline:.0f} s, training {self.seconds_train:.0f} s, "
+            f"total {self.seconds:.0f} s"
+        )
         return "\n".join(lines)
 
 
-def _dataset_xy(fs: Any, feature_set: str, episodes: Sequence[int], with_state: bool):
-    eps = {e.index: e for e in fs.episodes(feature_set, state=with_state)}
-    x, y = [], []
-    for i in episodes:
-        e = eps[i]
-        feats = e.features.astype(np.float32).reshape(len(e.features), -1)
-        x.append(np.concatenate([feats, e.state.astype(np.float32)], 1) if with_state else feats)
-        y.append(e.action.astype(np.float32))
-    return np.concatenate(x), np.concatenate(y)
+# --- training data ------------------------------------------------------------------------------
 
 
-def rollout_episode(
-    policy: Policy, online: Any, env: RolloutEnv, episode: int, with_state: bool
-) -> tuple[bool, int, float]:
-    """One episode; (success, steps, seconds per step incl. render, online features and policy)."""
-    obs = env.reset(episode)
-    t, done, ok = 0, False, False
+def object_states(config: Any, n_frames: int, episode_index: np.ndarray) -> np.ndarray:
+    """Per store frame, the simulator's object state from the dataset's GT sidecar (oracle input)."""
+    import zarr
+
+    from pipeline.builtin.writer import GT_STORE
+
+    root = config.dataset.settings.get("root")
+    path = Path(str(root)) / GT_STORE
+    try:
+        g = zarr.open_group(str(path), mode="r")
+        arr, eps = g["object_state"][...], g["episode_index"][...]
+    except (FileNotFoundError, KeyError) as e:
+        raise ConfigError(
+            f"eval-bc: {path} has no object_state (the oracle's input; {type(e).__name__}); the dataset was "
+            f"generated by an older version: `soft data --dataset {config.dataset.name} --force`"
+        ) from None
+    if len(arr) != n_frames or not np.array_equal(eps, episode_index):
+        raise ConfigError(
+            f"eval-bc: {path} holds {len(arr)} frames, the store {n_frames}, or their episodes differ; "
+            "the oracle needs the store to hold the whole dataset in order"
+        )
+    return np.asarray(arr, np.float32)
+
+
+@dataclass
+class TrainingData:
+    """The chosen demonstrations' rows of everything a policy may read."""
+
+    action: np.ndarray
+    state: np.ndarray
+    objects: np.ndarray
+    features: dict[str, np.ndarray]
+
+    def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
+        if feature_set == "blind":
+            return self.state
+        if feature_set == "oracle":
+            return np.concatenate([self.state, self.objects], 1)
+        f = self.features[feature_set]
+        return np.concatenate([f, self.state], 1) if with_state else f
+
+
+def training_data(fs: Any, config: Any, episodes: Sequence[int], feature_sets: Sequence[str]) -> TrainingData:
+    pos = {int(e): i for i, e in enumerate(fs.episode_ids)}
+    rows = np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
+    objects = np.zeros((len(rows), 0), np.float32)
+    if "oracle" in feature_sets:
+        objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))[rows]
+    feats = {
+        n: np.asarray(fs.array(n), np.float32).reshape(fs.n_frames, -1)[rows]
+        for n in feature_sets
+        if n not in CALIBRATION_SETS
+    }
+    return TrainingData(
+        action=np.asarray(fs.array("frames/action"), np.float32)[rows],
+        state=np.asarray(fs.array("frames/state"), np.float32)[rows],
+        objects=objects,
+        features=feats,
+    )
+
+
+def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]) -> Featurizer:
+    """The rollout input of a feature set for a batch of observations."""
+    if feature_set == "blind":
+        return lambda images, states, objects: states
+    if feature_set == "oracle":
+        return lambda images, states, objects: np.concatenate([states, objects], 1)
+    from pipeline.online import OnlineFeatures
+
+    online = OnlineFeatures(store, feature_set, skip=ONLINE_SKIP.get(feature_set, ()), overrides=overrides)
+
+    def features(images: np.ndarray, states: np.ndarray, objects: np.ndarray) -> np.ndarray:
+        v = online.vectors(images, state=states).reshape(len(images), -1).astype(np.float32)
+        return np.concatenate([v, states], 1) if with_state else v
+
+    return features
+
+
+# --- evaluation ---------------------------------------------------------------------------------
+
+
+def default_horizon(lengths: np.ndarray) -> int:
+    return int(min(HORIZON_CAP, HORIZON_FACTOR * int(lengths.max())))
+
+
+def evaluate_feature_set(
+    feature_set: str,
+    seed: int,
+    checkpoints: list[Checkpoint],
+    envs: Sequence[RolloutEnv],
+    featurize: Featurizer,
+    protocol: Protocol,
+    log: Callable[[str, Outcome], None],
+) -> SeedResult:
+    """Screen every checkpoint on the shared scenes, then the best on fresh ones."""
     t0 = time.perf_counter()
-    while not done:
-        state = np.asarray(obs["observation.state"], np.float32)
-        v = online.vector(obs["observation.image"], state, episode_index=episode, frame_index=t)
-        v = v.astype(np.float32).reshape(-1)
-        obs, ok, done = env.step(policy.act(np.concatenate([v, state]) if with_state else v))
-        t += 1
-        done = done or ok
-    return ok, t, (time.perf_counter() - t0) / max(1, t)
+    screen = [Scene(SCREEN_BASE + seed, e) for e in range(protocol.screen)]
+    jobs = [Job(("screen", c.step), c.policy, s) for s in screen for c in checkpoints]
+    done = run_lockstep(envs, jobs, featurize, lambda o: log(feature_set, o))
+    wins = {c.step: sum(o.success for o in done if o.job.key == ("screen", c.step)) for c in checkpoints}
+    chosen = max(checkpoints, key=lambda c: (wins[c.step], c.step))
+    fresh = [
+        Job(("fresh", chosen.step), chosen.policy, Scene(FRESH_BASE + seed, e)) for e in range(protocol.fresh)
+    ]
+    fresh_done = run_lockstep(envs, fresh, featurize, lambda o: log(feature_set, o))
+    steps = sum(o.steps for o in done + fresh_done)
+    return SeedResult(
+        feature_set=feature_set,
+        seed=seed,
+        checkpoint_steps=[c.step for c in checkpoints],
+        screen_successes=[wins[c.step] for c in checkpoints],
+        screen_episodes=protocol.screen,
+        chosen_step=chosen.step,
+        fresh_successes=sum(o.success for o in fresh_done),
+        fresh_episodes=protocol.fresh,
+        success_steps=sorted(o.steps for o in fresh_done if o.success),
+        train_loss=chosen.loss,
+        seconds_per_step=(time.perf_counter() - t0) / max(1, steps),
+    )
 
 
 def eval_bc(
     dataset: str,
     *,
     store: Path | None = None,
-    demos: int = 10,
-    episodes: int = 50,
-    seeds: int = 3,
+    protocol: Protocol | None = None,
     feature_sets: Sequence[str] = DEFAULT_SETS,
-    curve: Sequence[int] = (),
-    max_steps: int | None = None,
-    with_state: bool = False,
-    train: TrainSettings | None = None,
+    calibration: bool = True,
     overrides: Sequence[str] = (),
     out_dir: Path | None = None,
     progress: bool = True,
     echo: Callable[[str], None] = print,
 ) -> BCReport:
-    """Train and roll out BC policies per feature set and seed; print, save CSV and plot."""
+    """Train and roll out BC policies per feature set and seed; print, save CSVs and a plot."""
+    from tqdm.auto import tqdm
+
     from pipeline.config import build_config
     from pipeline.loader import FeatureStore
-    from pipeline.online import OnlineFeatures
     from pipeline.registry import all_stages
 
     t0 = time.perf_counter()
+    protocol = protocol or Protocol()
+    protocol.check()
     config = build_config(dataset, list(all_stages()), list(overrides))
     simulator = simulator_for(config.dataset)  # before any work: a dataset without a simulator fails here
-    if demos < 1 or episodes < 1 or seeds < 1:
-        raise ConfigError("eval-bc: --demos, --episodes and --seeds must be >= 1")
+    sets = list(dict.fromkeys([*feature_sets, *(CALIBRATION_SETS if calibration else ())]))
+    if not sets:
+        raise ConfigError("eval-bc: no feature sets to evaluate")
     store = up_to_date_store(config, store, progress=progress, echo=echo)
     t_pipe = time.perf_counter() - t0
     fs = FeatureStore(store)
-    for name in feature_sets:
-        fs.array_name(name)  # LoaderError listing what is present
-    counts = sorted({demos, *curve})
-    if counts[-1] > len(fs.episode_ids):
+    for name in sets:
+        if name not in CALIBRATION_SETS:
+            fs.array_name(name)  # LoaderError listing what is present
+    demos = protocol.demos or DEFAULT_DEMOS[simulator]
+    if demos > len(fs.episode_ids):
         raise ConfigError(
-            f"eval-bc: {counts[-1]} demos asked for but store {store} has {len(fs.episode_ids)} episodes; "
-            f"generate more (--set episodes=N) or lower --demos/--curve"
+            f"eval-bc: {demos} demos asked for but store {store} has {len(fs.episode_ids)} episodes; "
+            "generate more (--set episodes=N) or lower --demos"
         )
-    lengths = fs.episode_to - fs.episode_from
-    env_cap = 200 if simulator == "mw_hammer" else 150
-    steps_cap = max_steps or min(env_cap, math.ceil(1.5 * int(lengths.max())))
-    report = BCReport(dataset, store, demos, episodes, seeds, steps_cap, with_state, seconds_pipeline=t_pipe)
-    online = {n: OnlineFeatures(store, n, skip=ONLINE_SKIP.get(n, ())) for n in feature_sets}
-    train = train or TrainSettings()
+    horizon = protocol.horizon or default_horizon(fs.episode_to - fs.episode_from)
+    report = BCReport(dataset, store, protocol, demos, horizon, seconds_pipeline=t_pipe)
+    online_overrides = [
+        o for o in overrides if o.split("=", 1)[0].strip() in ("attend.device", "attend.threads")
+    ]
+    featurizers = {n: featurizer(store, n, protocol.with_state, online_overrides) for n in sets}
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
-    log = (out_dir / "bc_episodes.csv").open("w", newline="")
-    log_w = csv.writer(log)
-    log_w.writerow(["feature_set", "demos", "seed", "episode", "success", "steps", "seconds_per_step"])
-    try:
-        for seed in range(seeds):
-            order = np.random.default_rng(seed).permutation(fs.episode_ids)
-            env = RolloutEnv(simulator, seed, steps_cap)
-            try:
-                for n in counts:
-                    chosen = [int(e) for e in order[:n]]
-                    policies = {}
-                    for name in feature_sets:
-                        x, y = _dataset_xy(fs, name, chosen, with_state)
-                        policies[name] = train_policy(x, y, seed, train)
-                        echo(
-                            f"{name} demos={n} seed={seed}: trained on {len(x)} frames of episodes {chosen} "
-                            f"(loss {policies[name][1]:.4f})"
-                        )
-                    # episodes outermost: a run cut short still has every feature set on the same scenes
-                    per: dict[str, list[tuple[bool, int, float]]] = {name: [] for name in feature_sets}
-                    for e in range(episodes):
-                        for name in feature_sets:
-                            r = rollout_episode(policies[name][0], online[name], env, e, with_state)
-                            per[name].append(r)
-                            log_w.writerow([name, n, seed, e, int(r[0]), r[1], f"{r[2]:.3f}"])
-                            log.flush()
-                            echo(
-                                f"  {name} demos={n} seed={seed} episode {e + 1}/{episodes}: "
-                                f"{'success' if r[0] else 'fail'} after {r[1]} steps ({r[2]:.2f} s/step)"
-                            )
-                    for name in feature_sets:
-                        rs = per[name]
-                        report.results.append(
-                            SeedResult(
-                                name,
-                                n,
-                                seed,
-                                sum(r[0] for r in rs),
-                                episodes,
-                                float(np.mean([r[1] for r in rs])),
-                                policies[name][1],
-                                float(np.sum([r[1] * r[2] for r in rs]) / max(1, sum(r[1] for r in rs))),
-                            )
-                        )
-            finally:
+    n_ckpt = len(protocol.train.checkpoint_steps())
+    per_set = n_ckpt * protocol.screen + protocol.fresh
+    echo(
+        f"eval-bc {dataset}: {len(sets)} feature sets x {protocol.seeds} seeds x {per_set} episodes "
+        f"(horizon {horizon}, {protocol.envs} environments in lockstep)"
+    )
+    envs = [RolloutEnv(simulator, horizon) for _ in range(min(protocol.envs, per_set))]
+    bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
+    with (out_dir / "bc_episodes.csv").open("w", newline="") as log_file:
+        log_w = csv.writer(log_file)
+        log_w.writerow(
+            [
+                "feature_set",
+                "seed",
+                "phase",
+                "checkpoint_step",
+                "scene_base",
+                "scene",
+                "success",
+                "steps",
+                "seconds",
+            ]
+        )
+        seed_now = [0]
+
+        def log(name: str, o: Outcome) -> None:
+            phase, step = o.job.key
+            scene = o.job.scene
+            row = [name, seed_now[0], phase, step, scene.base, scene.index, int(o.success), o.steps]
+            log_w.writerow([*row, f"{o.seconds:.2f}"])
+            log_file.flush()
+            bar.update(1)
+            bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
+
+        try:
+            for seed in range(protocol.seeds):
+                seed_now[0] = seed
+                chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
+                data = training_data(fs, config, chosen, sets)
+                for name in sets:
+                    t1 = time.perf_counter()
+                    ckpts = train_policy(
+                        data.inputs(name, protocol.with_state), data.action, seed, protocol.train
+                    )
+                    report.seconds_train += time.perf_counter() - t1
+                    bar.write(
+                        f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
+                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in ckpts)
+                    )
+                    r = evaluate_feature_set(name, seed, ckpts, envs, featurizers[name], protocol, log)
+                    report.results.append(r)
+                    bar.write(
+                        f"{name} seed {seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "
+                        f"{r.checkpoint_steps}; step {r.chosen_step} on fresh scenes "
+                        f"{r.fresh_successes}/{r.fresh_episodes}"
+                    )
+        finally:
+            bar.close()
+            for env in envs:
                 env.close()
-    finally:
-        log.close()
     report.seconds = time.perf_counter() - t0
     csv_path, png_path = write_outputs(report, out_dir)
     echo(report.table())
-    echo(f"wrote {csv_path} and {png_path}")
+    echo(f"wrote {csv_path}, {out_dir / 'bc_episodes.csv'} and {png_path}")
     return report
 
 
@@ -387,24 +452,20 @@ def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:
         w = csv.writer(f)
         w.writerow(
             [
-                *("dataset", "feature_set", "demos", "seed", "successes", "episodes", "success_rate"),
-                *("mean_steps", "train_loss", "seconds_per_step", "max_steps", "with_state"),
+                *("dataset", "feature_set", "seed", "demos", "horizon", "with_state", "checkpoint_steps"),
+                *("screen_successes", "screen_episodes", "chosen_step", "fresh_successes", "fresh_episodes"),
+                *("fresh_rate", "median_steps_to_success", "train_loss", "seconds_per_step"),
             ]
         )
         for r in report.results:
             w.writerow(
                 [
-                    *(
-                        report.dataset,
-                        r.feature_set,
-                        r.demos,
-                        r.seed,
-                        r.successes,
-                        r.episodes,
-                        f"{r.rate:.4f}",
-                    ),
-                    *(f"{r.mean_steps:.1f}", f"{r.train_loss:.5f}", f"{r.seconds_per_step:.3f}"),
-                    *(report.max_steps, report.with_state),
+                    *(report.dataset, r.feature_set, r.seed, report.demos, report.horizon),
+                    *(report.protocol.with_state, " ".join(map(str, r.checkpoint_steps))),
+                    *(" ".join(map(str, r.screen_successes)), r.screen_episodes, r.chosen_step),
+                    *(r.fresh_successes, r.fresh_episodes, f"{r.fresh_rate:.4f}"),
+                    f"{np.median(r.success_steps):.0f}" if r.success_steps else "",
+                    *(f"{r.train_loss:.5f}", f"{r.seconds_per_step:.4f}"),
                 ]
             )
     import matplotlib
@@ -412,17 +473,20 @@ def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.5))
-    counts = report.demo_counts()
-    for fs in report.feature_sets():
-        pts = [report.summary(fs, n) for n in counts]
-        ax.errorbar(counts, [p[0] for p in pts], yerr=[p[1] for p in pts], marker="o", capsize=3, label=fs)
-    ax.set_xlabel("demonstrations")
-    ax.set_ylabel("success rate (%)")
-    ax.set_xticks(counts)
-    ax.set_ylim(-2, 102)
-    ax.set_title(f"{report.dataset}: BC success ({report.episodes} episodes x {report.seeds} seeds)")
-    ax.legend(fontsize=8)
+    sets = report.feature_sets()
+    fig, ax = plt.subplots(figsize=(1.2 * len(sets) + 2, 3.5))
+    for i, fs in enumerate(sets):
+        rate, lo, hi = report.fresh(fs)
+        best, _, _ = report.best_of_checkpoints(fs)
+        ax.bar(i, rate, color="tab:gray" if fs in CALIBRATION_SETS else "tab:blue")
+        ax.errorbar(i, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=4)
+        ax.plot(i, best, "r_", markersize=18, label="best of checkpoints" if i == 0 else None)
+    ax.set_xticks(range(len(sets)), sets)
+    ax.set_ylabel("success on fresh scenes (%)")
+    ax.set_ylim(0, 102)
+    seeds = len({r.seed for r in report.results})
+    ax.set_title(f"{report.dataset}: {report.demos} demos, {seeds} seed(s), 95% Wilson CI", fontsize=9)
+    ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(png_path, dpi=120)
     plt.close(fig)
