@@ -479,7 +479,7 @@ def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:
         rate, lo, hi = report.fresh(fs)
         best, _, _ = report.best_of_checkpoints(fs)
         ax.bar(i, rate, color="tab:gray" if fs in CALIBRATION_SETS else "tab:blue")
-        ax.errorbar(i, rate, yerr=[[rate - lo], [hi - rate]], color="k", capsize=4)
+        ax.errorbar(i, rate, yerr=[[max(0.0, rate - lo)], [max(0.0, hi - rate)]], color="k", capsize=4)
         ax.plot(i, best, "r_", markersize=18, label="best of checkpoints" if i == 0 else None)
     ax.set_xticks(range(len(sets)), sets)
     ax.set_ylabel("success on fresh scenes (%)")

@@ -1,4 +1,4 @@
-"""eval-bc on a one-episode mw_hammer store: training, online rollouts in MuJoCo, outputs, bad input."""
+"""eval-bc: R3M-style training with checkpoints, lockstep rollouts in MuJoCo, calibration, outputs."""
 
 from __future__ import annotations
 
@@ -6,10 +6,13 @@ import csv
 
 import numpy as np
 import pytest
+import zarr
 from fixtures_data import register_builtin
 
+from pipeline.bc_policy import TrainSettings, train_policy
+from pipeline.bc_rollout import Job, RolloutEnv, Scene, run_lockstep
 from pipeline.config import ConfigError
-from pipeline.eval_bc import TrainSettings, eval_bc, simulator_for, supported_datasets, train_policy
+from pipeline.eval_bc import Protocol, eval_bc, simulator_for, supported_datasets
 
 pytestmark = pytest.mark.integration
 
@@ -26,39 +29,85 @@ def hammer_registry(tmp_path_factory):
         yield tmp
 
 
-def test_train_rollout_and_outputs(hammer_registry):
+def test_train_screen_fresh_and_outputs(hammer_registry):
     tmp = hammer_registry
     lines: list[str] = []
+    protocol = Protocol(
+        demos=1, seeds=1, screen=2, fresh=3, horizon=3, envs=2, train=TrainSettings(steps=20, checkpoints=2)
+    )
     report = eval_bc(
         "bc_hammer",
         store=tmp / "s.zarr",
-        demos=1,
-        episodes=2,
-        seeds=1,
-        max_steps=3,
-        train=TrainSettings(steps=20),
+        protocol=protocol,
+        feature_sets=["soft_geom", "flat_cls"],
         overrides=SETS,
         out_dir=tmp / "out",
         progress=False,
         echo=lines.append,
     )
-    assert [r.feature_set for r in report.results] == ["soft", "flat_cls", "flat_pool"]
+    assert report.feature_sets() == ["soft_geom", "flat_cls", "blind", "oracle"]
     for r in report.results:
-        assert r.episodes == 2 and r.demos == 1 and 0 <= r.successes <= 2
-        assert r.mean_steps <= 3 and r.seconds_per_step > 0
+        assert r.checkpoint_steps == [10, 20] and r.chosen_step in (10, 20)
+        assert r.screen_episodes == 2 and len(r.screen_successes) == 2 and r.fresh_episodes == 3
+        assert r.seconds_per_step > 0 and all(s <= 3 for s in r.success_steps)
     episodes = list(csv.DictReader((tmp / "out" / "bc_episodes.csv").open()))
-    assert len(episodes) == 6  # 2 episodes x 3 feature sets, episodes outermost
-    assert [e["feature_set"] for e in episodes[:3]] == ["soft", "flat_cls", "flat_pool"]
+    assert len(episodes) == 4 * (2 * 2 + 3)  # sets x (checkpoints x screen + fresh)
+    soft = [e for e in episodes if e["feature_set"] == "soft_geom"]
+    screen = {(e["checkpoint_step"], e["scene"]) for e in soft if e["phase"] == "screen"}
+    assert screen == {(c, s) for c in ("10", "20") for s in ("0", "1")}  # every checkpoint, same scenes
+    fresh = [e for e in soft if e["phase"] == "fresh"]
+    assert {e["scene_base"] for e in fresh} == {"2000"} and {e["scene_base"] for e in soft} >= {"1000"}
+    assert all(int(e["steps"]) <= 3 for e in episodes)
     summary = list(csv.DictReader((tmp / "out" / "bc.csv").open()))
-    assert {s["feature_set"] for s in summary} == {"soft", "flat_cls", "flat_pool"}
+    assert {s["feature_set"] for s in summary} == {"soft_geom", "flat_cls", "blind", "oracle"}
     assert (tmp / "out" / "bc.png").stat().st_size > 1000
     text = "\n".join(lines)
-    assert "Behaviour cloning success" in text and "wall time" in text
+    assert "calibration:" in text and "95% CI" in text and "wall time" in text
+    assert "WARNING: the oracle-state policy" in text  # 3 steps cannot drive a nail
 
     with pytest.raises(ConfigError, match="has 1 episodes"):
-        eval_bc(
-            "bc_hammer", store=tmp / "s.zarr", demos=2, episodes=1, seeds=1, overrides=SETS, progress=False
-        )
+        eval_bc("bc_hammer", store=tmp / "s.zarr", protocol=Protocol(demos=2), overrides=SETS, progress=False)
+
+
+def _demo_xy(root):
+    from pipeline.sources import make_source
+
+    src = make_source("lerobot", {"root": str(root)})
+    raw = src.read(0, src.scan().n_frames)
+    objects = zarr.open_group(str(root / "soft_ground_truth.zarr"), mode="r")["object_state"][...]
+    return np.concatenate([raw["state"], objects], 1), raw["action"]
+
+
+def test_oracle_policy_drives_the_nail(hammer_ds):
+    """The harness works: a policy on the true object state succeeds on its demonstrations' scenes."""
+    x, y = _demo_xy(hammer_ds)
+    policy = train_policy(x, y, seed=0, settings=TrainSettings(steps=3000, checkpoints=1))[-1].policy
+    envs = [RolloutEnv("mw_hammer", horizon=200) for _ in range(2)]
+    try:
+        jobs = [Job("oracle", policy, Scene(0, i)) for i in range(2)]  # dataset seed 0: attempts 0, 1
+        out = run_lockstep(envs, jobs, lambda images, s, o: np.concatenate([s, o], 1), lambda o: None)
+    finally:
+        for env in envs:
+            env.close()
+    assert [o.success for o in out] == [True, True], [(o.success, o.steps) for o in out]
+    assert all(o.steps < 200 for o in out)
+
+
+def test_lockstep_gives_the_episodes_one_environment_gives(hammer_ds):
+    x, y = _demo_xy(hammer_ds)
+    policy = train_policy(x[:, :4], y, seed=0, settings=TrainSettings(steps=300, checkpoints=1))[-1].policy
+    jobs = [Job(i, policy, Scene(7, i)) for i in range(3)]
+
+    def run(n_envs: int):
+        envs = [RolloutEnv("mw_hammer", horizon=25) for _ in range(n_envs)]
+        try:
+            out = run_lockstep(envs, jobs, lambda images, s, o: s, lambda o: None)
+        finally:
+            for env in envs:
+                env.close()
+        return sorted((o.job.key, o.success, o.steps) for o in out)
+
+    assert run(1) == run(2)
 
 
 def test_unsupported_dataset_names_the_supported_ones(hammer_registry):
@@ -74,11 +123,24 @@ def test_simulator_for_lerobot_entry_refused(registry):
         simulator_for(load_dataset("tiny"))
 
 
-def test_policy_fits_a_mapping():
+def test_policy_fits_a_mapping_and_keeps_checkpoints():
     rng = np.random.default_rng(0)
-    x = rng.normal(size=(256, 12)).astype(np.float32) * 5 + 3  # standardised inside the policy
+    x = rng.normal(size=(256, 12)).astype(np.float32) * 5 + 3  # BatchNorm standardises inside
     w = rng.normal(size=(12, 4)).astype(np.float32)
     y = np.tanh(((x - 3) / 5) @ w / 3)
-    policy, loss = train_policy(x, y, seed=0, settings=TrainSettings(steps=600))
-    assert loss < 0.1 * float(np.var(y))
-    assert policy.act(x[0]).shape == (4,)
+    ckpts = train_policy(x, y, seed=0, settings=TrainSettings(steps=900, checkpoints=3))
+    assert [c.step for c in ckpts] == [300, 600, 900]
+    assert ckpts[-1].loss < 0.1 * float(np.var(y)) and ckpts[-1].loss < ckpts[0].loss
+    assert ckpts[-1].policy.act(x[0]).shape == (4,) and ckpts[-1].policy.act(x[:5]).shape == (5, 4)
+
+
+def test_near_constant_input_does_not_blow_up_the_policy():
+    """A dimension that barely varies in training (a slot that is always present) stays harmless."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 3)).astype(np.float32)
+    x[:, 2] = 1.0 + rng.normal(scale=1e-7, size=200)
+    y = np.tanh(x[:, :2])
+    policy = train_policy(x, y, seed=0, settings=TrainSettings(steps=500, checkpoints=1))[-1].policy
+    moved = x[:10].copy()
+    moved[:, 2] = 0.99  # a change 10^5 x its training std
+    assert np.abs(policy.act(moved) - policy.act(x[:10])).max() < 50

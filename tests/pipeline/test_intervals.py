@@ -25,7 +25,7 @@ def test_wilson_matches_newcombe(k, n, low, high):
 def test_wilson_is_symmetric_and_stays_in_unit_interval():
     lo, hi = wilson(5, 10)
     assert lo == pytest.approx(1 - hi) and lo == pytest.approx(0.2366, abs=1e-4)
-    assert wilson(10, 10)[1] == pytest.approx(1.0) and wilson(10, 10)[0] < 0.75
+    assert wilson(10, 10)[1] == 1.0 and wilson(0, 10)[0] == 0.0 and wilson(10, 10)[0] < 0.75
     assert all(math.isnan(v) for v in wilson(0, 0))
     with pytest.raises(ValueError, match="11 successes out of 10"):
         wilson(11, 10)
