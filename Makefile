@@ -38,7 +38,7 @@ data: $(STAMP)
 
 # The source LeRobot dataset plus the store's features, for LeRobot's own training.
 export: $(STAMP)
-	$(VENV)/bin/soft export-lerobot --store data/stores/$(DATASET).zarr --out data/export/$(DATASET)_soft --features soft,flat_cls,flat_pool $(ARGS)
+	$(VENV)/bin/soft export-lerobot --store data/stores/$(DATASET).zarr --out data/export/$(DATASET)_soft --features soft,soft_geom,flat_cls,flat_pool $(ARGS)
 
 eval-seg: $(STAMP)
 	$(VENV)/bin/soft eval-seg --dataset $(DATASET) $(ARGS)

@@ -106,7 +106,7 @@ def add_parser(subparsers) -> None:
         "--dataset", default="mw_hammer", help="registry name of a dataset with actions and state"
     )
     pr.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
-    pr.add_argument("--feature-sets", default="soft,flat_cls,flat_pool", help="comma-separated")
+    pr.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
     pr.add_argument("--folds", type=int, default=5, help="episode-wise folds (default 5)")
     pr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     pr.add_argument("--out", help="output folder (default data/eval/<dataset>)")

@@ -33,7 +33,7 @@ from pipeline.config import ConfigError
 from pipeline.eval_common import dataset_gt_names, up_to_date_store
 from pipeline.tables import aligned
 
-DEFAULT_SETS = ("soft", "flat_cls", "flat_pool")
+DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
 STATE_ONLY = "state"
 MIN_PIXELS = 20  # an object smaller than this in a frame has no centroid worth probing
 ALPHAS = np.logspace(-2, 4, 7)
