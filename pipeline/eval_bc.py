@@ -372,9 +372,9 @@ def eval_bc(
         )
     horizon = protocol.horizon or default_horizon(fs.episode_to - fs.episode_from)
     report = BCReport(dataset, store, protocol, demos, horizon, seconds_pipeline=t_pipe)
-    online_overrides = [
-        o for o in overrides if o.split("=", 1)[0].strip() in ("attend.device", "attend.threads")
-    ]
+    # stage overrides reach the online features too: execution-only ones (attend.backbone.device=cuda)
+    # change how they run, result-defining ones must equal the store's (OnlineFeatures checks)
+    online_overrides = [o for o in overrides if o.split(".", 1)[0].strip() in config.stage_params]
     featurizers = {n: featurizer(store, n, protocol.with_state, online_overrides) for n in sets}
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
