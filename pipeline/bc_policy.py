@@ -26,7 +26,7 @@ class TrainSettings:
     steps: int = 20_000
     batch_size: int = 32
     lr: float = 1e-3
-    checkpoints: int = 4  # kept at steps/c, 2 steps/c, ..., steps
+    checkpoints: int = 3  # kept at steps/c, 2 steps/c, ..., steps
 
     def checkpoint_steps(self) -> list[int]:
         n = max(1, min(self.checkpoints, self.steps))

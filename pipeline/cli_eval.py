@@ -120,16 +120,14 @@ def add_parser(subparsers) -> None:
         "--demos", type=int, help="training demonstrations (default: mw_hammer 10, sim_pickupcup 100)"
     )
     b.add_argument("--seeds", type=int, help="seeds: demo draw, policy init, scenes (default 3; --quick 1)")
-    b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 5; --quick 3)")
-    b.add_argument(
-        "--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 20; --quick 10)"
-    )
+    b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 3; --quick 2)")
+    b.add_argument("--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 15; --quick 8)")
     b.add_argument(
         "--horizon", type=int, help="episode step limit (default 3 x the longest demo, at most 500)"
     )
     b.add_argument("--envs", type=int, help="environments stepped in lockstep (default 8)")
     b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
-    b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 4; --quick 2)")
+    b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 3; --quick 2)")
     b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
     b.add_argument("--no-calibration", action="store_true", help="leave out the blind and oracle rows")
     b.add_argument("--no-state", action="store_true", help="feature only, no proprioception (paper eq. 2)")

@@ -72,8 +72,10 @@ HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped
 class Protocol:
     demos: int | None = None  # None: DEFAULT_DEMOS of the simulator
     seeds: int = 3
-    screen: int = 5  # scenes per checkpoint, shared by checkpoints and feature sets
-    fresh: int = 20  # scenes for the chosen checkpoint
+    # Sized so the default (4 feature sets + 2 calibration rows, 3 seeds) fits in 2 hours on 2 CPU cores
+    # at the measured ~0.15 s (soft) / ~0.12 s (flat) per rollout step: docs/eval.md.
+    screen: int = 3  # scenes per checkpoint, shared by checkpoints and feature sets
+    fresh: int = 15  # scenes for the chosen checkpoint
     horizon: int | None = None  # None: HORIZON_FACTOR x the longest demo, at most HORIZON_CAP
     envs: int = 8  # environments stepped in lockstep
     with_state: bool = True
@@ -81,8 +83,8 @@ class Protocol:
 
     @classmethod
     def quick(cls, **kw: Any) -> Protocol:
-        """One seed, two checkpoints of 5k steps, 3 + 10 scenes: a check in under 20 minutes."""
-        base = cls(seeds=1, screen=3, fresh=10, train=TrainSettings(steps=5000, checkpoints=2))
+        """One seed, two checkpoints of 5k steps, 2 + 8 scenes: a check in under 20 minutes."""
+        base = cls(seeds=1, screen=2, fresh=8, train=TrainSettings(steps=5000, checkpoints=2))
         return dataclasses.replace(base, **kw)
 
     def check(self) -> None:
