@@ -5,8 +5,9 @@ every frame t logs, at log_time = publish_time = t / 80 s (ns):
 
 - ``/state``: JSON (schema encoding ``jsonschema``), ``{"data": [hand_x, hand_y, hand_z, gripper_open]}``
 - ``/action``: JSON, ``{"data": [dx, dy, dz, grip]}`` (the expert action taken at frame t)
-- ``/camera/image``: protobuf ``foxglove.CompressedImage`` (format ``jpeg``, quality 90,
-  frame_id ``camera``, timestamp = log time)
+- ``/camera/image``: protobuf ``foxglove.CompressedImage`` (format ``png``: lossless, so
+  the frames a policy trains on equal the simulator's renders at rollout; frame_id
+  ``camera``, timestamp = log time)
 
 State and action are logged just before the image of the same time stamp, so a
 reader that pairs each image with the latest action/state at or before it gets
@@ -29,7 +30,6 @@ from pipeline.builtin import mw_hammer, writer
 NAME = "mw_hammer_mcap"
 DEFAULTS = dict(mw_hammer.DEFAULTS)
 IMAGE_TOPIC, ACTION_TOPIC, STATE_TOPIC = "/camera/image", "/action", "/state"
-JPEG_QUALITY = 90
 _VECTOR_SCHEMA = json.dumps(
     {
         "type": "object",
@@ -39,11 +39,11 @@ _VECTOR_SCHEMA = json.dumps(
 ).encode()
 
 
-def _jpeg(image: np.ndarray) -> bytes:
+def _png(image: np.ndarray) -> bytes:
     from PIL import Image
 
     buf = io.BytesIO()
-    Image.fromarray(image).save(buf, format="JPEG", quality=JPEG_QUALITY)
+    Image.fromarray(image).save(buf, format="PNG", compress_level=1)
     return buf.getvalue()
 
 
@@ -81,7 +81,7 @@ def write_episode(path: Path, item: writer.Item, fps: int = mw_hammer.FPS) -> No
             for ch, vec in ((st_ch, item.states[t]), (act_ch, item.actions[t])):
                 data = json.dumps({"data": [float(v) for v in vec]}).encode()
                 w.add_message(ch, log_time=ns, data=data, publish_time=ns, sequence=t)
-            msg = CompressedImage(frame_id="camera", format="jpeg", data=_jpeg(item.images[t]))
+            msg = CompressedImage(frame_id="camera", format="png", data=_png(item.images[t]))
             msg.timestamp.FromNanoseconds(ns)
             w.add_message(img_ch, log_time=ns, data=msg.SerializeToString(), publish_time=ns, sequence=t)
         w.finish()
@@ -143,5 +143,6 @@ def generate(
         "seconds_write": round(time.perf_counter() - t1, 2),
         "gt_names": {str(k): v for k, v in spec.gt_names.items()},
         "topics": {"image": IMAGE_TOPIC, "action": ACTION_TOPIC, "state": STATE_TOPIC},
+        "frame_format": writer.FRAME_FORMAT,
     }
     return writer.finish(root, partial, stage, marker)

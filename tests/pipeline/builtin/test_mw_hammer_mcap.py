@@ -32,7 +32,7 @@ def test_mcap_episodes_match_the_lerobot_ones(builtin_root, hammer_ds):
         counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
         assert counts == {"/camera/image": n0, "/action": n0, "/state": n0}
         _, _, _, img = next(reader.iter_decoded_messages(topics=["/camera/image"]))
-        assert img.format == "jpeg" and len(img.data) > 1000
+        assert img.format == "png" and len(img.data) > 1000
 
     from pipeline.sources import make_source
 
@@ -49,3 +49,8 @@ def test_mcap_episodes_match_the_lerobot_ones(builtin_root, hammer_ds):
     assert index.n_frames == gt_lr["masks"].shape[0] and index.dropped_frames == 0
     frames = src.read(0, 3)
     assert frames["image"].shape == (3, 224, 224, 3) and frames["action"].shape == (3, 4)
+    lerobot = make_source("lerobot", {"root": str(hammer_ds)})
+    lerobot.scan()
+    assert np.array_equal(frames["image"], lerobot.read(0, 3)["image"])  # both lossless
+    # a second call reuses the finished dataset
+    assert generate("mw_hammer_mcap", root, episodes=2, seed=0, progress=False) == root
