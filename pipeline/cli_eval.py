@@ -27,10 +27,11 @@ def _seg(args: argparse.Namespace) -> int:
     return 0
 
 
-def _bc(args: argparse.Namespace) -> int:
+def bc_protocol(args: argparse.Namespace):
+    """The eval-bc protocol of the command line: the defaults (or --quick's) with the flags given."""
     import dataclasses
 
-    from pipeline.eval_bc import Protocol, eval_bc
+    from pipeline.eval_bc import Protocol
 
     base = Protocol.quick() if args.quick else Protocol()
     given = {
@@ -48,6 +49,13 @@ def _bc(args: argparse.Namespace) -> int:
     train = {k: v for k, v in train.items() if v is not None}
     if train:
         protocol = dataclasses.replace(protocol, train=dataclasses.replace(protocol.train, **train))
+    return protocol
+
+
+def _bc(args: argparse.Namespace) -> int:
+    from pipeline.eval_bc import eval_bc
+
+    protocol = bc_protocol(args)
     eval_bc(
         args.dataset,
         store=Path(args.store) if args.store else None,

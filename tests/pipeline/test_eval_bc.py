@@ -144,3 +144,17 @@ def test_near_constant_input_does_not_blow_up_the_policy():
     moved = x[:10].copy()
     moved[:, 2] = 0.99  # a change 10^5 x its training std
     assert np.abs(policy.act(moved) - policy.act(x[:10])).max() < 50
+
+
+def test_command_line_protocol():
+    from pipeline.cli import parser
+    from pipeline.cli_eval import bc_protocol
+
+    default = bc_protocol(parser().parse_args(["eval-bc"]))
+    assert default == Protocol()
+    assert default.with_state and default.train.steps == 20_000 and default.train.batch_size == 32
+    quick = bc_protocol(parser().parse_args(["eval-bc", "--quick", "--fresh", "5", "--no-state"]))
+    assert quick.seeds == 1 and quick.fresh == 5 and quick.train.steps == Protocol.quick().train.steps
+    assert not quick.with_state
+    steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
+    assert steps.train.checkpoint_steps() == [100, 200, 300]
