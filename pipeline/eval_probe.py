@@ -13,6 +13,12 @@ on (episode-wise K-fold, K = min(5, episodes)):
   training mean (what a feature set that knows nothing scores). Needs a store with
   ``ground_truth/masks``; the gripper is one of the objects of every built-in dataset.
 
+- **binding**: for ``soft``/``soft_geom``, how consistently each ground-truth object
+  lands in the same bound slot. Per frame, the object is held by the bound slot whose
+  patch mask overlaps it best (IoU > 0.1); the table gives the share of frames of its
+  most common slot and of frames where no slot holds it. A policy can only use slot b
+  as "the red cup" if the red cup is nearly always in slot b.
+
 ``state`` (the proprioceptive state alone) is a row of its own: the blind baseline.
 Ridge's penalty is chosen per fold by efficient leave-one-out (scikit-learn's
 `RidgeCV`) on standardised inputs (constant dimensions are left at scale 1, so they
@@ -59,6 +65,7 @@ class ProbeReport:
     rows: list[ProbeRow]
     gt_names: dict[int, str]
     seconds: float
+    binding: dict[int, tuple[int, float, float]] = field(default_factory=dict)  # id -> (slot, share, missing)
 
     def table(self) -> str:
         ids = sorted({i for r in self.rows for i in r.object_error_px})
@@ -79,8 +86,19 @@ class ProbeReport:
             f"Linear probes, {self.dataset}: {self.n_episodes} episodes, {self.n_folds}-fold by episode "
             "(held-out R², higher is better; object centroid error in pixels, lower is better)",
             *aligned(rows),
-            f"wall time {self.seconds:.1f} s",
         ]
+        if self.binding:
+            lines.append(
+                "Binding (soft, soft_geom): share of frames in which each object is in its most common slot"
+            )
+            brows = [("object", "most common slot", "share of frames", "in no slot")]
+            for i, (slot, share, missing) in sorted(self.binding.items()):
+                name = self.gt_names.get(i, f"id {i}")
+                brows.append(
+                    (name, str(slot) if slot >= 0 else "-", f"{100 * share:.0f}%", f"{100 * missing:.0f}%")
+                )
+            lines += aligned(brows)
+        lines.append(f"wall time {self.seconds:.1f} s")
         return "\n".join(lines)
 
 
@@ -98,6 +116,44 @@ def object_centroids(masks: np.ndarray) -> dict[int, np.ndarray]:
             if n >= MIN_PIXELS:
                 c[t] = ((rows * m).sum() / n, (cols * m).sum() / n)
         out[i] = c
+    return out
+
+
+def binding_consistency(
+    labels: np.ndarray, assignment: np.ndarray, n_slots: int, masks: np.ndarray, ids: Sequence[int]
+) -> dict[int, tuple[int, float, float]]:
+    """GT id -> (most common bound slot, its share of frames, share of frames in no slot).
+
+    labels (F, gh, gw) cluster labels, assignment (F, k*) describe slot per bound slot (-1 missing),
+    masks (F, H, W) GT ids with H, W multiples of gh, gw. Overlap is computed on the patch grid,
+    with each patch weighted by the fraction of its pixels that belong to the object.
+    """
+    from stages.describe import slot_label_ids
+
+    f, gh, gw = labels.shape
+    _, h, w = masks.shape
+    counts: dict[int, dict[int, int]] = {i: {} for i in ids}
+    for t in range(f):
+        frac = {i: (masks[t] == i).reshape(gh, h // gh, gw, w // gw).mean(axis=(1, 3)) for i in ids}
+        slot_ids = slot_label_ids(labels[t], n_slots)
+        best: dict[int, tuple[int, float]] = {}
+        for b, a in enumerate(assignment[t]):
+            if a < 0 or a >= len(slot_ids):
+                continue
+            m = labels[t] == slot_ids[a]
+            for i in ids:
+                inter = float(frac[i][m].sum())
+                iou = inter / max(1e-9, m.sum() + frac[i].sum() - inter)
+                if iou > 0.1 and iou > best.get(i, (-1, 0.0))[1]:
+                    best[i] = (b, iou)
+        for i in ids:
+            slot = best[i][0] if i in best else -1
+            counts[i][slot] = counts[i].get(slot, 0) + 1
+    out = {}
+    for i, c in counts.items():
+        held = {s: n for s, n in c.items() if s >= 0}
+        slot = max(held, key=held.get) if held else -1
+        out[i] = (slot, held.get(slot, 0) / max(1, f), c.get(-1, 0) / max(1, f))
     return out
 
 
@@ -191,6 +247,27 @@ def probe_store(
     return n_eps, k, rows
 
 
+def store_binding(store_path: Path | str, gt_names: dict[int, str]) -> dict[int, tuple[int, float, float]]:
+    """`binding_consistency` of a store's bind stage against its ground truth ({} without either)."""
+    from pipeline.loader import FeatureStore
+
+    fs = FeatureStore(store_path)
+    need = ("cluster/labels", "bind/assignment", "describe/valid", "ground_truth/masks")
+    if not gt_names or not all(n in fs.present_arrays() for n in need):
+        return {}
+    arrays = {n: np.asarray(fs.array(n)) for n in need}
+    (gh, gw), (h, w) = arrays["cluster/labels"].shape[1:], arrays["ground_truth/masks"].shape[1:]
+    if h % gh or w % gw:  # a patch grid that does not tile the frame: no per-patch overlap
+        return {}
+    return binding_consistency(
+        arrays["cluster/labels"],
+        arrays["bind/assignment"],
+        arrays["describe/valid"].shape[1],
+        arrays["ground_truth/masks"],
+        sorted(gt_names),
+    )
+
+
 def eval_probe(
     dataset: str,
     *,
@@ -210,7 +287,9 @@ def eval_probe(
     config = build_config(dataset, list(all_stages()), list(overrides))
     store = up_to_date_store(config, store, progress=progress, echo=echo)
     n_eps, k, rows = probe_store(store, feature_sets, folds)
-    report = ProbeReport(dataset, store, n_eps, k, rows, dataset_gt_names(config), time.perf_counter() - t0)
+    gt_names = dataset_gt_names(config)
+    report = ProbeReport(dataset, store, n_eps, k, rows, gt_names, 0.0, store_binding(store, gt_names))
+    report.seconds = time.perf_counter() - t0
     out = out_dir or EVAL_DIR / dataset
     out.mkdir(parents=True, exist_ok=True)
     with (out / "probe.csv").open("w", newline="") as f:
