@@ -92,6 +92,8 @@ class Protocol:
             self.demos is not None and self.demos < 1
         ):
             raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
+        if self.train.steps < 1 or self.train.checkpoints < 1:
+            raise ConfigError("eval-bc: --train-steps and --checkpoints must be >= 1")
         if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
             raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
 
@@ -219,7 +221,7 @@ def object_states(config: Any, n_frames: int, episode_index: np.ndarray) -> np.n
     from pipeline.builtin.writer import GT_STORE
 
     root = config.dataset.settings.get("root")
-    path = Path(str(root)) / GT_STORE
+    path = Path(str(root)).expanduser() / GT_STORE
     try:
         g = zarr.open_group(str(path), mode="r")
         arr, eps = g["object_state"][...], g["episode_index"][...]

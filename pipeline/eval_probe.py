@@ -124,6 +124,8 @@ def binding_consistency(
 ) -> dict[int, tuple[int, float, float]]:
     """GT id -> (most common bound slot, its share of frames, share of frames in no slot).
 
+    Only frames where the object is visible (at least MIN_PIXELS pixels) count for it.
+
     labels (F, gh, gw) cluster labels, assignment (F, k*) describe slot per bound slot (-1 missing),
     masks (F, H, W) GT ids with H, W multiples of gh, gw. Overlap is computed on the patch grid,
     with each patch weighted by the fraction of its pixels that belong to the object.
@@ -147,13 +149,16 @@ def binding_consistency(
                 if iou > 0.1 and iou > best.get(i, (-1, 0.0))[1]:
                     best[i] = (b, iou)
         for i in ids:
+            if (masks[t] == i).sum() < MIN_PIXELS:
+                continue
             slot = best[i][0] if i in best else -1
             counts[i][slot] = counts[i].get(slot, 0) + 1
     out = {}
     for i, c in counts.items():
+        seen = max(1, sum(c.values()))
         held = {s: n for s, n in c.items() if s >= 0}
         slot = max(held, key=held.get) if held else -1
-        out[i] = (slot, held.get(slot, 0) / max(1, f), c.get(-1, 0) / max(1, f))
+        out[i] = (slot, held.get(slot, 0) / seen, c.get(-1, 0) / seen)
     return out
 
 

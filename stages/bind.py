@@ -179,7 +179,7 @@ def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.n
     return {
         "bind/slots": bound,
         "bind/vector": bound.reshape(f, k * d),
-        "bind/vector_geom": with_geom.reshape(f, -1).astype(np.float32),
+        "bind/vector_geom": with_geom.reshape(f, k * (d + len(GEOMETRY))).astype(np.float32),
         "bind/assignment": assignment,
         "bind/present": present,
     }

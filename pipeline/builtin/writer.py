@@ -184,7 +184,9 @@ def prepare(root: Path, spec: Spec, force: bool) -> tuple[Path, Path | None]:
         return root, None
     partial = root.with_name(root.name + ".partial")
     spec_file = partial / "spec.json"
-    spec_json = {"generator": spec.generator, "options": spec.options}
+    # "items": the cached item format; 2 added the per-frame extras (object_state), so items cached by an
+    # older interrupted run are not mixed with new ones
+    spec_json = {"generator": spec.generator, "options": spec.options, "items": 2}
     if partial.exists() and (not spec_file.is_file() or json.loads(spec_file.read_text()) != spec_json):
         shutil.rmtree(partial)  # left by a run with other options: its items are not ours
     (partial / "items").mkdir(parents=True, exist_ok=True)

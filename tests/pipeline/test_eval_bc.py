@@ -158,3 +158,12 @@ def test_command_line_protocol():
     assert not quick.with_state
     steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
     assert steps.train.checkpoint_steps() == [100, 200, 300]
+
+
+def test_protocol_refuses_what_cannot_run():
+    with pytest.raises(ConfigError, match="train-steps and --checkpoints"):
+        Protocol(train=TrainSettings(steps=0)).check()
+    with pytest.raises(ConfigError, match="horizon must be in 1..500"):
+        Protocol(horizon=501).check()
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        Protocol(fresh=0).check()

@@ -55,15 +55,15 @@ def test_unknown_feature_set_is_a_clear_error(tiny_store):
 def test_binding_consistency_by_hand():
     from pipeline.eval_probe import binding_consistency
 
-    # 4 frames, 2x2 patch grid, 4x4 pixels. Object 1 fills the top row, object 2 the bottom-left patch.
-    masks = np.zeros((4, 4, 4), np.uint8)
-    masks[:, :2, :] = 1
-    masks[:, 2:, :2] = 2
-    labels = np.zeros((4, 2, 2), np.int8)
+    # 4 frames, 2x2 patch grid, 20x20 pixels. Object 1 fills the top row, object 2 the bottom-left patch.
+    masks = np.zeros((5, 20, 20), np.uint8)
+    masks[:, :10, :] = 1
+    masks[:4, 10:, :10] = 2  # object 2 is not in frame 4, which does not count for it
+    labels = np.zeros((5, 2, 2), np.int8)
     labels[:, 0, :] = 1  # cluster 1 = the top row (object 1)
     labels[:, 1, 0] = 2  # cluster 2 = bottom-left (object 2)
     # describe slot 0 = cluster 1, slot 1 = cluster 2; bound slot b holds describe slot assignment[t, b]
-    assignment = np.array([[0, 1], [0, 1], [1, 0], [0, -1]], np.int16)
+    assignment = np.array([[0, 1], [0, 1], [1, 0], [0, -1], [-1, 1]], np.int16)
     out = binding_consistency(labels, assignment, 8, masks, [1, 2])
-    assert out[1] == (0, 0.75, 0.0)  # object 1 in bound slot 0 in 3 of 4 frames
+    assert out[1] == (0, 0.6, 0.2)  # object 1: bound slot 0 in 3 of 5 frames, slot 1 once, in no slot once
     assert out[2] == (1, 0.5, 0.25)  # object 2: slot 1 twice, slot 0 once, no slot once
