@@ -3,9 +3,10 @@
 An MLP ``a = g(x)`` with BatchNorm on its input (R3M: the embedding and the
 proprioception are batch-normalised before the MLP), two hidden layers of 256,
 trained with squared error by Adam (lr 1e-3, batch 32, 20k steps). BatchNorm's
-running statistics and its epsilon mean a near-constant input dimension (a
-slot that is almost always present, a fixed nail) cannot blow up at rollout,
-which a plain standardisation with a tiny std could. Checkpoints are kept at
+running statistics and its epsilon bound how much a near-constant input
+dimension (a slot that is almost always present, a fixed nail) is amplified at
+rollout: at most 1/sqrt(1e-5) = 316x, where a standardisation with a 1e-6 std
+floor allowed 10^6x (docs/eval.md). Checkpoints are kept at
 evenly spaced steps, so an evaluation can screen them (R3M evaluates every
 1000 steps and reports the best).
 """
