@@ -240,12 +240,20 @@ def object_states(config: Any, n_frames: int, episode_index: np.ndarray) -> np.n
 
 @dataclass
 class TrainingData:
-    """The chosen demonstrations' rows of everything a policy may read."""
+    """Per frame, everything a policy may read, and the action."""
 
     action: np.ndarray
     state: np.ndarray
     objects: np.ndarray
     features: dict[str, np.ndarray]
+
+    def select(self, rows: np.ndarray) -> TrainingData:
+        return TrainingData(
+            self.action[rows],
+            self.state[rows],
+            self.objects[rows],
+            {n: f[rows] for n, f in self.features.items()},
+        )
 
     def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
         if feature_set == "blind":
@@ -256,23 +264,28 @@ class TrainingData:
         return np.concatenate([f, self.state], 1) if with_state else f
 
 
-def training_data(fs: Any, config: Any, episodes: Sequence[int], feature_sets: Sequence[str]) -> TrainingData:
-    pos = {int(e): i for i, e in enumerate(fs.episode_ids)}
-    rows = np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
-    objects = np.zeros((len(rows), 0), np.float32)
+def store_data(fs: Any, config: Any, feature_sets: Sequence[str]) -> TrainingData:
+    """Every frame's policy inputs and actions, read from the store once per evaluation."""
+    objects = np.zeros((fs.n_frames, 0), np.float32)
     if "oracle" in feature_sets:
-        objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))[rows]
+        objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))
     feats = {
-        n: np.asarray(fs.array(n), np.float32).reshape(fs.n_frames, -1)[rows]
+        n: np.asarray(fs.array(n), np.float32).reshape(fs.n_frames, -1)
         for n in feature_sets
         if n not in CALIBRATION_SETS
     }
     return TrainingData(
-        action=np.asarray(fs.array("frames/action"), np.float32)[rows],
-        state=np.asarray(fs.array("frames/state"), np.float32)[rows],
+        action=np.asarray(fs.array("frames/action"), np.float32),
+        state=np.asarray(fs.array("frames/state"), np.float32),
         objects=objects,
         features=feats,
     )
+
+
+def episode_rows(fs: Any, episodes: Sequence[int]) -> np.ndarray:
+    """Store rows of the given episodes, in that order."""
+    pos = {int(e): i for i, e in enumerate(fs.episode_ids)}
+    return np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
 
 
 def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]) -> Featurizer:
@@ -389,6 +402,7 @@ def eval_bc(
         f"(horizon {horizon}, {protocol.envs} environments in lockstep)"
     )
     envs = [RolloutEnv(simulator, horizon) for _ in range(min(protocol.envs, per_set))]
+    all_frames = store_data(fs, config, sets)
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
     with (out_dir / "bc_episodes.csv").open("w", newline="") as log_file:
         log_w = csv.writer(log_file)
@@ -420,7 +434,7 @@ def eval_bc(
             for seed in range(protocol.seeds):
                 seed_now[0] = seed
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
-                data = training_data(fs, config, chosen, sets)
+                data = all_frames.select(episode_rows(fs, chosen))
                 for name in sets:
                     t1 = time.perf_counter()
                     ckpts = train_policy(
