@@ -101,6 +101,7 @@ _ALL = [
         ("describe/centroid", "float32", ("F", "K", "2"), "object centroid (row, col) in [0, 1]"),
         ("describe/area", "float32", ("F", "K"), "object area as a fraction of the image"),
         ("describe/bbox", "float32", ("F", "K", "4"), "bounding box (r0, c0, r1, c1) in [0, 1]"),
+        ("describe/colour", "float32", ("F", "K", "3"), "mean RGB in [0, 1] over the object's patches"),
     ),
     *_specs(
         "bind",

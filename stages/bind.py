@@ -5,11 +5,24 @@ vector. `fit` takes one reference demonstration (all its frames, in time
 order), tracks its objects through the demo by Hungarian matching each frame's
 slots to a running mean per object, and keeps the k* mean slots. `compute`
 matches every frame's slots to those reference slots by Hungarian matching on
-Euclidean distance: each reference slot gets at most one frame slot, extra frame
+Euclidean distance (plus a colour term, below): each reference slot gets at most one frame slot, extra frame
 slots (distractors, spurious clusters) are discarded, and a reference slot with
 no match is zero-filled with present=False. As in the paper there is no
 distance limit by default, so when an object is missing a distractor may take
 its place; `max_distance` > 0 rejects matches farther than that.
+
+Colour (`colour_weight`, default 0.25): a DINO slot feature says "cup" far
+more than "red cup", so on a scene with a target and a distractor of the same
+kind, feature distance alone swaps them in about 40% of frames (measured on
+sim_pickupcup). The cost is therefore
+
+    ||f - f_ref|| / s_f  +  colour_weight * ||c - c_ref|| / s_c
+
+with c the slot's opponent chroma (R-G, (R+G)/2-B) of its mean colour, which
+ignores the shading that moves a grey gripper between light and dark, and s_f,
+s_c the median distance between the reference objects in each cue, so the
+weight does not depend on the backbone's feature scale. colour_weight = 0 is
+the paper's matching. The weight was chosen on the tune_* scenes (docs/slots.md).
 
 A second vector, ``bind/vector_geom`` (feature set ``soft_geom``), is what a
 policy can use more easily: per bound slot, the slot feature, a presence flag
@@ -31,7 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
-from scipy.spatial.distance import cdist
+from scipy.spatial.distance import cdist, pdist
 
 from pipeline.config import ConfigError
 from pipeline.stage import Arrays, FitContext, Stage, param
@@ -48,10 +61,17 @@ class BindParams:
     seed: int = param(0, help="seed of the random reference-episode pick")
     k_star: int = param(0, help="bound slots k*; 0 = most common object count in the reference demo")
     max_distance: float = param(
-        0.0, help="compute: a match farther than this counts as missing; 0 = no limit (the paper)"
+        0.0, help="compute: a match whose feature distance exceeds this counts as missing; 0 = no limit"
+    )
+    colour_weight: float = param(
+        0.25, help="weight of the slot colour (chroma) in the matching cost; 0 = features only (the paper)"
     )
 
     def __post_init__(self) -> None:
+        if self.colour_weight < 0:
+            raise ConfigError(
+                f"bind.colour_weight must be >= 0 (0 = features only), got {self.colour_weight}"
+            )
         if self.max_distance < 0:
             raise ConfigError(f"bind.max_distance must be >= 0 (0 = no limit), got {self.max_distance}")
         if self.k_star < 0:
@@ -76,18 +96,56 @@ def select_fit_frames(params: BindParams, ctx: FitContext) -> np.ndarray:
     return np.arange(int(ctx.episode_from[e]), int(ctx.episode_to[e]), dtype=np.int64)
 
 
-def _match(reference: np.ndarray, slots: np.ndarray, max_distance: float = 0.0) -> tuple[np.ndarray, ...]:
-    """(reference rows, slot rows) of the minimum-total-distance one-to-one matching.
+MIN_COLOUR_SCALE = 0.05  # chroma units; reference objects of (nearly) one colour must not blow the term up
 
-    With `max_distance` > 0, pairs farther apart are dropped after the matching
-    (so a missing object is not filled by a far-away distractor).
+
+def chroma(rgb: np.ndarray) -> np.ndarray:
+    """(..., 2) opponent chroma (R-G, (R+G)/2-B) of (..., 3) RGB in [0, 1]."""
+    rgb = np.asarray(rgb, np.float64)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return np.stack([r - g, (r + g) / 2 - b], axis=-1)
+
+
+@dataclass(frozen=True)
+class Cue:
+    """What a slot is matched on: its feature and its chroma."""
+
+    feature: np.ndarray  # (n, D)
+    colour: np.ndarray  # (n, 2)
+
+    def take(self, rows: np.ndarray) -> Cue:
+        return Cue(self.feature[rows], self.colour[rows])
+
+
+def cue_scales(reference: Cue) -> np.ndarray:
+    """(feature, colour) scale: the median distance between distinct reference objects."""
+    if len(reference.feature) < 2:
+        return np.ones(2)
+    return np.array(
+        [
+            max(float(np.median(pdist(reference.feature))), 1e-6),
+            max(float(np.median(pdist(reference.colour))), MIN_COLOUR_SCALE),
+        ]
+    )
+
+
+def _match(
+    reference: Cue, slots: Cue, scales: np.ndarray, colour_weight: float, max_distance: float = 0.0
+) -> tuple[np.ndarray, ...]:
+    """(reference rows, slot rows) of the minimum-total-cost one-to-one matching.
+
+    With `max_distance` > 0, pairs whose feature distance is larger are dropped
+    after the matching (so a missing object is not filled by a far-away distractor).
     """
-    if len(reference) == 0 or len(slots) == 0:
+    if len(reference.feature) == 0 or len(slots.feature) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    cost = cdist(reference, slots)
+    distance = cdist(reference.feature, slots.feature)
+    cost = distance / scales[0]
+    if colour_weight > 0:
+        cost = cost + colour_weight * cdist(reference.colour, slots.colour) / scales[1]
     r, c = linear_sum_assignment(cost)
     if max_distance > 0:
-        near = cost[r, c] <= max_distance
+        near = distance[r, c] <= max_distance
         r, c = r[near], c[near]
     return r, c
 
@@ -122,6 +180,7 @@ def patch_geometry(labels: np.ndarray, n_slots: int) -> np.ndarray:
 
 def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
     slots = inputs["describe/slots"].astype(np.float32)
+    colour = chroma(inputs["describe/colour"])
     valid = inputs["describe/valid"].astype(bool)
     area = inputs["describe/area"]
     geom = patch_geometry(inputs["cluster/labels"], slots.shape[1]).astype(np.float64)
@@ -132,19 +191,24 @@ def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
     start = int(np.argmax(counts >= k))
     first = np.nonzero(valid[start])[0]
     first = np.sort(first[np.argsort(-area[start, first], kind="stable")[:k]])
-    mean = slots[start, first].astype(np.float64)
+    mean = Cue(slots[start, first].astype(np.float64), colour[start, first].copy())
     mean_geom = geom[start, first].copy()
+    scales = cue_scales(mean)
     n = np.ones(k, np.int64)
     for t in range(len(slots)):
         if t == start:
             continue
         idx = np.nonzero(valid[t])[0]
-        r, c = _match(mean, slots[t, idx].astype(np.float64))
+        frame = Cue(slots[t, idx].astype(np.float64), colour[t, idx])
+        r, c = _match(mean, frame, scales, params.colour_weight)
         n[r] += 1
-        mean[r] += (slots[t, idx[c]] - mean[r]) / n[r, None]
+        mean.feature[r] += (frame.feature[c] - mean.feature[r]) / n[r, None]
+        mean.colour[r] += (frame.colour[c] - mean.colour[r]) / n[r, None]
         mean_geom[r] += (geom[t, idx[c]] - mean_geom[r]) / n[r, None]
     return {
-        "reference": mean.astype(np.float32),
+        "reference": mean.feature.astype(np.float32),
+        "reference_colour": mean.colour.astype(np.float32),
+        "scales": cue_scales(mean).astype(np.float32),
         "reference_geometry": mean_geom.astype(np.float32),
         "matched_frames": n,
         "episode": episodes.astype(np.int64),
@@ -152,9 +216,13 @@ def fit(params: BindParams, inputs: Arrays) -> dict[str, np.ndarray]:
 
 
 def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    if "reference" not in state or "reference_geometry" not in state:
-        raise ValueError("bind: no fitted reference slots in the state; run bind's fit first")
+    missing = [a for a in ("reference", "reference_colour", "scales", "reference_geometry") if a not in state]
+    if missing:
+        raise ValueError(f"bind: the fitted state lacks {missing}; run bind's fit first (--from bind)")
     reference = np.asarray(state["reference"], np.float32)
+    reference_cue = Cue(reference, np.asarray(state["reference_colour"], np.float64))
+    scales = np.asarray(state["scales"], np.float64)
+    colour = chroma(inputs["describe/colour"])
     slots = inputs["describe/slots"]
     valid = inputs["describe/valid"].astype(bool)
     f, _, d = slots.shape
@@ -165,7 +233,8 @@ def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.n
     assignment = np.full((f, k), -1, np.int16)
     for i in range(f):
         idx = np.nonzero(valid[i])[0]
-        r, c = _match(reference, slots[i, idx].astype(np.float32), params.max_distance)
+        frame = Cue(slots[i, idx].astype(np.float32), colour[i, idx])
+        r, c = _match(reference_cue, frame, scales, params.colour_weight, params.max_distance)
         assignment[i, r] = idx[c]
         bound[i, r] = slots[i, idx[c]]
     present = assignment >= 0
@@ -188,12 +257,19 @@ def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.n
 STAGE = Stage(
     name="bind",
     params=BindParams,
-    reads=("describe/slots", "describe/valid", "cluster/labels"),
+    reads=("describe/slots", "describe/valid", "describe/colour", "cluster/labels"),
     writes=("bind/slots", "bind/vector", "bind/vector_geom", "bind/assignment", "bind/present"),
     compute=compute,
-    version="2",
+    version="3",
     fit=fit,
-    fit_reads=("describe/slots", "describe/valid", "describe/area", "cluster/labels", "frames/episode_index"),
+    fit_reads=(
+        "describe/slots",
+        "describe/valid",
+        "describe/colour",
+        "describe/area",
+        "cluster/labels",
+        "frames/episode_index",
+    ),
     select_fit_frames=select_fit_frames,
-    doc="Hungarian binding of slots to a reference demo's mean slots; fixed k*·D vector",
+    doc="Hungarian binding of slots (feature + colour) to a reference demo's mean slots; fixed k*·D vector",
 )

@@ -1,7 +1,9 @@
 """`describe`: one slot per discovered object (paper section 3.3).
 
 A slot is the mean ViT patch feature over the object's patches, plus where the
-object is: centroid, area fraction and bounding box. Geometry comes from the CRF
+object is (centroid, area fraction and bounding box) and its mean RGB colour
+over the same patches. The colour lets `bind` tell apart objects that a
+self-supervised feature sees as the same kind of thing (a red and a blue cup). Geometry comes from the CRF
 pixel masks when `refine` ran (finer than the patch grid) and from the patch
 labels otherwise, so the stage works with `refine.enabled=false`.
 
@@ -61,6 +63,25 @@ def slot_label_ids(label_map: np.ndarray, k: int) -> np.ndarray:
     return ids
 
 
+def patch_pixels(grid: tuple[int, int], size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Row and column index arrays mapping each pixel of an (H, W) image to its patch cell."""
+    (gh, gw), (h, w) = grid, size
+    return (np.arange(h) * gh) // h, (np.arange(w) * gw) // w
+
+
+def slot_colours(image: np.ndarray, label_map: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(n, 3) mean RGB in [0, 1] of the pixels under each id's patches.
+
+    Patch labels, not CRF masks, so the colour is the same whether or not
+    `refine` ran (the online path skips it).
+    """
+    rows, cols = patch_pixels(label_map.shape, image.shape[:2])
+    per_pixel = label_map[rows[:, None], cols[None, :]]
+    rgb = image.reshape(-1, image.shape[-1])[:, :3].astype(np.float64) / 255.0
+    flat = per_pixel.reshape(-1)
+    return np.stack([rgb[flat == j].mean(axis=0) for j in ids]).astype(np.float32)
+
+
 def _check(inputs: Arrays) -> None:
     feats, labels, grid = inputs["attend/feats"], inputs["cluster/labels"], inputs["attend/grid_shape"]
     f = feats.shape[0]
@@ -76,6 +97,9 @@ def _check(inputs: Arrays) -> None:
                 f"describe: chunk frame {i}: attend/grid_shape says {gh}x{gw} patches but cluster/labels "
                 f"is {labels.shape[1:]} and attend/feats has {feats.shape[1]} patches"
             )
+    image = inputs["frames/image"]
+    if image.shape[0] != f or image.ndim != 4 or image.shape[-1] < 3:
+        raise ValueError(f"describe: frames/image is {image.shape}; expected ({f}, H, W, 3)")
     masks = inputs.get("refine/masks")
     if masks is not None and masks.shape[0] != f:
         raise ValueError(f"describe: refine/masks has {masks.shape[0]} frames, attend/feats {f}")
@@ -93,6 +117,7 @@ def compute(params: DescribeParams, inputs: Arrays, state: Arrays) -> dict[str, 
         "describe/centroid": np.zeros((f, k, 2), np.float32),
         "describe/area": np.zeros((f, k), np.float32),
         "describe/bbox": np.zeros((f, k, 4), np.float32),
+        "describe/colour": np.zeros((f, k, 3), np.float32),
     }
     for i in range(f):
         flat = labels[i].reshape(-1).astype(np.int64)
@@ -104,6 +129,7 @@ def compute(params: DescribeParams, inputs: Arrays, state: Arrays) -> dict[str, 
         for s, j in enumerate(ids):
             out["describe/slots"][i, s] = x[flat == j].mean(axis=0)
         out["describe/valid"][i, :n] = True
+        out["describe/colour"][i, :n] = slot_colours(inputs["frames/image"][i], labels[i], ids)
         geom = geometry(labels[i], ids)
         if masks is not None:  # pixel geometry where the CRF kept the object
             pix = geometry(masks[i], ids)
@@ -116,10 +142,17 @@ def compute(params: DescribeParams, inputs: Arrays, state: Arrays) -> dict[str, 
 STAGE = Stage(
     name="describe",
     params=DescribeParams,
-    reads=("attend/feats", "attend/grid_shape", "cluster/labels"),
+    reads=("attend/feats", "attend/grid_shape", "cluster/labels", "frames/image"),
     optional_reads=("refine/masks",),
-    writes=("describe/slots", "describe/valid", "describe/centroid", "describe/area", "describe/bbox"),
+    writes=(
+        "describe/slots",
+        "describe/valid",
+        "describe/centroid",
+        "describe/area",
+        "describe/bbox",
+        "describe/colour",
+    ),
     compute=compute,
-    version="1",
-    doc="per object: mean patch feature, centroid, area, bbox (K slots + validity)",
+    version="2",
+    doc="per object: mean patch feature, centroid, area, bbox, mean colour (K slots + validity)",
 )

@@ -3,7 +3,7 @@ import pytest
 
 from pipeline.stage import FitContext
 from schemas.specs import spec
-from stages.bind import STAGE, BindParams, compute, fit, select_fit_frames
+from stages.bind import STAGE, BindParams, chroma, compute, fit, select_fit_frames
 
 D, K, GRID = 16, 5, 8
 
@@ -13,13 +13,29 @@ def _objects(n: int, seed: int = 0) -> np.ndarray:
     return np.random.default_rng(seed).normal(scale=5.0, size=(n, D)).astype(np.float32)
 
 
-def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, distractor: bool = False):
+def _colours(n: int) -> np.ndarray:
+    """n distinct object colours (RGB in [0, 1])."""
+    return np.random.default_rng(100).uniform(size=(n, 3)).astype(np.float32)
+
+
+def _frames(
+    protos: np.ndarray,
+    n_frames: int,
+    seed: int,
+    drop: float = 0.0,
+    distractor: bool = False,
+    colours: np.ndarray | None = None,
+):
     """Describe-like arrays: each frame holds noisy prototypes in a random slot order.
+
+    Prototype j has colour `colours[j]` (distinct random ones by default); a distractor a random one.
 
     Returns the inputs and `ident`: (F, K) prototype id held by each slot (-1 empty, -2 distractor).
     """
     rng = np.random.default_rng(seed)
+    colours = _colours(len(protos)) if colours is None else colours
     slots = np.zeros((n_frames, K, D), np.float32)
+    colour = np.zeros((n_frames, K, 3), np.float32)
     valid = np.zeros((n_frames, K), bool)
     ident = np.full((n_frames, K), -1)
     labels = np.zeros((n_frames, GRID, GRID), np.int8)  # object j fills row j, columns 0..j; distractor row 7
@@ -32,6 +48,9 @@ def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, dis
             j = ids[o]
             base = protos[j] if j >= 0 else rng.normal(scale=30.0, size=D)
             slots[t, s] = base + rng.normal(scale=0.1, size=D)
+            colour[t, s] = np.clip(
+                (colours[j] if j >= 0 else rng.uniform(size=3)) + rng.normal(0, 0.01, 3), 0, 1
+            )
             valid[t, s] = True
             ident[t, s] = j
             if j >= 0:
@@ -42,6 +61,7 @@ def _frames(protos: np.ndarray, n_frames: int, seed: int, drop: float = 0.0, dis
     inputs = {
         "describe/slots": slots,
         "describe/valid": valid,
+        "describe/colour": colour,
         "describe/area": area,
         "cluster/labels": labels,
         "frames/episode_index": np.full(n_frames, 7, np.int64),
@@ -126,6 +146,7 @@ def test_empty_frame_binds_nothing():
     inputs = {
         "describe/slots": np.zeros((1, K, D), np.float32),
         "describe/valid": np.zeros((1, K), bool),
+        "describe/colour": np.zeros((1, K, 3), np.float32),
         "cluster/labels": np.zeros((1, GRID, GRID), np.int8),
     }
     out = compute(BindParams(), inputs, state)
@@ -194,3 +215,32 @@ def test_geometry_vector_has_presence_patch_geometry_and_fills_missing_with_the_
     assert np.abs(v[t, b, :D]).sum() > 0
     # the paper's vector stays zero-filled
     assert np.all(out["bind/slots"][t, b] == 0)
+
+
+def test_chroma_ignores_grey_shading():
+    greys = np.array([[0.1, 0.1, 0.1], [0.5, 0.5, 0.5], [0.9, 0.9, 0.9]])
+    np.testing.assert_allclose(chroma(greys), 0, atol=1e-12)
+    np.testing.assert_allclose(chroma(np.array([1.0, 0.0, 0.0])), [1.0, 0.5])
+    np.testing.assert_allclose(chroma(np.array([0.0, 0.0, 1.0])), [0.0, -1.0])
+
+
+def test_colour_tells_apart_objects_whose_features_match():
+    """Two cups the feature cannot tell apart (a red and a blue one), and a third object."""
+    protos = _objects(3)
+    protos[1] = protos[0] + 0.01  # same kind of object: the features differ less than their noise
+    colours = np.array([[0.8, 0.1, 0.1], [0.1, 0.2, 0.9], [0.5, 0.5, 0.5]], np.float32)
+    reference, _ = _frames(protos, 20, seed=1, colours=colours)
+    test, ident = _frames(protos, 40, seed=6, colours=colours)
+
+    def share_bound_right(params: BindParams) -> float:
+        state = fit(params, reference)
+        ref_proto = np.linalg.norm(
+            state["reference_colour"][:, None] - chroma(colours)[None], axis=-1
+        ).argmin(1)
+        out = compute(params, test, state)
+        held = np.take_along_axis(ident, out["bind/assignment"].astype(np.int64), axis=1)
+        cups = ref_proto < 2
+        return float((held[:, cups] == ref_proto[None, cups]).mean())
+
+    assert share_bound_right(BindParams()) == 1.0
+    assert share_bound_right(BindParams(colour_weight=0.0)) < 0.85  # the paper's matching swaps the cups

@@ -10,7 +10,13 @@ def _inputs(labels: np.ndarray, d: int = 6, seed: int = 0) -> dict[str, np.ndarr
     rng = np.random.default_rng(seed)
     feats = rng.normal(size=(f, gh * gw, d)).astype(np.float16)
     grid = np.tile(np.array([gh, gw], np.int16), (f, 1))
-    return {"attend/feats": feats, "attend/grid_shape": grid, "cluster/labels": labels.astype(np.int8)}
+    image = rng.integers(0, 256, size=(f, gh * 4, gw * 4, 3), dtype=np.uint8)
+    return {
+        "attend/feats": feats,
+        "attend/grid_shape": grid,
+        "cluster/labels": labels.astype(np.int8),
+        "frames/image": image,
+    }
 
 
 def test_mean_feature_and_patch_geometry():
@@ -86,3 +92,20 @@ def test_stage_declaration():
         assert spec(name).stage == "describe"
     with pytest.raises(ValueError):
         DescribeParams(max_slots=0)
+
+
+def test_colour_is_the_mean_rgb_under_the_patches():
+    labels = np.zeros((1, 2, 2), np.int8)
+    labels[0, 0, 0] = 1
+    labels[0, 1, :] = 2
+    inp = _inputs(labels)
+    image = np.zeros((1, 6, 6, 3), np.uint8)  # not a multiple of 4 px per patch: 3 px each
+    image[0, :3, :3] = (255, 0, 0)  # patch (0, 0) red
+    image[0, 3:, :3] = (0, 0, 255)  # patch (1, 0) blue, patch (1, 1) black
+    inp["frames/image"] = image
+    out = compute(DescribeParams(max_slots=3), inp, {})
+    np.testing.assert_allclose(out["describe/colour"][0, 0], [1, 0, 0])
+    np.testing.assert_allclose(out["describe/colour"][0, 1], [0, 0, 0.5])
+    assert np.all(out["describe/colour"][0, 2] == 0)
+    with pytest.raises(ValueError, match="frames/image"):
+        compute(DescribeParams(), inp | {"frames/image": image[:, :, :, 0]}, {})
