@@ -155,8 +155,9 @@ def make_protobuf_mcap(
     indexed: bool = True,
     extra_topics: bool = True,
 ) -> Path:
-    """An MCAP of foxglove protobuf messages: CompressedImage (or RawImage) frames at `fps`, action and
-    state as foxglove.JointStates logged `signal_lag_s` before each frame, plus an unrelated Log topic.
+    """An MCAP of foxglove protobuf messages: CompressedImage (or RawImage) frames at `fps`, the action
+    as foxglove.JointStates logged `signal_lag_s` after each frame (the command issued in response to
+    it), the state logged `signal_lag_s` before it, plus an unrelated Log topic.
 
     `indexed=False` writes an unchunked file without chunk indexes (readers must scan linearly);
     `sizes[k]` gives frame k another resolution; `action_nan_at=k` writes a NaN into action k.
@@ -201,7 +202,7 @@ def make_protobuf_mcap(
             a = expected_action(episode, k).astype(np.float64)
             if action_nan_at == k:
                 a[1] = np.nan
-            events.append((t - lag, action_topic, joints(a)))
+            events.append((t + lag, action_topic, joints(a)))
         if state_topic:
             events.append((t - lag, state_topic, joints(expected_state(episode, k).astype(np.float64))))
         if extra_topics and k % 3 == 0:
@@ -238,7 +239,8 @@ def make_protobuf_mcap(
 def make_json_mcap(
     path: str | Path, frames: int = 6, size: tuple[int, int] = (24, 24), fps: float = 10.0
 ) -> Path:
-    """Protobuf CompressedImage frames with JSON-encoded action ({"action": [...]}) and state (a list) topics."""
+    """Protobuf CompressedImage frames with JSON-encoded action ({"action": [...]}, logged 1 µs after its
+    frame) and state (a list, 1 µs before) topics."""
     import json
 
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -258,7 +260,7 @@ def make_json_mcap(
         for k in range(frames):
             t = T0_NS + round(k / fps * 1e9)
             w.add_message(
-                act_ch, t - 1000, json.dumps({"action": expected_action(0, k).tolist()}).encode(), t
+                act_ch, t + 1000, json.dumps({"action": expected_action(0, k).tolist()}).encode(), t
             )
             w.add_message(st_ch, t - 1000, json.dumps(expected_state(0, k).tolist()).encode(), t)
             msg = CompressedImage(format="jpeg", data=_jpeg(expected_frame(0, k, size)))

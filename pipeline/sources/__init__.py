@@ -36,6 +36,10 @@ SOURCE_KEYS: dict[str, tuple[str, ...]] = {
         "tolerance_s",
         "action_field",
         "state_field",
+        "action_align",
+        "state_align",
+        "time_base",
+        "action_from_state",
     ),
 }
 _UNSET_VAR = re.compile(r"\$\{?([A-Za-z_][A-Za-z0-9_]*)\}?")

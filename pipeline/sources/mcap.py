@@ -1,15 +1,23 @@
-"""MCAP logs (ROS 2 bags recorded with `ros2 bag record -s mcap`, Foxglove tooling).
+"""MCAP logs and ROS 2 bags (`ros2 bag record`, in MCAP or sqlite3 storage, Foxglove tooling).
 
 Episodes: a single .mcap file is one episode; a ROS 2 bag directory (holding
-metadata.yaml) is one episode made of its split files in order; any other
-directory holds episodes: its .mcap files and its bag sub-directories, sorted
-by name.
+metadata.yaml) is one episode; any other directory holds episodes: its .mcap
+files and its bag sub-directories, sorted by name. An uncompressed MCAP bag is
+read as its split files in order with mcap's reader; a bag in sqlite3 storage
+(`.db3`, the default before Jazzy) or with rosbag2's zstd compression (per
+file or per message) is read with `rosbags`.
 
-Each image message on the image topic is a frame. It gets the latest action
-and state message logged at or before its log time and no more than
-`tolerance_s` earlier; frames without both are dropped and counted in
-`SourceIndex.dropped_frames`. Frame timestamps are seconds since the
-episode's first image message.
+Each image message on the image topic is a frame. Its time is its
+`header.stamp` (`time_base="header"`, the default; log time for a message
+without a header) or its log time (`time_base="log"`). The action and the
+state are paired with it by one rule each (pipeline/sources/align.py):
+`action_align="next"` (the command issued in response to the frame) and
+`state_align="nearest"` by default; `previous` and `interpolate` are the
+others. The message used must lie within `tolerance_s` of the frame; frames
+without a pair are dropped and counted in `SourceIndex.dropped_frames`. A log
+without a command topic can derive the action from the state stream
+(`action_from_state="next"` or `"delta"`). Frame timestamps are seconds since
+the episode's first frame, in the chosen time base.
 
 Files are read through the summary and chunk indexes when they have them
 (mcap's SeekingReader: reads of a time range touch only their chunks), with a
@@ -21,12 +29,14 @@ from __future__ import annotations
 
 import hashlib
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from pipeline.sources.align import align, check_rule, derive_action
 from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex
 from pipeline.sources.mcap_decode import (
     IMAGE_SCHEMAS,
@@ -36,11 +46,77 @@ from pipeline.sources.mcap_decode import (
     image_format,
     image_size,
     is_image_schema,
+    message_stamp,
     schema_name,
     to_vector,
 )
 
 _MAX_OPEN_FILES = 8  # per thread
+TIME_BASES = ("header", "log")
+
+
+@dataclass(frozen=True)
+class Record:
+    """One message: its schema name, log time, and how to decode it (done by the caller, so a
+    decoding error names the message rather than stopping the file's read)."""
+
+    schema: str
+    log_time: int
+    decode: Callable[[], Any]
+
+
+def frame_time(log_time: int, msg: Any, base: str) -> int:
+    """A message's time in the time base: its own stamp where it has one (header), else its log time."""
+    stamp = message_stamp(msg) if base == "header" else None
+    return stamp if stamp is not None else log_time
+
+
+def _bag_info(bag: Path) -> dict:
+    import yaml
+
+    try:
+        meta = yaml.safe_load((bag / "metadata.yaml").read_text()) or {}
+    except Exception as e:
+        raise SourceError(f"{bag}/metadata.yaml: unreadable ({type(e).__name__}: {e})") from e
+    return meta.get("rosbag2_bagfile_information", {}) or {}
+
+
+def needs_rosbags(bag: Path) -> bool:
+    """A bag directory that mcap's reader cannot read file by file: sqlite3 storage or compressed."""
+    info = _bag_info(bag)
+    storage = str(info.get("storage_identifier") or "")
+    compressed = bool(info.get("compression_mode")) or bool(info.get("compression_format"))
+    return storage != "mcap" or compressed
+
+
+def _bag_reader(bag: Path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def _bag_topics(bag: Path) -> dict[str, tuple[str, str]]:
+    try:
+        with _bag_reader(bag) as reader:
+            return {c.topic: (c.msgtype, "cdr") for c in reader.connections}
+    except SourceError:
+        raise
+    except Exception as e:
+        raise SourceError(f"{bag}: unreadable ROS 2 bag ({type(e).__name__}: {e})") from e
+
+
+def _bag_records(bag: Path, topics: list[str], start: int | None = None, end: int | None = None):
+    """Decoded messages of a bag directory on `topics` with start <= log time <= end (rosbags)."""
+    with _bag_reader(bag) as reader:
+        conns = [c for c in reader.connections if c.topic in topics]
+        stop = None if end is None else end + 1
+        for conn, t, raw in reader.messages(connections=conns, start=start, stop=stop):
+            yield Record(conn.msgtype, int(t), lambda raw=raw, typ=conn.msgtype: reader.deserialize(raw, typ))
+
+
+def _storage_name(p: Path) -> str:
+    return "ROS 2 bag" if p.is_dir() else "MCAP"
 
 
 def episode_files(path: Path) -> list[tuple[str, tuple[Path, ...]]]:
@@ -64,8 +140,21 @@ def episode_files(path: Path) -> list[tuple[str, tuple[Path, ...]]]:
     return eps
 
 
+def _signature_files(files: tuple[Path, ...]) -> list[Path]:
+    """The files whose bytes make an episode: MCAP files, or every file of a rosbags-read bag."""
+    out = []
+    for f in files:
+        out += sorted(p for p in f.rglob("*") if p.is_file()) if f.is_dir() else [f]
+    return out
+
+
 def _bag_files(bag: Path) -> tuple[Path, ...]:
-    """A bag's files in recording order: metadata.yaml's relative_file_paths, else sorted *.mcap."""
+    """A bag's files in recording order: metadata.yaml's relative_file_paths, else sorted *.mcap.
+
+    A bag that only rosbags reads (sqlite3, compressed) is the directory itself.
+    """
+    if needs_rosbags(bag):
+        return (bag,)
     try:
         import yaml
 
@@ -157,10 +246,12 @@ class _Episode:
     index: int
     name: str
     files: tuple[str, ...]
-    log_times: np.ndarray  # (n,) i64 ns of the kept image messages
+    log_times: np.ndarray  # (n,) i64 ns: log times of the kept image messages (to find them again)
+    times: np.ndarray  # (n,) i64 ns: their times in the chosen time base
     action: np.ndarray  # (n, A) f32
     state: np.ndarray  # (n, S) f32
-    t0: int  # first image log time of the episode (ns)
+    t0: int  # the episode's first frame time (ns), in the time base
+    offsets: dict[str, np.ndarray]  # signal -> (n,) ns from each kept frame to the message paired with it
 
 
 class McapSource(OpenFilesPerThread):
@@ -177,10 +268,34 @@ class McapSource(OpenFilesPerThread):
         tolerance_s: float = 0.1,
         action_field: str | None = None,
         state_field: str | None = None,
+        action_align: str = "next",
+        state_align: str = "nearest",
+        time_base: str = "header",
+        action_from_state: str | None = None,
         on_error: str = "raise",
     ):
         if on_error not in ("raise", "skip"):
             raise ValueError(f"on_error must be 'raise' or 'skip', not {on_error!r}")
+        try:
+            check_rule(action_align, "action_align")
+            check_rule(state_align, "state_align")
+        except ValueError as e:
+            raise SourceError(f"mcap source: {e}") from e
+        if time_base not in TIME_BASES:
+            raise SourceError(f"mcap source: time_base {time_base!r}; choose one of {', '.join(TIME_BASES)}")
+        if action_from_state not in (None, "next", "delta"):
+            raise SourceError(
+                f"mcap source: action_from_state {action_from_state!r}; choose 'next' or 'delta' (or leave unset)"
+            )
+        if action_from_state and (action_topic or not state_topic):
+            raise SourceError(
+                "mcap source: action_from_state derives the action from state_topic; set state_topic "
+                "and leave action_topic unset"
+            )
+        self.action_align = action_align
+        self.state_align = state_align
+        self.time_base = time_base
+        self.action_from_state = action_from_state
         self.path = Path(path).expanduser()
         self.image_topic = image_topic
         self.action_topic = action_topic
@@ -197,7 +312,7 @@ class McapSource(OpenFilesPerThread):
         eps = episode_files(self.path)
         sig = hashlib.sha256()
         for _, files in eps:
-            for f in files:
+            for f in _signature_files(files):
                 size = f.stat().st_size
                 sig.update(f"{f.name}:{size};".encode())
                 with open(f, "rb") as fh:
@@ -212,6 +327,10 @@ class McapSource(OpenFilesPerThread):
             "tolerance_s": self.tolerance_s,
             "action_field": self.action_field,
             "state_field": self.state_field,
+            "action_align": self.action_align,
+            "state_align": self.state_align,
+            "time_base": self.time_base,
+            "action_from_state": self.action_from_state,
             "on_error": self.on_error,
             "files_signature": sig.hexdigest()[:20],
         }
@@ -244,7 +363,7 @@ class McapSource(OpenFilesPerThread):
             kept.append(ep)
         if not kept:
             raise SourceError(f"{self.path}: every episode was skipped: " + " | ".join(skipped))
-        dts = np.concatenate([np.diff(e.log_times) for e in kept])
+        dts = np.concatenate([np.diff(e.times) for e in kept])
         dts = dts[dts > 0]
         fps = float(1e9 / np.median(dts)) if dts.size else 0.0
         h, w = ref["size"]
@@ -260,6 +379,13 @@ class McapSource(OpenFilesPerThread):
         self._scanned = (index, tuple(kept), {"image_topic": ref["image_topic"], "schema": ref["schema"]})
         return index
 
+    def pairing_offsets(self) -> dict[str, np.ndarray]:
+        """signal -> ns from each kept frame to the message paired with it, over all episodes."""
+        self.scan()
+        _, kept, _ = self._scanned
+        names = {k for e in kept for k in e.offsets}
+        return {k: np.concatenate([e.offsets[k] for e in kept if k in e.offsets]) for k in sorted(names)}
+
     def _open(self, path: Path) -> _File:
         return self._open_cached(path, _File, _MAX_OPEN_FILES)
 
@@ -267,6 +393,10 @@ class McapSource(OpenFilesPerThread):
         """topic -> (schema name, message encoding) over the episode's files (summary, else a linear pass)."""
         topics: dict[str, tuple[str, str]] = {}
         for p in files:
+            if p.is_dir():
+                for t, v in _bag_topics(p).items():
+                    topics.setdefault(t, v)
+                continue
             f = _File(p)
             try:
                 if f.summary is not None:
@@ -318,16 +448,16 @@ class McapSource(OpenFilesPerThread):
         ref.setdefault("schema", sname)
 
         decoder = MessageDecoder()
+        log_times: list[int] = []
         times: list[int] = []
         seen: set[int] = set()
         n_dup = 0
         for p in files:
-            count = 0
             try:
-                for schema, channel, message in _messages_of(p, [image_topic]):
-                    k = len(times) + n_dup
-                    msg = decoder.decode(schema, channel, message)
-                    s = schema_name(schema)
+                for rec in self._records(p, [image_topic], decoder):
+                    k = len(log_times) + n_dup
+                    msg = rec.decode()
+                    s = rec.schema
                     problem = check_image_format(image_format(msg, s), s)
                     if problem:
                         raise SourceError(f"{p}: topic {image_topic!r} frame {k}: {problem}")
@@ -343,29 +473,31 @@ class McapSource(OpenFilesPerThread):
                             f"frames are {ref['size'][0]}x{ref['size'][1]}; all frames of a dataset must share "
                             "one resolution"
                         )
-                    if message.log_time in seen:
+                    if rec.log_time in seen:
                         n_dup += 1
                         continue
-                    seen.add(message.log_time)
-                    times.append(message.log_time)
-                    count += 1
+                    seen.add(rec.log_time)
+                    log_times.append(rec.log_time)
+                    times.append(frame_time(rec.log_time, msg, self.time_base))
             except SourceError:
                 raise
             except Exception as e:
                 raise SourceError(
-                    f"{p}: truncated or corrupt MCAP: reading stopped after frame {len(times) - 1} of topic "
-                    f"{image_topic!r} ({type(e).__name__}: {e})"
+                    f"{p}: truncated or corrupt {_storage_name(p)}: reading stopped after frame "
+                    f"{len(log_times) - 1} of topic {image_topic!r} ({type(e).__name__}: {e})"
                 ) from e
-        if not times:
+        if not log_times:
             raise SourceError(f"{where}: topic {image_topic!r} has zero frames")
-        img_t = np.sort(np.asarray(times, np.int64))
+        order = np.argsort(np.asarray(log_times, np.int64), kind="stable")
+        img_log = np.asarray(log_times, np.int64)[order]
+        img_t = np.asarray(times, np.int64)[order]
 
         keep = np.ones(len(img_t), bool)
-        vectors = {}
+        vectors, offsets = {}, {}
         tol = round(self.tolerance_s * 1e9)
-        for what, topic, field in (
-            ("action", self.action_topic, self.action_field),
-            ("state", self.state_topic, self.state_field),
+        for what, topic, field, rule in (
+            ("action", self.action_topic, self.action_field, self.action_align),
+            ("state", self.state_topic, self.state_field, self.state_align),
         ):
             if topic is None:
                 vectors[what] = np.zeros((len(img_t), 0), np.float32)
@@ -378,29 +510,51 @@ class McapSource(OpenFilesPerThread):
                     f"{where}: topic {topic!r}: {what} has {dim} values, the first episode's has "
                     f"{ref[f'{what}_dim']}"
                 )
-            j = np.searchsorted(sig_t, img_t, side="right") - 1
-            ok = (j >= 0) & (img_t - sig_t[np.maximum(j, 0)] <= tol)
+            values, ok, offset = align(img_t, sig_t, sig_v, rule, tol)
             keep &= ok
-            vectors[what] = sig_v[np.maximum(j, 0)].astype(np.float32)
+            vectors[what] = values.astype(np.float32)
+            offsets[f"{what} ({topic}, {rule})"] = offset
+        if self.action_from_state:
+            vectors["action"] = derive_action(vectors["state"][keep], self.action_from_state)
+            ref["action_dim"] = vectors["action"].shape[1]
+        else:
+            vectors["action"] = vectors["action"][keep]
         ep = _Episode(
             index=i,
             name=name,
             files=tuple(str(p) for p in files),
-            log_times=img_t[keep],
-            action=vectors["action"][keep],
+            log_times=img_log[keep],
+            times=img_t[keep],
+            action=vectors["action"],
             state=vectors["state"][keep],
-            t0=int(img_t[0]),
+            t0=int(img_t[keep][0]) if keep.any() else int(img_t[0]),
+            offsets={k: v[keep] for k, v in offsets.items()},
         )
         return ep, int((~keep).sum()) + n_dup
+
+    def _records(self, p: Path, topics: list[str], decoder: MessageDecoder):
+        """Messages of one file (or rosbags-read bag directory) on `topics`, in log time order."""
+        if p.is_dir():
+            yield from _bag_records(p, topics)
+            return
+        for schema, channel, message in _messages_of(p, topics):
+            yield Record(
+                schema_name(schema),
+                message.log_time,
+                lambda schema=schema, channel=channel, message=message: decoder.decode(
+                    schema, channel, message
+                ),
+            )
 
     def _read_signal(self, files, topic: str, field: str | None, decoder: MessageDecoder, what: str):
         ts, vs = [], []
         for p in files:
             try:
-                for schema, channel, message in _messages_of(p, [topic]):
+                for rec in self._records(p, [topic], decoder):
                     k = len(ts)
                     try:
-                        v = to_vector(decoder.decode(schema, channel, message), field)
+                        msg = rec.decode()
+                        v = to_vector(msg, field)
                     except SourceError as e:
                         raise SourceError(f"{p}: topic {topic!r} message {k}: {e}") from e
                     except Exception as e:
@@ -411,17 +565,17 @@ class McapSource(OpenFilesPerThread):
                         )
                     if not np.isfinite(v).all():
                         raise SourceError(
-                            f"{p}: topic {topic!r} message {k} (log time {message.log_time} ns): {what} is not "
+                            f"{p}: topic {topic!r} message {k} (log time {rec.log_time} ns): {what} is not "
                             f"finite ({v.tolist()})"
                         )
-                    ts.append(message.log_time)
+                    ts.append(frame_time(rec.log_time, msg, self.time_base))
                     vs.append(v)
             except SourceError:
                 raise
             except Exception as e:
                 raise SourceError(
-                    f"{p}: truncated or corrupt MCAP: reading topic {topic!r} stopped after message {len(ts) - 1} "
-                    f"({type(e).__name__}: {e})"
+                    f"{p}: truncated or corrupt {_storage_name(p)}: reading topic {topic!r} stopped after "
+                    f"message {len(ts) - 1} ({type(e).__name__}: {e})"
                 ) from e
         if not ts:
             raise SourceError(f"{files[0]}: topic {topic!r} has no messages")
@@ -445,7 +599,7 @@ class McapSource(OpenFilesPerThread):
                 "image": self._images(ep, a, b, info),
                 "episode_index": np.full(b - a, ep.index, np.int64),
                 "frame_index": np.arange(a, b, dtype=np.int64),
-                "timestamp": (ep.log_times[a:b] - ep.t0) / 1e9,
+                "timestamp": (ep.times[a:b] - ep.t0) / 1e9,
                 "action": ep.action[a:b],
                 "state": ep.state[a:b],
             }
@@ -475,12 +629,21 @@ class McapSource(OpenFilesPerThread):
         for p in ep.files:
             path = Path(p)
             try:
-                f = self._open(path)
-                for schema, channel, message in f.messages([topic], t_lo, t_hi):
-                    if j >= len(want) or message.log_time != want[j]:
+                if path.is_dir():
+                    records = _bag_records(path, [topic], t_lo, t_hi)
+                else:
+                    records = (
+                        Record(
+                            schema_name(sch),
+                            m.log_time,
+                            lambda sch=sch, ch=ch, m=m: decoder.decode(sch, ch, m),
+                        )
+                        for sch, ch, m in self._open(path).messages([topic], t_lo, t_hi)
+                    )
+                for rec in records:
+                    if j >= len(want) or rec.log_time != want[j]:
                         continue  # dropped frame (no action/state) or a duplicate log time
-                    msg = decoder.decode(schema, channel, message)
-                    out.append(decode_image(msg, schema_name(schema)))
+                    out.append(decode_image(rec.decode(), rec.schema))
                     j += 1
             except SourceError as e:
                 raise SourceError(f"{p}: topic {topic!r} episode {ep.index} frame {a + j}: {e}") from e

@@ -6,6 +6,7 @@ which schemas are images and how a message becomes an action/state vector.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from collections.abc import Callable
@@ -141,7 +142,34 @@ def _fields(msg: Any) -> list[str]:
         return list(msg)
     if hasattr(msg, "DESCRIPTOR"):
         return [f.name for f in msg.DESCRIPTOR.fields]
+    if dataclasses.is_dataclass(msg):  # rosbags' deserialised messages
+        return [f.name for f in dataclasses.fields(msg)]
     return list(getattr(msg, "__slots__", ()))
+
+
+def _time_ns(stamp: Any) -> int | None:
+    """ROS 2 builtin_interfaces/Time (sec, nanosec) or protobuf Timestamp (seconds, nanos) in ns."""
+    if stamp is None:
+        return None
+    sec = _get(stamp, "sec")
+    if sec is not None:
+        return int(sec) * 1_000_000_000 + int(_get(stamp, "nanosec") or 0)
+    sec = _get(stamp, "seconds")
+    if sec is not None:
+        return int(sec) * 1_000_000_000 + int(_get(stamp, "nanos") or 0)
+    return None
+
+
+def message_stamp(msg: Any) -> int | None:
+    """The time a message says it describes (ns): `header.stamp` (ROS 2) or `timestamp` (foxglove).
+
+    None when it has none, or a zero stamp (an unset header), so the log time is used.
+    """
+    header = _get(msg, "header") if not isinstance(msg, list) else None
+    t = _time_ns(_get(header, "stamp")) if header is not None else None
+    if t is None and not isinstance(msg, list):
+        t = _time_ns(_get(msg, "timestamp"))
+    return t or None
 
 
 def _numbers(value: Any) -> list[float] | None:
