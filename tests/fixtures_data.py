@@ -547,3 +547,113 @@ def register_builtin(registry: str | Path, name: str, generator: str, root: str 
     ]
     (registry / f"{name}.toml").write_text("\n".join(lines) + "\n")
     return registry
+
+
+# ---- ROS 2 bags written by rosbags (an independent writer), with real clock offsets ------------------
+
+BAG_FRAME_PERIOD_NS = 100_000_000  # camera at 10 Hz
+BAG_CAPTURE_TO_LOG_NS = 15_000_000  # an image is logged 15 ms after its header stamp (capture)
+BAG_COMMAND_AFTER_NS = 3_000_000  # the command for a frame is published 3 ms after the frame is logged
+BAG_JOINT_PERIOD_NS = 20_000_000  # joint states at 50 Hz ...
+BAG_JOINT_LOG_DELAY_NS = 1_000_000  # ... logged 1 ms after their stamp
+
+
+def bag_joint_jitter(j: int) -> int:
+    """Stamp jitter (0-2 ms) of joint sample j, deterministic."""
+    return (j * 7919) % 2_000_001
+
+
+def bag_joint_position(t_ns: int) -> np.ndarray:
+    """Joint positions as a linear function of time since T0, so interpolation is exact."""
+    s = (t_ns - T0_NS) / 1e9
+    return np.array([s, 2 * s, -s], np.float64)
+
+
+def make_rosbags_bag(
+    bag_dir: str | Path,
+    frames: int = 10,
+    size: tuple[int, int] = (24, 32),
+    *,
+    storage: str = "sqlite3",
+    compression: str | None = None,
+    image: str = "raw",
+    episode: int = 0,
+    with_command: bool = True,
+) -> Path:
+    """A ROS 2 bag written by the `rosbags` package, timed like a teleop log.
+
+    - /camera/image_raw (sensor_msgs/msg/Image rgb8) or /camera/image/compressed (PNG): frame k has
+      header.stamp = T0 + k * 100 ms and is logged 15 ms later.
+    - /cmd (std_msgs/msg/Float64MultiArray, no header): expected_action(episode, k), published 3 ms
+      after frame k is logged.
+    - /joint_states (sensor_msgs/msg/JointState) at 50 Hz: sample j stamped T0 + j * 20 ms + 0-2 ms
+      jitter and logged 1 ms after; position = bag_joint_position(stamp).
+
+    storage "sqlite3" (.db3) or "mcap"; compression None, "file" or "message" (zstd).
+    """
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    T = ts.types
+    bag_dir = Path(bag_dir)
+    bag_dir.parent.mkdir(parents=True, exist_ok=True)
+
+    def header(t: int):
+        return T["std_msgs/msg/Header"](
+            stamp=T["builtin_interfaces/msg/Time"](sec=t // 1_000_000_000, nanosec=t % 1_000_000_000),
+            frame_id="cam",
+        )
+
+    events: list[tuple[int, str, object, str]] = []
+    img_topic = "/camera/image_raw" if image == "raw" else "/camera/image/compressed"
+    for k in range(frames):
+        stamp = T0_NS + k * BAG_FRAME_PERIOD_NS
+        logged = stamp + BAG_CAPTURE_TO_LOG_NS
+        img = expected_frame(episode, k, size)
+        if image == "raw":
+            h, w = size
+            typ = "sensor_msgs/msg/Image"
+            msg = T[typ](
+                header=header(stamp),
+                height=h,
+                width=w,
+                encoding="rgb8",
+                is_bigendian=0,
+                step=w * 3,
+                data=np.ascontiguousarray(img).reshape(-1),
+            )
+        else:
+            typ = "sensor_msgs/msg/CompressedImage"
+            msg = T[typ](header=header(stamp), format="png", data=np.frombuffer(_jpeg(img, "png"), np.uint8))
+        events.append((logged, img_topic, msg, typ))
+        if with_command:
+            typ = "std_msgs/msg/Float64MultiArray"
+            layout = T["std_msgs/msg/MultiArrayLayout"](dim=[], data_offset=0)
+            cmd = T[typ](layout=layout, data=expected_action(episode, k).astype(np.float64))
+            events.append((logged + BAG_COMMAND_AFTER_NS, "/cmd", cmd, typ))
+    n_joint = (frames * BAG_FRAME_PERIOD_NS) // BAG_JOINT_PERIOD_NS + 2
+    for j in range(n_joint):
+        stamp = T0_NS + j * BAG_JOINT_PERIOD_NS + bag_joint_jitter(j)
+        typ = "sensor_msgs/msg/JointState"
+        msg = T[typ](
+            header=header(stamp),
+            name=["j0", "j1", "j2"],
+            position=bag_joint_position(stamp),
+            velocity=np.zeros(3),
+            effort=np.zeros(0),
+        )
+        events.append((stamp + BAG_JOINT_LOG_DELAY_NS, "/joint_states", msg, typ))
+    events.sort(key=lambda e: e[0])
+    plugin = {"sqlite3": StoragePlugin.SQLITE3, "mcap": StoragePlugin.MCAP}[storage]
+    writer = Writer(bag_dir, version=9, storage_plugin=plugin)
+    if compression:
+        mode = {"file": CompressionMode.FILE, "message": CompressionMode.MESSAGE}[compression]
+        writer.set_compression(mode, CompressionFormat.ZSTD)
+    with writer as w:
+        conns = {}
+        for t, topic, msg, typ in events:
+            if topic not in conns:
+                conns[topic] = w.add_connection(topic, typ, typestore=ts)
+            w.write(conns[topic], t, ts.serialize_cdr(msg, typ))
+    return bag_dir

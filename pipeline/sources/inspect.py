@@ -1,8 +1,15 @@
-"""What is in a recording: topics, types, message counts and rates (MCAP), or features and episodes (LeRobot).
+"""What is in a recording: topics, types, message counts and rates (MCAP, ROS 2 bags), or features and
+episodes (LeRobot).
 
 For MCAP files with a summary, log times come from the message index records
 next to each chunk, so no chunk is decompressed; files without a summary are
-read linearly.
+read linearly. Bags in sqlite3 storage or compressed are read with rosbags
+(no message is deserialised).
+
+Per episode, the report also gives the measured log-time offsets from each
+image frame to the next and the previous message of every other topic, so a
+user can check the pairing rules (`action_align`, `state_align`,
+`tolerance_s`) against the recording before building a store.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.sources.base import SourceError
-from pipeline.sources.mcap import episode_files, linear_survey
+from pipeline.sources.mcap import _bag_info, _bag_reader, episode_files, linear_survey
 from pipeline.sources.mcap_decode import is_image_schema
 
 
@@ -45,7 +52,96 @@ def _rate(times: np.ndarray) -> float | None:
     return float((len(times) - 1) / ((times[-1] - times[0]) / 1e9))
 
 
+@dataclass
+class PairingOffsets:
+    """Log-time offsets (ms) from the episode's image frames to another topic's messages."""
+
+    topic: str
+    next_median_ms: float | None  # to the first message at or after each frame
+    next_max_ms: float | None
+    previous_median_ms: float | None  # from the last message at or before each frame
+    previous_max_ms: float | None
+    frames_without_next: int
+    frames_without_previous: int
+
+
+def pairing_offsets(frames: np.ndarray, others: dict[str, np.ndarray]) -> list[PairingOffsets]:
+    out = []
+    for topic, t in sorted(others.items()):
+        if len(t) == 0 or len(frames) == 0:
+            continue
+        after = np.searchsorted(t, frames, side="left")
+        before = np.searchsorted(t, frames, side="right") - 1
+        nxt = (t[after[after < len(t)]] - frames[after < len(t)]) / 1e6
+        prev = (frames[before >= 0] - t[before[before >= 0]]) / 1e6
+
+        def med(x):
+            return float(np.median(x)) if len(x) else None
+
+        def mx(x):
+            return float(np.max(x)) if len(x) else None
+
+        out.append(
+            PairingOffsets(
+                topic,
+                med(nxt),
+                mx(nxt),
+                med(prev),
+                mx(prev),
+                int((after >= len(t)).sum()),
+                int((before < 0).sum()),
+            )
+        )
+    return out
+
+
+def inspect_bag(bag: Path) -> tuple[FileReport, dict[str, np.ndarray]]:
+    """A bag that rosbags reads (sqlite3 storage, or compressed): topics, counts, rates from log times."""
+    info = _bag_info(bag)
+    try:
+        with _bag_reader(bag) as reader:
+            schema_enc = {c.topic: (c.msgtype, "cdr") for c in reader.connections}
+            times: dict[str, list[int]] = {t: [] for t in schema_enc}
+            for conn, t, _ in reader.messages():
+                times[conn.topic].append(int(t))
+        error = None
+    except Exception as e:
+        schema_enc, times, error = {}, {}, f"unreadable ROS 2 bag ({type(e).__name__}: {e})"
+    per_topic = {k: np.sort(np.asarray(v, np.int64)) for k, v in times.items()}
+    storage = str(info.get("storage_identifier") or "?")
+    mode = info.get("compression_mode") or ""
+    label = f"{bag} [{storage}{', ' + str(info.get('compression_format')) + ' per ' + mode if mode else ''}]"
+    return _report(label, True, schema_enc, per_topic, error), per_topic
+
+
+def _report(path: str, indexed: bool, schema_enc, per_topic, error) -> FileReport:
+    all_t = [t for t in per_topic.values() if len(t)]
+    t0 = min(int(t[0]) for t in all_t) if all_t else 0
+    t1 = max(int(t[-1]) for t in all_t) if all_t else 0
+    topics = []
+    for topic in sorted(schema_enc):
+        s, enc = schema_enc[topic]
+        t = per_topic.get(topic, np.zeros(0, np.int64))
+        topics.append(
+            TopicInfo(
+                topic=topic,
+                schema=s,
+                encoding=enc,
+                count=len(t),
+                rate_hz=_rate(t),
+                first_s=(int(t[0]) - t0) / 1e9 if len(t) else None,
+                last_s=(int(t[-1]) - t0) / 1e9 if len(t) else None,
+                image=is_image_schema(s),
+            )
+        )
+    return FileReport(path, indexed, (t1 - t0) / 1e9, topics, error)
+
+
 def inspect_mcap_file(path: Path) -> FileReport:
+    return _survey_mcap(path)[0]
+
+
+def _survey_mcap(path: Path) -> tuple[FileReport, dict[str, np.ndarray]]:
     from mcap.records import MessageIndex
     from mcap.stream_reader import StreamReader
 
@@ -54,7 +150,7 @@ def inspect_mcap_file(path: Path) -> FileReport:
     try:
         f = _File(path)
     except SourceError as e:
-        return FileReport(str(path), False, 0.0, [], str(e))
+        return FileReport(str(path), False, 0.0, [], str(e)), {}
     with f:
         if f.summary is None:
             found, times, error = linear_survey(path)
@@ -89,26 +185,7 @@ def inspect_mcap_file(path: Path) -> FileReport:
                     np.concatenate([prev, np.asarray(per_channel.get(cid, []), np.int64)])
                 )
             indexed, error = True, None
-    all_t = [t for t in per_topic.values() if len(t)]
-    t0 = min(int(t[0]) for t in all_t) if all_t else 0
-    t1 = max(int(t[-1]) for t in all_t) if all_t else 0
-    topics = []
-    for topic in sorted(schema_enc):
-        s, enc = schema_enc[topic]
-        t = per_topic.get(topic, np.zeros(0, np.int64))
-        topics.append(
-            TopicInfo(
-                topic=topic,
-                schema=s,
-                encoding=enc,
-                count=len(t),
-                rate_hz=_rate(t),
-                first_s=(int(t[0]) - t0) / 1e9 if len(t) else None,
-                last_s=(int(t[-1]) - t0) / 1e9 if len(t) else None,
-                image=is_image_schema(s),
-            )
-        )
-    return FileReport(str(path), indexed, (t1 - t0) / 1e9, topics, error)
+    return _report(str(path), indexed, schema_enc, per_topic, error), per_topic
 
 
 def inspect_lerobot(root: Path) -> dict:
@@ -136,13 +213,25 @@ def inspect_path(path: str | Path) -> dict:
     eps = episode_files(path)
     if not eps:
         raise SourceError(f"{path}: neither a LeRobot dataset (meta/info.json) nor MCAP files / ROS 2 bags")
-    return {
-        "kind": "mcap",
-        "path": str(path),
-        "episodes": [
-            {"name": name, "files": [asdict(inspect_mcap_file(f)) for f in files]} for name, files in eps
-        ],
-    }
+    episodes = []
+    for name, files in eps:
+        reports, times = [], {}
+        for f in files:
+            rep, per_topic = inspect_bag(f) if f.is_dir() else _survey_mcap(f)
+            reports.append(asdict(rep))
+            for topic, t in per_topic.items():
+                times[topic] = np.concatenate([times.get(topic, np.zeros(0, np.int64)), t])
+        images = sorted(t["topic"] for r in reports for t in r["topics"] if t["image"])
+        entry = {"name": name, "files": reports}
+        if images:
+            frames = np.sort(times[images[0]])
+            others = {k: np.sort(v) for k, v in times.items() if k != images[0]}
+            entry["pairing"] = {
+                "image_topic": images[0],
+                "topics": [asdict(o) for o in pairing_offsets(frames, others)],
+            }
+        episodes.append(entry)
+    return {"kind": "mcap", "path": str(path), "episodes": episodes}
 
 
 def format_report(report: dict) -> str:
@@ -171,5 +260,22 @@ def format_report(report: dict) -> str:
                 mark = "  [image]" if t["image"] else ""
                 lines.append(
                     f"  {t['topic']:<{w}}  {t['schema']:<{ws}}  {t['encoding']:<8} {t['count']:>7} {rate:>8}{mark}"
+                )
+        pairing = ep.get("pairing")
+        if pairing and pairing["topics"]:
+            lines.append(
+                f"  pairing with {pairing['image_topic']} frames (log time, ms): median / max to the next "
+                "message, and from the previous one"
+            )
+            w = max(len(o["topic"]) for o in pairing["topics"])
+
+            def ms(v):
+                return f"{v:8.1f}" if v is not None else "       -"
+
+            for o in pairing["topics"]:
+                lines.append(
+                    f"    {o['topic']:<{w}}  next {ms(o['next_median_ms'])} / {ms(o['next_max_ms'])}"
+                    f"   previous {ms(o['previous_median_ms'])} / {ms(o['previous_max_ms'])}"
+                    f"   frames with none after: {o['frames_without_next']}, before: {o['frames_without_previous']}"
                 )
     return "\n".join(lines)

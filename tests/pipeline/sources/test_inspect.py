@@ -63,3 +63,24 @@ def test_cli_on_a_bag_directory_and_a_lerobot_root(tmp_path, capsys):
     assert "2 episodes, 6 frames at 10 fps" in out and "observation.images.front" in out
     assert main(["inspect", str(tmp_path / "missing")]) == 2
     assert "no such MCAP file" in capsys.readouterr().err
+
+
+def test_sqlite3_bag_and_the_measured_pairing_offsets(tmp_path, capsys):
+    from fixtures_data import BAG_COMMAND_AFTER_NS, make_rosbags_bag
+
+    bag = make_rosbags_bag(tmp_path / "bag", frames=10, storage="sqlite3", compression="message")
+    rep = inspect_path(bag)
+    t = _topics(rep)
+    assert t["/camera/image_raw"]["count"] == 10 and t["/camera/image_raw"]["image"]
+    assert t["/joint_states"]["rate_hz"] == pytest.approx(50, rel=0.02)
+    pairing = {o["topic"]: o for o in rep["episodes"][0]["pairing"]["topics"]}
+    cmd = pairing["/cmd"]
+    # every command is logged 3 ms after its frame: next = 3 ms; the previous one is the frame before's
+    assert cmd["next_median_ms"] == pytest.approx(BAG_COMMAND_AFTER_NS / 1e6)
+    assert cmd["next_max_ms"] == pytest.approx(BAG_COMMAND_AFTER_NS / 1e6)
+    assert cmd["previous_median_ms"] == pytest.approx(100 - BAG_COMMAND_AFTER_NS / 1e6)
+    assert cmd["frames_without_previous"] == 1 and cmd["frames_without_next"] == 0
+    assert main(["inspect", str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert "[sqlite3, zstd per message]" in out and "pairing with /camera/image_raw" in out
+    assert "/cmd" in out and "next      3.0 /      3.0" in out
