@@ -657,3 +657,122 @@ def make_rosbags_bag(
                 conns[topic] = w.add_connection(topic, typ, typestore=ts)
             w.write(conns[topic], t, ts.serialize_cdr(msg, typ))
     return bag_dir
+
+
+# ---- RLBench's own layout (tools/dataset_generator.py), with pickles of RLBench's classes ---------------
+
+RLB_BACKGROUND_HANDLE = 10 + 256 * 3  # the table: most of every frame
+RLB_CUP_HANDLE = 97
+RLB_DISTRACTOR_HANDLE = 70000  # uses the blue byte too
+
+
+def rlb_joints(episode: int, k: int) -> np.ndarray:
+    return np.array([episode + 0.1 * k + 0.01 * j for j in range(7)], np.float64)
+
+
+def rlb_gripper_open(k: int) -> float:
+    return 1.0 if k < 3 else 0.0
+
+
+def rlb_pose(episode: int, k: int) -> np.ndarray:
+    return np.array([0.3 + 0.01 * k, -0.1 * episode, 0.8, 0.0, 0.0, 0.0, 1.0], np.float64)
+
+
+def rlb_handles(episode: int, k: int, size: tuple[int, int]) -> np.ndarray:
+    """Handle map of frame k: the table everywhere, a cup square moving right, a fixed distractor."""
+    h, w = size
+    m = np.full(size, RLB_BACKGROUND_HANDLE, np.int64)
+    m[h // 4 : h // 4 + 6, 2 + k : 8 + k] = RLB_CUP_HANDLE
+    m[h - 8 : h - 3, w - 8 : w - 3] = RLB_DISTRACTOR_HANDLE
+    return m
+
+
+def _rlbench_classes():
+    """Modules named like RLBench's, holding its Demo and Observation; present only while writing."""
+    import sys
+    import types
+
+    class Observation:
+        def __init__(self, **kw):
+            self.__dict__.update(kw)
+
+    class Demo:
+        def __init__(self, observations, random_seed=None, num_reset_attempts=None):
+            self._observations = observations
+            self.random_seed = random_seed
+            self.num_reset_attempts = num_reset_attempts
+
+    mods = {
+        name: types.ModuleType(name)
+        for name in ("rlbench", "rlbench.demo", "rlbench.backend", "rlbench.backend.observation")
+    }
+    Observation.__module__, Observation.__qualname__ = "rlbench.backend.observation", "Observation"
+    Demo.__module__, Demo.__qualname__ = "rlbench.demo", "Demo"
+    mods["rlbench.backend.observation"].Observation = Observation
+    mods["rlbench.demo"].Demo = Demo
+    return mods, sys.modules, Demo, Observation
+
+
+def make_rlbench_task(
+    root: str | Path,
+    variations: int = 2,
+    episodes: int = 2,
+    frames: int = 5,
+    size: tuple[int, int] = (32, 32),
+    cameras: tuple[str, ...] = ("front", "wrist"),
+) -> Path:
+    """An RLBench task folder as tools/dataset_generator.py writes it.
+
+    Global episode e = variation * episodes + m: frames expected_frame(e, k) (wrist: its negative),
+    joints rlb_joints(e, k), gripper_open rlb_gripper_open(k), gripper_pose rlb_pose(e, k), masks
+    rlb_handles(e, k) coded R + 256 G + 65536 B. The pickles name rlbench.demo.Demo and
+    rlbench.backend.observation.Observation, importable only while this function runs.
+    """
+    import pickle
+
+    from PIL import Image
+
+    root = Path(root)
+    mods, sysmods, Demo, Observation = _rlbench_classes()
+    sysmods.update(mods)
+    try:
+        for v in range(variations):
+            var = root / f"variation{v}"
+            (var / "episodes").mkdir(parents=True, exist_ok=True)
+            with open(var / "variation_descriptions.pkl", "wb") as fh:
+                pickle.dump([f"pick up the red cup (variation {v})", "grasp the red cup"], fh)
+            for m in range(episodes):
+                e = v * episodes + m
+                ep = var / "episodes" / f"episode{m}"
+                obs = []
+                for k in range(frames):
+                    for cam in cameras:
+                        for kind in ("rgb", "mask", "depth"):
+                            (ep / f"{cam}_{kind}").mkdir(parents=True, exist_ok=True)
+                        img = expected_frame(e, k, size)
+                        Image.fromarray(img if cam == "front" else 255 - img).save(
+                            ep / f"{cam}_rgb" / f"{k}.png"
+                        )
+                        hm = rlb_handles(e, k, size)
+                        rgb = np.stack([hm % 256, (hm // 256) % 256, hm // 65536], axis=-1).astype(np.uint8)
+                        Image.fromarray(rgb).save(ep / f"{cam}_mask" / f"{k}.png")
+                        Image.fromarray(np.zeros((*size, 3), np.uint8)).save(ep / f"{cam}_depth" / f"{k}.png")
+                    obs.append(
+                        Observation(
+                            front_rgb=None,
+                            front_mask=None,
+                            joint_positions=rlb_joints(e, k),
+                            joint_velocities=np.zeros(7),
+                            gripper_open=rlb_gripper_open(k),
+                            gripper_pose=rlb_pose(e, k),
+                            gripper_joint_positions=np.array([0.04, 0.04]),
+                            task_low_dim_state=np.zeros(3),
+                            misc={"front_camera_near": 0.01},
+                        )
+                    )
+                with open(ep / "low_dim_obs.pkl", "wb") as fh:
+                    pickle.dump(Demo(obs, random_seed=e), fh)
+    finally:
+        for name in mods:
+            sysmods.pop(name, None)
+    return root

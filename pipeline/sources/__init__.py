@@ -41,7 +41,9 @@ SOURCE_KEYS: dict[str, tuple[str, ...]] = {
         "time_base",
         "action_from_state",
     ),
+    "rlbench": ("root", "camera", "action", "fps", "mask_background_fraction"),
 }
+LEROBOT_ONLY = ("repo_id", "camera_key", "action_key", "state_key", "episodes", "revision")
 _UNSET_VAR = re.compile(r"\$\{?([A-Za-z_][A-Za-z0-9_]*)\}?")
 
 
@@ -72,9 +74,31 @@ def _clean(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     return opts
 
 
+def _rlbench_root(kind: str, options: dict[str, Any]) -> bool:
+    """A 'lerobot' entry whose root is an RLBench task folder is read as kind 'rlbench'."""
+    root = options.get("root")
+    if kind != "lerobot" or not isinstance(root, str) or "$" in root:
+        return False
+    from pipeline.sources.rlbench import is_rlbench_task
+
+    return is_rlbench_task(Path(root))
+
+
 def make_source(kind: str, options: dict[str, Any], on_error: str = "raise") -> Source:
-    """A Source for a registry entry's settings (kind 'lerobot' or 'mcap')."""
+    """A Source for a registry entry's settings (kind 'lerobot', 'mcap' or 'rlbench').
+
+    A 'lerobot' entry whose root holds RLBench's own layout instead of a LeRobot dataset is read
+    as 'rlbench' (the LeRobot keys are then ignored), so `rlb_*` entries take either.
+    """
+    if _rlbench_root(kind, options):
+        kind, options = "rlbench", {k: v for k, v in options.items() if k not in LEROBOT_ONLY}
     opts = _clean(kind, dict(options))
+    if kind == "rlbench":
+        from pipeline.sources.rlbench import RLBenchSource
+
+        if "root" not in opts:
+            raise SourceError("rlbench source: the entry needs root = '<RLBench task folder>'")
+        return RLBenchSource(on_error=on_error, **opts)
     if kind == "lerobot":
         from pipeline.sources.lerobot import LeRobotSource
 
@@ -97,6 +121,10 @@ def data_available(kind: str, options: dict[str, Any]) -> bool:
     if kind == "mcap":
         return Path(str(opts.get("path", ""))).expanduser().exists()
     root = opts.get("root")
+    if root and (kind == "rlbench" or _rlbench_root(kind, opts)):
+        from pipeline.sources.rlbench import is_rlbench_task
+
+        return is_rlbench_task(Path(str(root)))
     if root and (Path(str(root)).expanduser() / "meta" / "info.json").is_file():
         return True
     if opts.get("repo_id"):
@@ -139,7 +167,11 @@ def missing_data_message(name: str, entry: Any) -> str:
                 f'  or override the root for one run: make features DATASET={name} ARGS="--set dataset.root=/data/{name}"'
             )
         elif root:
-            lines.append(f"  Expected a LeRobot dataset at {root} (a directory holding meta/info.json).")
+            lines.append(
+                f"  Expected at {root} a LeRobot dataset (a directory holding meta/info.json) or an RLBench "
+                "task folder (variation<N>/episodes/episode<M>/, as RLBench's tools/dataset_generator.py "
+                "writes it)."
+            )
         repo = settings.get("repo_id")
         if repo:
             lines.append(
@@ -147,10 +179,9 @@ def missing_data_message(name: str, entry: Any) -> str:
                 f"`hf download {repo} --repo-type dataset --local-dir /data/{name}`)."
             )
     lines.append(
-        "  To make it from RLBench demos: record demos with RLBench's dataset generator, then write them with\n"
-        "  lerobot's LeRobotDataset.create(...)/add_frame/save_episode/finalize (one frame per step: the front\n"
-        "  RGB camera as a video feature, the joint positions as observation.state, the next joint positions or\n"
-        "  gripper pose as action); docs/sources.md has the script outline."
+        "  RLBench demos need no conversion: record them with RLBench's tools/dataset_generator.py and point\n"
+        f'  the root at the task folder: make features DATASET={name} ARGS="--set dataset.root=/data/rlbench/<task>"\n'
+        "  (front camera, state = joint positions + gripper_open, action = the next step's; docs/sources.md)."
     )
     lines.append(
         "  Offline, the built-in dataset runs without any download: make features DATASET=sim_pickupcup"
