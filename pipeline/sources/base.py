@@ -52,6 +52,42 @@ class SourceIndex:
         return to - lengths, to
 
 
+def empty_frames(index: SourceIndex) -> dict[str, np.ndarray]:
+    """What `read` returns for an empty range: every array with zero frames."""
+    h, w, _ = index.image_shape
+    out = {
+        "image": np.zeros((0, h, w, 3), np.uint8),
+        "episode_index": np.zeros(0, np.int64),
+        "frame_index": np.zeros(0, np.int64),
+        "timestamp": np.zeros(0, np.float64),
+        "action": np.zeros((0, index.action_dim), np.float32),
+        "state": np.zeros((0, index.state_dim), np.float32),
+    }
+    if index.has_ground_truth:
+        out["gt_masks"] = np.zeros((0, h, w), np.uint8)
+    return out
+
+
+def read_by_episode(
+    index: SourceIndex, start: int, stop: int, segment: Callable[[int, int, int], dict[str, np.ndarray]]
+) -> dict[str, np.ndarray]:
+    """Global frames [start, stop) as the concatenation of `segment(i, a, b)`: frames a..b-1 of the
+    i-th kept episode. Every source's `read` is this loop around its own episode reader."""
+    if not (0 <= start <= stop <= index.n_frames):
+        raise IndexError(f"frames [{start}, {stop}) outside 0..{index.n_frames}")
+    lo_b, hi_b = index.episode_bounds()
+    parts: dict[str, list[np.ndarray]] = {}
+    for i in range(len(index.episodes)):
+        a, b = max(start, int(lo_b[i])), min(stop, int(hi_b[i]))
+        if a >= b:
+            continue
+        for k, v in segment(i, a - int(lo_b[i]), b - int(lo_b[i])).items():
+            parts.setdefault(k, []).append(v)
+    if not parts:
+        return empty_frames(index)
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
 class OpenFilesPerThread:
     """Mixin for sources that keep open files (decoders, readers) per thread in `self._local`.
 

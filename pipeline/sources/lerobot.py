@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex
+from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
 
 GT_SIDECAR = "soft_ground_truth.zarr"
 _MAX_OPEN_VIDEOS = 4  # per thread
@@ -477,32 +477,9 @@ class LeRobotSource(OpenFilesPerThread):
         index = self.scan()
         _, kept, root_s, cam_info = self._scanned
         root = Path(root_s)
-        n_total = index.n_frames
-        if not (0 <= start <= stop <= n_total):
-            raise IndexError(f"frames [{start}, {stop}) outside 0..{n_total}")
-        lo_b, hi_b = index.episode_bounds()
-        parts: dict[str, list[np.ndarray]] = {}
-        for i, ep in enumerate(kept):
-            a, b = max(start, int(lo_b[i])), min(stop, int(hi_b[i]))
-            if a >= b:
-                continue
-            seg = self._read_episode(root, ep, a - int(lo_b[i]), b - int(lo_b[i]), index, cam_info)
-            for k, v in seg.items():
-                parts.setdefault(k, []).append(v)
-        h, w, _ = index.image_shape
-        if not parts:
-            out = {
-                "image": np.zeros((0, h, w, 3), np.uint8),
-                "episode_index": np.zeros(0, np.int64),
-                "frame_index": np.zeros(0, np.int64),
-                "timestamp": np.zeros(0, np.float64),
-                "action": np.zeros((0, index.action_dim), np.float32),
-                "state": np.zeros((0, index.state_dim), np.float32),
-            }
-            if index.has_ground_truth:
-                out["gt_masks"] = np.zeros((0, h, w), np.uint8)
-            return out
-        return {k: np.concatenate(v) for k, v in parts.items()}
+        return read_by_episode(
+            index, start, stop, lambda i, a, b: self._read_episode(root, kept[i], a, b, index, cam_info)
+        )
 
     def _read_episode(self, root: Path, ep: _Episode, a: int, b: int, index: SourceIndex, cam_info: dict):
         rows = self._episode_rows(root, ep)

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.sources.align import align, check_rule, derive_action
-from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex
+from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
 from pipeline.sources.mcap_decode import (
     IMAGE_SCHEMAS,
     MessageDecoder,
@@ -586,16 +586,10 @@ class McapSource(OpenFilesPerThread):
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
         index = self.scan()
         _, kept, info = self._scanned
-        if not (0 <= start <= stop <= index.n_frames):
-            raise IndexError(f"frames [{start}, {stop}) outside 0..{index.n_frames}")
-        lo_b, hi_b = index.episode_bounds()
-        parts: dict[str, list[np.ndarray]] = {}
-        for i, ep in enumerate(kept):
-            a, b = max(start, int(lo_b[i])), min(stop, int(hi_b[i]))
-            if a >= b:
-                continue
-            a, b = a - int(lo_b[i]), b - int(lo_b[i])
-            seg = {
+
+        def segment(i: int, a: int, b: int) -> dict[str, np.ndarray]:
+            ep = kept[i]
+            return {
                 "image": self._images(ep, a, b, info),
                 "episode_index": np.full(b - a, ep.index, np.int64),
                 "frame_index": np.arange(a, b, dtype=np.int64),
@@ -603,19 +597,8 @@ class McapSource(OpenFilesPerThread):
                 "action": ep.action[a:b],
                 "state": ep.state[a:b],
             }
-            for k, v in seg.items():
-                parts.setdefault(k, []).append(v)
-        if not parts:
-            h, w, _ = index.image_shape
-            return {
-                "image": np.zeros((0, h, w, 3), np.uint8),
-                "episode_index": np.zeros(0, np.int64),
-                "frame_index": np.zeros(0, np.int64),
-                "timestamp": np.zeros(0, np.float64),
-                "action": np.zeros((0, index.action_dim), np.float32),
-                "state": np.zeros((0, index.state_dim), np.float32),
-            }
-        return {k: np.concatenate(v) for k, v in parts.items()}
+
+        return read_by_episode(index, start, stop, segment)
 
     def _images(self, ep: _Episode, a: int, b: int, info: dict) -> np.ndarray:
         topic = info["image_topic"]

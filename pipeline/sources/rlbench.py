@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex
+from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex, read_by_episode
 
 LOW_DIM_PICKLE = "low_dim_obs.pkl"
 DESCRIPTIONS = "variation_descriptions.pkl"
@@ -318,24 +318,13 @@ class RLBenchSource:
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
         index = self.scan()
         _, kept, handles = self._scanned
-        if not (0 <= start <= stop <= index.n_frames):
-            raise IndexError(f"frames [{start}, {stop}) outside 0..{index.n_frames}")
-        lo_b, hi_b = index.episode_bounds()
-        parts: dict[str, list[np.ndarray]] = {}
-        for i, e in enumerate(kept):
-            a, b = max(start, int(lo_b[i])) - int(lo_b[i]), min(stop, int(hi_b[i])) - int(lo_b[i])
-            if a >= b:
-                continue
+
+        def segment(i: int, a: int, b: int) -> dict[str, np.ndarray]:
+            e = kept[i]
             ks = range(a, b)
+            rgb = e.folder / f"{self.camera}_rgb"
             seg = {
-                "image": np.stack(
-                    [
-                        _read_png(
-                            e.folder / f"{self.camera}_rgb" / f"{k}.png", f"episode {e.index} frame {k}"
-                        )
-                        for k in ks
-                    ]
-                ),
+                "image": np.stack([_read_png(rgb / f"{k}.png", f"episode {e.index} frame {k}") for k in ks]),
                 "episode_index": np.full(b - a, e.index, np.int64),
                 "frame_index": np.arange(a, b, dtype=np.int64),
                 "timestamp": np.arange(a, b, dtype=np.float64) / self.fps,
@@ -344,22 +333,9 @@ class RLBenchSource:
             }
             if index.has_ground_truth:
                 seg["gt_masks"] = np.stack([self._gt(e, k, handles) for k in ks])
-            for key, v in seg.items():
-                parts.setdefault(key, []).append(v)
-        if not parts:
-            h, w, _ = index.image_shape
-            empty = {
-                "image": np.zeros((0, h, w, 3), np.uint8),
-                "episode_index": np.zeros(0, np.int64),
-                "frame_index": np.zeros(0, np.int64),
-                "timestamp": np.zeros(0, np.float64),
-                "action": np.zeros((0, index.action_dim), np.float32),
-                "state": np.zeros((0, index.state_dim), np.float32),
-            }
-            if index.has_ground_truth:
-                empty["gt_masks"] = np.zeros((0, h, w), np.uint8)
-            return empty
-        return {k: np.concatenate(v) for k, v in parts.items()}
+            return seg
+
+        return read_by_episode(index, start, stop, segment)
 
     def _gt(self, e: _Episode, k: int, handles: dict[int, int]) -> np.ndarray:
         h = decode_handles(
