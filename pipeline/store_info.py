@@ -1,0 +1,144 @@
+"""What a store holds and what it costs: bytes on disk per group and array, per frame, and which
+stage groups were built by the code version this checkout has (`soft info STORE`).
+
+Sizes are the files on disk (zarr chunks after compression), so they are what a user pays in
+storage; the uncompressed size is beside them to show what each codec saves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.store import Store, open_root
+from pipeline.tables import aligned
+
+
+@dataclass
+class ArrayInfo:
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...]
+    codec: str
+    disk_bytes: int
+    raw_bytes: int
+
+
+@dataclass
+class GroupInfo:
+    name: str
+    stage: str | None
+    built_version: str | None
+    code_version: str | None
+    disk_bytes: int = 0  # everything under the group's folder, metadata included
+    arrays: list[ArrayInfo] = field(default_factory=list)
+
+    @property
+    def status(self) -> str:
+        if self.stage is None:
+            return "-"
+        if self.built_version is None:
+            return "not published"
+        if self.code_version is not None and self.built_version != self.code_version:
+            return f"stale (built by v{self.built_version}, code v{self.code_version})"
+        return "current code"
+
+
+def _disk_bytes(path: Path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
+
+
+def _codec(arr) -> str:
+    comps = getattr(arr, "compressors", ()) or ()
+    return (
+        ", ".join(
+            type(c).__name__ + (f"({c.cname}, {c.clevel})" if hasattr(c, "cname") else "") for c in comps
+        )
+        or "-"
+    )
+
+
+def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
+    """(frames, groups) of a published store."""
+    from pipeline.registry import all_stages
+    from schemas.specs import SPECS
+
+    store = Store(path)
+    if not store.exists():
+        raise FileNotFoundError(f"{path}: no store here (no zarr.json)")
+    versions = {s.name: s.version for s in all_stages()}
+    root = open_root(store.path)
+    n_frames = int(store.attrs().get("n_frames") or 0)
+    groups = []
+    for gname, group in sorted(root.groups()):
+        stage = next((s.stage for n, s in SPECS.items() if n.split("/", 1)[0] == gname), None)
+        manifest = store.manifest(gname) or {}
+        info = GroupInfo(
+            gname, stage, manifest.get("version"), versions.get(stage or ""), _disk_bytes(store.path / gname)
+        )
+        for aname, arr in sorted(group.arrays()):
+            raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
+            info.arrays.append(
+                ArrayInfo(
+                    f"{gname}/{aname}",
+                    tuple(arr.shape),
+                    str(arr.dtype),
+                    tuple(arr.chunks),
+                    _codec(arr),
+                    _disk_bytes(store.path / gname / aname),
+                    raw,
+                )
+            )
+        fit = store.path / gname / "fit"
+        if fit.exists():
+            info.arrays.append(ArrayInfo(f"{gname}/fit/*", (), "", (), "", _disk_bytes(fit), 0))
+        groups.append(info)
+    return n_frames, groups
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1024 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TB"
+
+
+def format_info(path: Path | str, n_frames: int, groups: list[GroupInfo], arrays: bool = False) -> str:
+    total = sum(g.disk_bytes for g in groups)
+    per = max(n_frames, 1)
+    lines = [f"{path}: {n_frames} frames, {_size(total)} on disk ({_size(total / per)} per frame)"]
+    rows = [("group", "stage status", "on disk", "per frame", "share")]
+    for g in sorted(groups, key=lambda g: -g.disk_bytes):
+        rows.append(
+            (
+                g.name,
+                g.status,
+                _size(g.disk_bytes),
+                _size(g.disk_bytes / per),
+                f"{100 * g.disk_bytes / max(total, 1):.1f}%",
+            )
+        )
+    lines += ["  " + r for r in aligned(rows)]
+    if arrays:
+        rows = [("array", "shape", "dtype", "chunks", "codec", "on disk", "uncompressed", "ratio")]
+        for g in groups:
+            for a in sorted(g.arrays, key=lambda a: -a.disk_bytes):
+                ratio = f"{a.raw_bytes / a.disk_bytes:.1f}x" if a.disk_bytes and a.raw_bytes else "-"
+                rows.append(
+                    (
+                        a.name,
+                        str(a.shape),
+                        a.dtype,
+                        str(a.chunks),
+                        a.codec,
+                        _size(a.disk_bytes),
+                        _size(a.raw_bytes),
+                        ratio,
+                    )
+                )
+        lines += [""] + ["  " + r for r in aligned(rows)]
+    return "\n".join(lines)

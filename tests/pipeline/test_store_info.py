@@ -1,0 +1,42 @@
+"""`soft info`: bytes on disk per group and array of a real store, and stage status against this code."""
+
+from __future__ import annotations
+
+import shutil
+
+from pipeline.cli import main
+from pipeline.store import Store
+from pipeline.store_info import store_info
+
+
+def _disk(path) -> int:
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+
+
+def test_sizes_add_up_to_the_files_on_disk(tiny_store):
+    n_frames, groups = store_info(tiny_store)
+    assert n_frames == Store(tiny_store).attrs()["n_frames"] > 0
+    by_name = {g.name: g for g in groups}
+    assert {"frames", "attend", "bind"} <= set(by_name)
+    for g in groups:
+        assert g.disk_bytes == _disk(tiny_store / g.name), g.name
+        if g.stage is not None:
+            assert g.status == "current code", (g.name, g.status)
+    feats = next(a for a in by_name["attend"].arrays if a.name == "attend/feats")
+    assert feats.raw_bytes == n_frames * feats.shape[1] * feats.shape[2] * 2 and feats.disk_bytes > 0
+
+
+def test_a_group_built_by_other_code_is_flagged(tiny_store, tmp_path, capsys):
+    store = tmp_path / "s.zarr"
+    shutil.copytree(tiny_store, store)
+    import json
+
+    meta = store / "bind" / "zarr.json"
+    doc = json.loads(meta.read_text())
+    doc["attributes"]["soft_manifest"]["version"] = "0"
+    meta.write_text(json.dumps(doc))
+    assert main(["info", str(store), "--arrays"]) == 0
+    out = capsys.readouterr().out
+    assert "stale (built by v0" in out and "attend/feats" in out and "per frame" in out
+    assert main(["info", str(tmp_path / "none.zarr")]) == 2
+    assert "no store here" in capsys.readouterr().err
