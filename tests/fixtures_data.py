@@ -297,12 +297,12 @@ def _stamp(t: int) -> dict:
     return {"stamp": {"sec": t // 1_000_000_000, "nanosec": t % 1_000_000_000}, "frame_id": "base"}
 
 
-def ros2_image(img: np.ndarray, t: int, encoding: str = "rgb8") -> dict:
+def ros2_image(img: np.ndarray, t: int, encoding: str = "rgb8", stamp: int | None = None) -> dict:
     data = _raw_pixels(img, encoding)
     data = np.ascontiguousarray(data)
     h, w = img.shape[:2]
     return {
-        "header": _stamp(t),
+        "header": _stamp(t if stamp is None else stamp),
         "height": h,
         "width": w,
         "encoding": encoding,
@@ -327,6 +327,7 @@ def make_ros2_mcap(
     t_start: int = T0_NS,
     chunk_size: int = 1024 * 1024,
     window: tuple[int, int] | None = None,
+    capture_lag_ns: int = 0,
 ) -> Path:
     """A ROS 2 MCAP (cdr) written with mcap-ros2-support's Writer: topics at different rates.
 
@@ -336,6 +337,8 @@ def make_ros2_mcap(
     /rosout-like /status (String) at 1 Hz. Signals sampled at a time t take the values of the frame
     k = floor(t * camera_hz), so a frame's latest signal carries that frame's values.
     `window=(k0, k1)` keeps only the messages logged while frames k0..k1-1 were current (a bag split).
+    `capture_lag_ns`: images are stamped (header.stamp) that long before they are logged, as a camera
+    driver stamps the capture; every other header stamp equals its log time.
     """
     from mcap_ros2.writer import Writer
 
@@ -354,10 +357,11 @@ def make_ros2_mcap(
     for k, t in enumerate(times(camera_hz)[:frames]):
         img = expected_frame(episode, k, size)
         if image == "raw":
-            events.append((t, "/camera/image_raw", "sensor_msgs/msg/Image", ros2_image(img, t, encoding)))
+            msg = ros2_image(img, t, encoding, stamp=t - capture_lag_ns)
+            events.append((t, "/camera/image_raw", "sensor_msgs/msg/Image", msg))
         else:
             data = _jpeg(img, "png" if compressed_format == "png" else "jpeg")
-            msg = {"header": _stamp(t), "format": compressed_format, "data": data}
+            msg = {"header": _stamp(t - capture_lag_ns), "format": compressed_format, "data": data}
             events.append((t, "/camera/image/compressed", "sensor_msgs/msg/CompressedImage", msg))
     for t in times(joint_hz):
         st = expected_state(episode, frame_at(t)).astype(float).tolist()

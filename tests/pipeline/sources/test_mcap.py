@@ -99,6 +99,24 @@ def test_ros2_topics_at_different_rates_and_alignment(tmp_path):
     assert vel.state_dim == 3
 
 
+def test_header_stamps_that_differ_from_log_times(tmp_path):
+    """mcap-ros2-support's writer: images stamped 25 ms before they are logged (capture time)."""
+    path = make_ros2_mcap(
+        tmp_path / "lag.mcap", frames=8, joint_hz=50, command_hz=20, capture_lag_ns=25_000_000
+    )
+    kw = {"action_topic": "/arm/command", "state_topic": "/joint_states"}
+    header = McapSource(path, **kw).read(0, 8)
+    # by capture time, the nearest joint sample is the one 20 ms before frame k's log time: frame k-1's
+    np.testing.assert_allclose(
+        header["state"], np.stack([expected_state(0, max(k - 1, 0)) for k in range(8)])
+    )
+    # the next command after the capture is the one logged with the frame
+    np.testing.assert_allclose(header["action"], np.stack([expected_action(0, k) for k in range(8)]))
+    np.testing.assert_allclose(header["timestamp"], np.arange(8) / 10.0, atol=1e-9)
+    log = McapSource(path, **kw, time_base="log").read(0, 8)
+    np.testing.assert_allclose(log["state"], np.stack([expected_state(0, k) for k in range(8)]))
+
+
 @pytest.mark.parametrize(
     ("fmt", "encoding"), [("jpeg", None), ("png", None), (None, "bgr8"), (None, "rgba8")]
 )
