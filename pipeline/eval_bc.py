@@ -62,7 +62,7 @@ DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
 CALIBRATION_SETS = ("blind", "oracle")
 EVAL_DIR = Path("data/eval")
 # feature set -> stages the online computation leaves out (they do not change that feature set)
-ONLINE_SKIP = {"soft": ("refine",), "soft_geom": ("refine",)}
+ONLINE_SKIP = {"soft": ("refine",), "soft_geom": ("refine",), "soft_where": ("refine",)}
 DEFAULT_DEMOS = {"mw_hammer": 10, "sim_pickupcup": 100}  # the paper's Table II settings
 HORIZON_CAP = 500  # R3M's horizon
 HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped

@@ -51,6 +51,7 @@ from schemas import SPECS
 FEATURE_SETS: dict[str, str] = {
     "soft": "bind/vector",
     "soft_geom": "bind/vector_geom",
+    "soft_where": "bind/geometry",
     "flat_cls": "flat_cls/vector",
     "flat_pool": "flat_pool/vector",
 }

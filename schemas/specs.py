@@ -3,7 +3,7 @@
 Dimension symbols: F frames, E episodes, H/W image height/width, A action and
 S state width, T tokens incl. prefix (CLS, registers), N patch tokens
 (= gh*gw), gh/gw patch grid, h heads, D feature width, Dk key width, K slots,
-B bound slots (k*), BD = B*D, BG = B*(D+8), L layers.
+B bound slots (k*), BD = B*D, BG = B*(D+8), B8 = B*8, L layers.
 
 Every array whose first dimension is F is chunked along frames only, with the
 store's frame chunk size; the other axes are whole.
@@ -113,6 +113,12 @@ _ALL = [
             ("F", "BG"),
             "per bound slot: feature (missing: the reference's), present flag, patch-grid centroid, "
             "area, box (missing: the reference's mean geometry)",
+        ),
+        (
+            "bind/geometry",
+            "float32",
+            ("F", "B8"),
+            "per bound slot: present flag, patch-grid centroid, area, box (bind/vector_geom without features)",
         ),
         ("bind/assignment", "int16", ("F", "B"), "frame slot matched to each reference slot, -1 if none"),
         ("bind/present", "bool", ("F", "B"), "whether each reference slot was matched"),

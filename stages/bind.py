@@ -30,7 +30,9 @@ and the object's geometry on the patch grid (centroid, area, box; from
 ``cluster/labels``, so it needs no CRF). A missing slot is filled with the
 reference object's mean feature and mean geometry, with presence 0, so an
 object that drops out for a frame moves the input by one flag instead of
-jumping to zero (a DINOv2 slot's norm is in the tens).
+jumping to zero (a DINOv2 slot's norm is in the tens). ``bind/geometry``
+(feature set ``soft_where``) is the same without the features: presence and
+geometry only, k*·8 numbers, to measure what the slot features add.
 
 k*: the `k_star` parameter, or (0, the default) the most common non-zero object
 count over the reference demo's frames, ties broken towards more objects. The
@@ -244,11 +246,13 @@ def compute(params: BindParams, inputs: Arrays, state: Arrays) -> dict[str, np.n
         present[..., None], geom[rows, np.maximum(assignment, 0)], state["reference_geometry"]
     )
     filled = np.where(present[..., None], bound, reference)
-    with_geom = np.concatenate([filled, present[..., None].astype(np.float32), bound_geom], axis=2)
+    geometry = np.concatenate([present[..., None].astype(np.float32), bound_geom], axis=2)
+    with_geom = np.concatenate([filled, geometry], axis=2)
     return {
         "bind/slots": bound,
         "bind/vector": bound.reshape(f, k * d),
         "bind/vector_geom": with_geom.reshape(f, k * (d + len(GEOMETRY))).astype(np.float32),
+        "bind/geometry": geometry.reshape(f, k * len(GEOMETRY)).astype(np.float32),
         "bind/assignment": assignment,
         "bind/present": present,
     }
@@ -258,9 +262,16 @@ STAGE = Stage(
     name="bind",
     params=BindParams,
     reads=("describe/slots", "describe/valid", "describe/colour", "cluster/labels"),
-    writes=("bind/slots", "bind/vector", "bind/vector_geom", "bind/assignment", "bind/present"),
+    writes=(
+        "bind/slots",
+        "bind/vector",
+        "bind/vector_geom",
+        "bind/geometry",
+        "bind/assignment",
+        "bind/present",
+    ),
     compute=compute,
-    version="3",
+    version="4",
     fit=fit,
     fit_reads=(
         "describe/slots",

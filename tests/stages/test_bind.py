@@ -244,3 +244,13 @@ def test_colour_tells_apart_objects_whose_features_match():
 
     assert share_bound_right(BindParams()) == 1.0
     assert share_bound_right(BindParams(colour_weight=0.0)) < 0.85  # the paper's matching swaps the cups
+
+
+def test_geometry_only_vector_is_vector_geom_without_features():
+    protos = _objects(3)
+    state = fit(BindParams(), _frames(protos, 20, seed=1)[0])
+    test, _ = _frames(protos, 12, seed=4, drop=0.3)
+    out = compute(BindParams(), test, state)
+    k = state["reference"].shape[0]
+    full = out["bind/vector_geom"].reshape(12, k, D + 8)
+    np.testing.assert_array_equal(out["bind/geometry"].reshape(12, k, 8), full[..., D:])
