@@ -53,6 +53,7 @@ from pipeline.sources.mcap_decode import (
 
 _MAX_OPEN_FILES = 8  # per thread
 TIME_BASES = ("header", "log")
+MAX_STAMP_LAG_S = 1.0  # header stamp vs log time beyond this: another clock
 
 
 @dataclass(frozen=True)
@@ -503,7 +504,8 @@ class McapSource(OpenFilesPerThread):
                 vectors[what] = np.zeros((len(img_t), 0), np.float32)
                 ref.setdefault(f"{what}_dim", 0)
                 continue
-            sig_t, sig_v = self._read_signal(files, topic, field, decoder, what)
+            sig_t, sig_v, sig_stamped = self._read_signal(files, topic, field, decoder, what)
+            self._check_clocks(where, image_topic, img_t, img_log, topic, sig_stamped)
             dim = sig_v.shape[1]
             if ref.setdefault(f"{what}_dim", dim) != dim:
                 raise SourceError(
@@ -546,8 +548,22 @@ class McapSource(OpenFilesPerThread):
                 ),
             )
 
+    def _check_clocks(self, where, image_topic, img_t, img_log, topic, sig_stamped: bool) -> None:
+        """Header stamps on another clock than the log (sim time, an unsynced camera) cannot be
+        paired with a signal timed by its log time: say so instead of dropping every frame."""
+        if self.time_base != "header" or sig_stamped:
+            return
+        lag = float(np.median(img_log - img_t)) / 1e9
+        if abs(lag) > MAX_STAMP_LAG_S:
+            raise SourceError(
+                f"{where}: the header stamps of {image_topic!r} are {lag:+.3g} s from their log times "
+                f"(another clock), but {topic!r} has no header stamps, so its log times would be compared "
+                "with them; set time_base = 'log'"
+            )
+
     def _read_signal(self, files, topic: str, field: str | None, decoder: MessageDecoder, what: str):
         ts, vs = [], []
+        stamped = 0
         for p in files:
             try:
                 for rec in self._records(p, [topic], decoder):
@@ -568,7 +584,9 @@ class McapSource(OpenFilesPerThread):
                             f"{p}: topic {topic!r} message {k} (log time {rec.log_time} ns): {what} is not "
                             f"finite ({v.tolist()})"
                         )
-                    ts.append(frame_time(rec.log_time, msg, self.time_base))
+                    t_msg = frame_time(rec.log_time, msg, self.time_base)
+                    stamped += t_msg != rec.log_time
+                    ts.append(t_msg)
                     vs.append(v)
             except SourceError:
                 raise
@@ -581,7 +599,7 @@ class McapSource(OpenFilesPerThread):
             raise SourceError(f"{files[0]}: topic {topic!r} has no messages")
         t = np.asarray(ts, np.int64)
         order = np.argsort(t, kind="stable")
-        return t[order], np.stack(vs)[order]
+        return t[order], np.stack(vs)[order], stamped > 0
 
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
         index = self.scan()

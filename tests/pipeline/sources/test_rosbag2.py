@@ -18,6 +18,7 @@ from fixtures_data import (
     bag_joint_position,
     expected_action,
     expected_frame,
+    make_ros2_mcap,
     make_rosbags_bag,
 )
 
@@ -160,3 +161,14 @@ def test_bad_rules_are_refused():
         McapSource("x.mcap", time_base="wall")
     with pytest.raises(SourceError, match="leave action_topic unset"):
         McapSource("x.mcap", action_topic="/cmd", state_topic="/js", action_from_state="next")
+
+
+def test_header_stamps_on_another_clock_are_refused_with_the_fix(tmp_path):
+    """Images stamped by sim time (near 0) while the command has only log times (epoch)."""
+    path = make_ros2_mcap(tmp_path / "sim.mcap", frames=6, capture_lag_ns=T0_NS - 1_000_000)
+    kw = {"action_topic": "/arm/command", "state_topic": "/joint_states"}
+    with pytest.raises(
+        SourceError, match=r"header stamps of '/camera/image_raw' are \+1\.7\d*e\+09 s .*time_base = 'log'"
+    ):
+        McapSource(path, **kw).scan()
+    assert McapSource(path, **kw, time_base="log").scan().n_frames == 6
