@@ -74,7 +74,7 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
     n_frames = int(store.attrs().get("n_frames") or 0)
     groups = []
     for gname, group in sorted(root.groups()):
-        stage = next((s.stage for n, s in SPECS.items() if n.split("/", 1)[0] == gname), None)
+        stage = next((s.stage for s in SPECS.values() if s.group == gname), None)
         manifest = store.manifest(gname) or {}
         info = GroupInfo(
             gname, stage, manifest.get("version"), versions.get(stage or ""), _disk_bytes(store.path / gname)

@@ -115,9 +115,6 @@ class Cue:
     feature: np.ndarray  # (n, D)
     colour: np.ndarray  # (n, 2)
 
-    def take(self, rows: np.ndarray) -> Cue:
-        return Cue(self.feature[rows], self.colour[rows])
-
 
 def cue_scales(reference: Cue) -> np.ndarray:
     """(feature, colour) scale: the median distance between distinct reference objects."""

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.sources.align import align
 from pipeline.sources.base import SourceError
 from pipeline.sources.mcap import _bag_info, _bag_reader, episode_files, linear_survey
 from pipeline.sources.mcap_decode import is_image_schema
@@ -66,30 +67,25 @@ class PairingOffsets:
 
 
 def pairing_offsets(frames: np.ndarray, others: dict[str, np.ndarray]) -> list[PairingOffsets]:
+    """Per topic, the offsets the `next` and `previous` pairing rules would use, without a tolerance."""
+    no_limit = np.iinfo(np.int64).max
     out = []
     for topic, t in sorted(others.items()):
         if len(t) == 0 or len(frames) == 0:
             continue
-        after = np.searchsorted(t, frames, side="left")
-        before = np.searchsorted(t, frames, side="right") - 1
-        nxt = (t[after[after < len(t)]] - frames[after < len(t)]) / 1e6
-        prev = (frames[before >= 0] - t[before[before >= 0]]) / 1e6
-
-        def med(x):
-            return float(np.median(x)) if len(x) else None
-
-        def mx(x):
-            return float(np.max(x)) if len(x) else None
-
+        none = np.zeros((len(t), 0))
+        _, has_next, to_next = align(frames, t, none, "next", no_limit)
+        _, has_prev, to_prev = align(frames, t, none, "previous", no_limit)
+        nxt, prev = to_next[has_next] / 1e6, -to_prev[has_prev] / 1e6
         out.append(
             PairingOffsets(
                 topic,
-                med(nxt),
-                mx(nxt),
-                med(prev),
-                mx(prev),
-                int((after >= len(t)).sum()),
-                int((before < 0).sum()),
+                float(np.median(nxt)) if nxt.size else None,
+                float(np.max(nxt)) if nxt.size else None,
+                float(np.median(prev)) if prev.size else None,
+                float(np.max(prev)) if prev.size else None,
+                int((~has_next).sum()),
+                int((~has_prev).sum()),
             )
         )
     return out

@@ -82,9 +82,9 @@ def _bag_info(bag: Path) -> dict:
     return meta.get("rosbag2_bagfile_information", {}) or {}
 
 
-def needs_rosbags(bag: Path) -> bool:
-    """A bag directory that mcap's reader cannot read file by file: sqlite3 storage or compressed."""
-    info = _bag_info(bag)
+def needs_rosbags(info: dict) -> bool:
+    """Whether a bag (its metadata.yaml's rosbag2_bagfile_information) is one mcap's reader cannot
+    read file by file: sqlite3 storage, or compressed."""
     storage = str(info.get("storage_identifier") or "")
     compressed = bool(info.get("compression_mode")) or bool(info.get("compression_format"))
     return storage != "mcap" or compressed
@@ -114,6 +114,16 @@ def _bag_records(bag: Path, topics: list[str], start: int | None = None, end: in
         stop = None if end is None else end + 1
         for conn, t, raw in reader.messages(connections=conns, start=start, stop=stop):
             yield Record(conn.msgtype, int(t), lambda raw=raw, typ=conn.msgtype: reader.deserialize(raw, typ))
+
+
+def _mcap_records(triples, decoder: MessageDecoder):
+    """mcap's (schema, channel, message) triples as Records, decoded on demand."""
+    for schema, channel, message in triples:
+        yield Record(
+            schema_name(schema),
+            message.log_time,
+            lambda schema=schema, channel=channel, message=message: decoder.decode(schema, channel, message),
+        )
 
 
 def _storage_name(p: Path) -> str:
@@ -154,18 +164,13 @@ def _bag_files(bag: Path) -> tuple[Path, ...]:
 
     A bag that only rosbags reads (sqlite3, compressed) is the directory itself.
     """
-    if needs_rosbags(bag):
+    info = _bag_info(bag)
+    if needs_rosbags(info):
         return (bag,)
-    try:
-        import yaml
-
-        meta = yaml.safe_load((bag / "metadata.yaml").read_text()) or {}
-        rel = meta.get("rosbag2_bagfile_information", {}).get("relative_file_paths") or []
-        files = tuple(bag / r for r in rel if (bag / r).suffix == ".mcap" and (bag / r).is_file())
-        if files:
-            return files
-    except Exception:
-        pass
+    rel = info.get("relative_file_paths") or []
+    files = tuple(bag / r for r in rel if (bag / r).suffix == ".mcap" and (bag / r).is_file())
+    if files:
+        return files
     return tuple(sorted(bag.glob("*.mcap"), key=lambda p: (len(p.name), p.name)))
 
 
@@ -537,16 +542,8 @@ class McapSource(OpenFilesPerThread):
     def _records(self, p: Path, topics: list[str], decoder: MessageDecoder):
         """Messages of one file (or rosbags-read bag directory) on `topics`, in log time order."""
         if p.is_dir():
-            yield from _bag_records(p, topics)
-            return
-        for schema, channel, message in _messages_of(p, topics):
-            yield Record(
-                schema_name(schema),
-                message.log_time,
-                lambda schema=schema, channel=channel, message=message: decoder.decode(
-                    schema, channel, message
-                ),
-            )
+            return _bag_records(p, topics)
+        return _mcap_records(_messages_of(p, topics), decoder)
 
     def _check_clocks(self, where, image_topic, img_t, img_log, topic, sig_stamped: bool) -> None:
         """Header stamps on another clock than the log (sim time, an unsynced camera) cannot be
@@ -633,14 +630,7 @@ class McapSource(OpenFilesPerThread):
                 if path.is_dir():
                     records = _bag_records(path, [topic], t_lo, t_hi)
                 else:
-                    records = (
-                        Record(
-                            schema_name(sch),
-                            m.log_time,
-                            lambda sch=sch, ch=ch, m=m: decoder.decode(sch, ch, m),
-                        )
-                        for sch, ch, m in self._open(path).messages([topic], t_lo, t_hi)
-                    )
+                    records = _mcap_records(self._open(path).messages([topic], t_lo, t_hi), decoder)
                 for rec in records:
                     if j >= len(want) or rec.log_time != want[j]:
                         continue  # dropped frame (no action/state) or a duplicate log time

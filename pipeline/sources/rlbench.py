@@ -21,7 +21,7 @@ naming any other class is refused.
   Handles covering at least `mask_background_fraction` of an episode's first
   frame (table, floor, walls) are background 0; the others become ids 1..n in
   handle order, named "handle <h>". A handle first seen later than an
-  episode's first and last frames is id 255 ("other").
+  episode's first and last frames is id 255, with no name.
 """
 
 from __future__ import annotations
@@ -166,7 +166,7 @@ class RLBenchSource:
         self.fps = float(fps)
         self.mask_background_fraction = float(mask_background_fraction)
         self.on_error = on_error
-        self._scanned: tuple[SourceIndex, list[_Episode], dict[int, int]] | None = None
+        self._scanned: tuple[SourceIndex, list[_Episode], tuple[np.ndarray, np.ndarray]] | None = None
 
     def _folders(self) -> list[Path]:
         if not self.root.is_dir():
@@ -275,8 +275,6 @@ class RLBenchSource:
         first = _read_png(kept[0].folder / f"{self.camera}_rgb" / "0.png", f"episode {kept[0].index} frame 0")
         handles = self._handle_ids(kept, first.shape[:2])
         names = {gid: f"handle {h}" for h, gid in handles.items() if gid > 0}
-        if handles and any(v == OTHER_ID for v in handles.values()):
-            names[OTHER_ID] = "other"
         index = SourceIndex(
             episodes=tuple(EpisodeInfo(e.index, len(e.state), e.task) for e in kept),
             fps=self.fps,
@@ -287,7 +285,12 @@ class RLBenchSource:
             ground_truth_names=names,
             skipped=tuple(skipped),
         )
-        self._scanned = (index, kept, handles)
+        order = np.argsort(np.fromiter(handles, np.int64, len(handles)))
+        table = (
+            np.fromiter(handles, np.int64, len(handles))[order],
+            np.fromiter(handles.values(), np.int64, len(handles))[order],
+        )
+        self._scanned = (index, kept, table)
         return index
 
     def _handle_ids(self, kept: list[_Episode], size: tuple[int, int]) -> dict[int, int]:
@@ -317,7 +320,7 @@ class RLBenchSource:
     # ---- read
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:
         index = self.scan()
-        _, kept, handles = self._scanned
+        _, kept, table = self._scanned
 
         def segment(i: int, a: int, b: int) -> dict[str, np.ndarray]:
             e = kept[i]
@@ -332,18 +335,16 @@ class RLBenchSource:
                 "state": e.state[a:b],
             }
             if index.has_ground_truth:
-                seg["gt_masks"] = np.stack([self._gt(e, k, handles) for k in ks])
+                seg["gt_masks"] = np.stack([self._gt(e, k, table) for k in ks])
             return seg
 
         return read_by_episode(index, start, stop, segment)
 
-    def _gt(self, e: _Episode, k: int, handles: dict[int, int]) -> np.ndarray:
+    def _gt(self, e: _Episode, k: int, table: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """Frame k's GT ids: each handle through the (sorted handles, ids) table; unseen -> OTHER_ID."""
+        keys, vals = table
         h = decode_handles(
             _read_png(e.folder / f"{self.camera}_mask" / f"{k}.png", f"episode {e.index} mask {k}")
         )
-        keys = np.fromiter(handles, np.int64)
-        vals = np.fromiter(handles.values(), np.int64)
-        order = np.argsort(keys)
-        keys, vals = keys[order], vals[order]
         pos = np.clip(np.searchsorted(keys, h), 0, len(keys) - 1)
         return np.where(keys[pos] == h, vals[pos], OTHER_ID).astype(np.uint8)
