@@ -41,6 +41,7 @@ def bc_protocol(args: argparse.Namespace):
         "fresh": args.fresh,
         "horizon": args.horizon,
         "envs": args.envs,
+        "scene_offset": args.scene_offset,
     }
     protocol = dataclasses.replace(
         base, with_state=not args.no_state, **{k: v for k, v in given.items() if v is not None}
@@ -134,6 +135,12 @@ def add_parser(subparsers) -> None:
         "--horizon", type=int, help="episode step limit (default 3 x the longest demo, at most 500)"
     )
     b.add_argument("--envs", type=int, help="environments stepped in lockstep (default 8)")
+    b.add_argument(
+        "--scene-offset",
+        type=int,
+        help="shift the screening and fresh scene bases by N (default 0): a confirmation on scenes "
+        "no earlier run saw",
+    )
     b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
     b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 3; --quick 2)")
     b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")

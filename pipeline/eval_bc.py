@@ -78,6 +78,8 @@ class Protocol:
     fresh: int = 15  # scenes for the chosen checkpoint
     horizon: int | None = None  # None: HORIZON_FACTOR x the longest demo, at most HORIZON_CAP
     envs: int = 8  # environments stepped in lockstep
+    # Added to both scene bases: a confirmation run on scenes no earlier run (or choice) has seen.
+    scene_offset: int = 0
     with_state: bool = True
     train: TrainSettings = field(default_factory=TrainSettings)
 
@@ -94,6 +96,11 @@ class Protocol:
             raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
         if self.train.steps < 1 or self.train.checkpoints < 1:
             raise ConfigError("eval-bc: --train-steps and --checkpoints must be >= 1")
+        if not 0 <= self.scene_offset <= FRESH_BASE - SCREEN_BASE - self.seeds:
+            raise ConfigError(
+                f"eval-bc: --scene-offset must be in 0..{FRESH_BASE - SCREEN_BASE - self.seeds} with "
+                f"{self.seeds} seeds, so screening and fresh scenes never overlap; got {self.scene_offset}"
+            )
         if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
             raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
 
@@ -323,14 +330,13 @@ def evaluate_feature_set(
 ) -> SeedResult:
     """Screen every checkpoint on the shared scenes, then the best on fresh ones."""
     t0 = time.perf_counter()
-    screen = [Scene(SCREEN_BASE + seed, e) for e in range(protocol.screen)]
+    screen_base, fresh_base = (b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE))
+    screen = [Scene(screen_base, e) for e in range(protocol.screen)]
     jobs = [Job(("screen", c.step), c.policy, s) for s in screen for c in checkpoints]
     done = run_lockstep(envs, jobs, featurize, lambda o: log(feature_set, o))
     wins = {c.step: sum(o.success for o in done if o.job.key == ("screen", c.step)) for c in checkpoints}
     chosen = max(checkpoints, key=lambda c: (wins[c.step], c.step))
-    fresh = [
-        Job(("fresh", chosen.step), chosen.policy, Scene(FRESH_BASE + seed, e)) for e in range(protocol.fresh)
-    ]
+    fresh = [Job(("fresh", chosen.step), chosen.policy, Scene(fresh_base, e)) for e in range(protocol.fresh)]
     fresh_done = run_lockstep(envs, fresh, featurize, lambda o: log(feature_set, o))
     steps = sum(o.steps for o in done + fresh_done)
     return SeedResult(
@@ -399,7 +405,8 @@ def eval_bc(
     per_set = n_ckpt * protocol.screen + protocol.fresh
     echo(
         f"eval-bc {dataset}: {len(sets)} feature sets x {protocol.seeds} seeds x {per_set} episodes "
-        f"(horizon {horizon}, {protocol.envs} environments in lockstep)"
+        f"(horizon {horizon}, {protocol.envs} environments in lockstep"
+        + (f", scene bases shifted by {protocol.scene_offset})" if protocol.scene_offset else ")")
     )
     envs = [RolloutEnv(simulator, horizon) for _ in range(min(protocol.envs, per_set))]
     all_frames = store_data(fs, config, sets)

@@ -33,7 +33,14 @@ def test_train_screen_fresh_and_outputs(hammer_registry):
     tmp = hammer_registry
     lines: list[str] = []
     protocol = Protocol(
-        demos=1, seeds=1, screen=2, fresh=3, horizon=3, envs=2, train=TrainSettings(steps=20, checkpoints=2)
+        demos=1,
+        seeds=1,
+        screen=2,
+        fresh=3,
+        horizon=3,
+        envs=2,
+        scene_offset=7,
+        train=TrainSettings(steps=20, checkpoints=2),
     )
     report = eval_bc(
         "bc_hammer",
@@ -56,7 +63,10 @@ def test_train_screen_fresh_and_outputs(hammer_registry):
     screen = {(e["checkpoint_step"], e["scene"]) for e in soft if e["phase"] == "screen"}
     assert screen == {(c, s) for c in ("10", "20") for s in ("0", "1")}  # every checkpoint, same scenes
     fresh = [e for e in soft if e["phase"] == "fresh"]
-    assert {e["scene_base"] for e in fresh} == {"2000"} and {e["scene_base"] for e in soft} >= {"1000"}
+    assert {e["scene_base"] for e in fresh} == {"2007"} and {e["scene_base"] for e in soft} == {
+        "1007",
+        "2007",
+    }
     assert all(int(e["steps"]) <= 3 for e in episodes)
     summary = list(csv.DictReader((tmp / "out" / "bc.csv").open()))
     assert {s["feature_set"] for s in summary} == {"soft_geom", "flat_cls", "blind", "oracle"}
@@ -158,6 +168,7 @@ def test_command_line_protocol():
     assert not quick.with_state
     steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
     assert steps.train.checkpoint_steps() == [100, 200, 300]
+    assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
 
 
 def test_protocol_refuses_what_cannot_run():
@@ -167,3 +178,6 @@ def test_protocol_refuses_what_cannot_run():
         Protocol(horizon=501).check()
     with pytest.raises(ConfigError, match="must be >= 1"):
         Protocol(fresh=0).check()
+    Protocol(scene_offset=997).check()  # 3 seeds: screening bases up to 1999, fresh from 2997
+    with pytest.raises(ConfigError, match="scene-offset must be in 0..997"):
+        Protocol(scene_offset=998).check()
