@@ -24,7 +24,10 @@ def _info(args: argparse.Namespace) -> int:
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(format_info(args.store, n_frames, groups, arrays=args.arrays))
+    from pipeline.store import Store
+
+    retention = Store(args.store).attrs().get("retention")
+    print(format_info(args.store, n_frames, groups, arrays=args.arrays, retention=retention))
     return 0
 
 

@@ -13,7 +13,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pipeline.stage import Stage
 
@@ -85,6 +85,9 @@ class RunParams:
 
     chunk_frames: int = 16  # frames per zarr chunk and per Dask task; changing it rebuilds the store
     workers: int = 2  # Dask workers (threads or processes)
+    # What the store keeps (schemas.specs.RETENTION): all | compact | outputs. None: what the store was
+    # last built with, "compact" for a new store. Dropped arrays are recomputed when a run needs them.
+    retention: Literal["all", "compact", "outputs"] | None = None
 
 
 @dataclass

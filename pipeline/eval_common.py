@@ -15,13 +15,28 @@ def up_to_date_store(
     scheduler: str = "threads",
     progress: bool = True,
     echo: Callable[[str], None] = print,
+    retention: str | None = None,
 ) -> Path:
-    """Run the pipeline (as `soft features` does) on `store` (default data/stores/<dataset>.zarr)."""
+    """Run the pipeline (as `soft features` does) on `store` (default data/stores/<dataset>.zarr).
+
+    `retention`: the most compact retention this evaluation can read ("all": it reads the backbone's
+    tensors). Unless the user set `run.retention`, a store kept more compact is restored to it first;
+    one that keeps more stays as it is.
+    """
+    import dataclasses
+
     from pipeline.cli import default_store
     from pipeline.dataset_source import open_source
-    from pipeline.runner import run
+    from pipeline.runner import effective_retention, run
+    from pipeline.store import Store
+    from schemas.specs import RETENTION
 
     path = Path(store) if store else default_store(config.dataset.name)
+    if retention and config.run.retention is None:
+        now = effective_retention(None, Store(path))
+        if not RETENTION[now] <= RETENTION[retention]:
+            echo(f"{path}: retention {now} -> {retention}; this evaluation reads arrays {now} drops")
+            config = dataclasses.replace(config, run=dataclasses.replace(config.run, retention=retention))
     run(
         config,
         path,

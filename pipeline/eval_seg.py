@@ -318,7 +318,15 @@ def eval_seg(
 
     t0 = time.perf_counter()
     config = build_config(dataset, list(all_stages()), list(overrides))
-    store = up_to_date_store(config, store, scheduler=scheduler, progress=progress, echo=echo)
+    # the CRF baselines read frames/image, the calibration rows the backbone's tensors
+    store = up_to_date_store(
+        config,
+        store,
+        scheduler=scheduler,
+        progress=progress,
+        echo=echo,
+        retention="all" if calibration else "compact",
+    )
     t1 = time.perf_counter()
     rows, scores, missing = score_store(
         store, frames, background_ids=background_ids, params=config.params, calibration=calibration

@@ -297,6 +297,8 @@ class FeatureStore:
             why = "no such feature set or array"
         elif not SPECS[name].per_frame:
             why = "not a per-frame array"
+        elif self.store.dropped_note(name):
+            why = self.store.dropped_note(name)
         elif st.get("status") == "disabled":
             why = f"stage {stage} was disabled in the last run"
         elif (self.path / SPECS[name].group).exists():

@@ -31,8 +31,10 @@ from pipeline.store import Store, write_small_array
 from pipeline.tables import aligned
 from pipeline.tasks import SOURCE_PREFIX, ChunkJob, FitJob, run_chunk, run_fit
 from schemas import SCHEMA_VERSION, SPECS
+from schemas.specs import RETENTION
 
 INGEST = "ingest"
+DEFAULT_RETENTION = "compact"
 
 
 @dataclass
@@ -40,7 +42,7 @@ class StagePlan:
     stage: Stage
     params: Any
     fingerprint: str
-    status: str  # fresh | new | stale | resume | forced | disabled
+    status: str  # fresh | new | stale | resume | forced | restore | disabled | skipped
     reason: str
     n_chunks: int
     todo: list[int] = field(default_factory=list)
@@ -75,6 +77,8 @@ class RunReport:
     skipped: tuple[str, ...] = ()
     dropped_frames: int = 0
     dry_run: bool = False
+    retention: str = DEFAULT_RETENTION
+    retention_dropped: list[tuple[str, int]] = field(default_factory=list)  # (array, bytes freed)
 
     def chunks_run(self, stage: str) -> int:
         return next((r.chunks_run for r in self.stages if r.stage == stage), 0)
@@ -93,6 +97,13 @@ class RunReport:
             lines.append(f"{self.dropped_frames} source frames dropped (no action/state within tolerance)")
         for s in self.skipped:
             lines.append(f"skipped: {s}")
+        if self.retention_dropped:
+            names = ", ".join(a for a, _ in self.retention_dropped)
+            freed = sum(b for _, b in self.retention_dropped) / 2**20
+            lines.append(
+                f"retention {self.retention}: dropped {names} ({freed:.1f} MB; recomputed when a run needs "
+                "them; --set run.retention=all keeps every intermediate)"
+            )
         return "\n".join(lines)
 
 
@@ -126,8 +137,12 @@ def plan(
     only: str | None = None,
     from_stage: str | None = None,
     force: bool = False,
+    retention: str | None = None,
 ) -> list[StagePlan]:
-    """Decide, per stage, whether it is fresh, resumes, or (re)computes, and why."""
+    """Decide, per stage, whether it is fresh, resumes, or (re)computes, and why.
+
+    `retention` (default: the store's, see `effective_retention`) decides which dropped arrays come back.
+    """
     stages = all_stages()
     names = [s.name for s in stages]
     for flag, value in (("--only", only), ("--from", from_stage)):
@@ -168,7 +183,7 @@ def plan(
             status, reason, done = "forced", "forced from the command line", set()
             store_fit_done = False
         elif published and published.get("fingerprint") == fp:
-            plans[s.name] = StagePlan(s, params, fp, "fresh", "up to date", n_chunks)
+            plans[s.name] = StagePlan(s, params, fp, "fresh", "up to date", n_chunks, identity=identity)
             continue
         else:
             store_fit_done = store.fit_done(s.name, fp)
@@ -191,7 +206,83 @@ def plan(
                     f"run without --only, or with --from {name}"
                 )
             plans[name] = dataclasses.replace(p, status="skipped", reason="not selected (--only)", todo=[])
+    _plan_restores(plans, store, retention or effective_retention(None, store))
     return list(plans.values())
+
+
+def effective_retention(asked: str | None, store: Store) -> str:
+    """`run.retention` when given, else what the store was last built with, else "compact"."""
+    return asked or store.attrs().get("retention") or DEFAULT_RETENTION
+
+
+def _plan_restores(plans: dict[str, StagePlan], store: Store, retention: str) -> None:
+    """Recompute fresh stages whose dropped arrays a running stage reads, or the retention now keeps.
+
+    Walks downstream to upstream, so a restored stage's own inputs are restored in turn (frames for
+    attend). A restore recomputes under the same fingerprint: what it publishes is what was dropped.
+    """
+    drop = RETENTION[retention]
+    missing: dict[str, set[str]] = {}
+    for name, p in plans.items():
+        if p.status == "fresh":
+            missing[name] = {a for g in p.groups for a in store.missing_arrays(g)}
+
+    def restore(p: StagePlan, why: str) -> None:
+        if p.status != "fresh":
+            return
+        s, fp = p.stage, p.fingerprint
+        done = store.completed_chunks(s.name, fp)
+        p.status, p.reason = "restore", why
+        p.todo = [i for i in range(p.n_chunks) if i not in done]
+        p.needs_fit = s.fit is not None and not store.fit_done(s.name, fp)
+
+    for name in reversed(list(plans)):
+        p = plans[name]
+        kept = sorted(missing.get(name, set()) - drop)
+        if kept:
+            restore(p, f"dropped arrays kept under retention {retention}: {', '.join(kept)}")
+        if not p.runs:
+            continue
+        s = p.stage
+        needed = set(s.reads) | set(s.optional_reads) | (set(s.fit_reads) if p.needs_fit else set())
+        by_owner: dict[str, list[str]] = {}
+        for r in sorted(needed):
+            if r.startswith(SOURCE_PREFIX):
+                continue
+            owner = SPECS[r].stage
+            if owner != name and r in missing.get(owner, ()):
+                by_owner.setdefault(owner, []).append(r)
+        for owner, arrays in by_owner.items():
+            restore(plans[owner], f"{', '.join(arrays)} dropped by retention, needed by {name}")
+
+
+def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> list[tuple[str, int]]:
+    """Drop the arrays `retention` does not keep once every enabled stage reading them is current.
+
+    Returns (array, bytes freed) for each array dropped.
+    """
+    drop = RETENTION[retention]
+    if not drop or not store.exists():
+        return []
+    live = [p for p in plans if p.status != "disabled"]
+    current = {
+        p.stage.name
+        for p in live
+        if (store.manifest(_primary_group(p.stage)) or {}).get("fingerprint") == p.fingerprint
+    }
+    published = store.published_arrays()
+    dropped = []
+    for p in live:
+        if p.stage.name not in current:
+            continue
+        names = []
+        for a in sorted(n for n in published if n in drop and SPECS[n].stage == p.stage.name):
+            readers = [q for q in live if a in (*q.stage.reads, *q.stage.optional_reads, *q.stage.fit_reads)]
+            if all(q.stage.name in current for q in readers):
+                names.append(a)
+        for a in names:
+            dropped.append((a, store.drop_arrays([a], retention)))
+    return dropped
 
 
 def _groups_prefix(p: StagePlan) -> tuple[str, ...]:
@@ -255,7 +346,10 @@ def run(
             f"store {store.path} was built with run.chunk_frames={attrs['chunk_frames']}; "
             f"pass --set run.chunk_frames={attrs['chunk_frames']} or use a new --store"
         )
-    plans = plan(config, store, source, index, only=only, from_stage=from_stage, force=force)
+    retention = effective_retention(config.run.retention, store)
+    plans = plan(
+        config, store, source, index, only=only, from_stage=from_stage, force=force, retention=retention
+    )
     if dry_run:
         echo(describe_plan(plans))
         reports = [StageReport(p.stage.name, p.status, len(p.todo), 0, 0.0, p.reason) for p in plans]
@@ -267,19 +361,33 @@ def run(
             seconds = _execute(config, store, source, index, plans, scheduler, progress)
         finally:
             # also after a failure or Ctrl-C: stages that did finish are swapped in, the rest resume later
-            _publish(config, store, index, plans)
+            _publish(config, store, index, plans, retention)
+        dropped = apply_retention(store, plans, retention)
     reports = []
     chunk = config.run.chunk_frames
     for p in plans:
         frames = sum(min(chunk, index.n_frames - i * chunk) for i in p.todo)
-        status = {"stale": "recomputed", "forced": "recomputed", "resume": "resumed"}.get(p.status, p.status)
+        status = {
+            "stale": "recomputed",
+            "forced": "recomputed",
+            "resume": "resumed",
+            "restore": "restored",
+        }.get(p.status, p.status)
         note = _summary(store, p) if p.runs else ""
         reports.append(
             StageReport(
                 p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason, note
             )
         )
-    report = RunReport(store.path, reports, time.perf_counter() - t0, index.skipped, index.dropped_frames)
+    report = RunReport(
+        store.path,
+        reports,
+        time.perf_counter() - t0,
+        index.skipped,
+        index.dropped_frames,
+        retention=retention,
+    )
+    report.retention_dropped = dropped
     echo(report.table())
     return report
 
@@ -402,7 +510,9 @@ def _published_state(store: Store, p: StagePlan) -> dict[str, Any]:
     return {"fingerprint": fp, "current": bool(fp) and fp == p.fingerprint, "status": p.status}
 
 
-def _publish(config: Config, store: Store, index: SourceIndex, plans: list[StagePlan]) -> None:
+def _publish(
+    config: Config, store: Store, index: SourceIndex, plans: list[StagePlan], retention: str
+) -> None:
     """Swap in every stage whose build is complete; record the effective configuration."""
     for p in plans:
         if not p.runs:
@@ -429,6 +539,7 @@ def _publish(config: Config, store: Store, index: SourceIndex, plans: list[Stage
         dataset=config.dataset.name,
         backbone=backbone,
         chunk_frames=config.run.chunk_frames,
+        retention=retention,
         n_frames=index.n_frames,
         config=config.to_dict(),
         stages={p.stage.name: _published_state(store, p) for p in plans},

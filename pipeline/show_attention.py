@@ -110,7 +110,7 @@ def render_attention_png(
 
 def read_frame(store: str | Path, frame: int) -> dict[str, np.ndarray | None]:
     """The arrays of one frame from a feature store (attention arrays None when absent)."""
-    from pipeline.store import open_root
+    from pipeline.store import Store, open_root
 
     path = Path(store)
     if not (path / "zarr.json").exists():
@@ -121,7 +121,8 @@ def read_frame(store: str | Path, frame: int) -> dict[str, np.ndarray | None]:
         group, arr = name.split("/")
         if group not in root or arr not in root[group]:
             if required:
-                raise KeyError(f"store {path} has no {name}; run `soft features` with the attend stage first")
+                why = Store(path).dropped_note(name) or "run `soft features` with the attend stage first"
+                raise KeyError(f"store {path} has no {name}: {why}")
             return None
         a = root[group][arr]
         if not 0 <= frame < a.shape[0]:

@@ -118,14 +118,15 @@ class StoreFrames:
 
     def __init__(self, store: str | Path):
         from pipeline.config import ConfigError
-        from pipeline.store import open_root
+        from pipeline.store import Store, open_root
 
         self.path = Path(store)
         if not (self.path / "zarr.json").exists():
             raise ConfigError(f"no feature store at {self.path}")
         self.root = open_root(self.path)
         if "frames" not in self.root or "image" not in self.root["frames"]:
-            raise ConfigError(f"store {self.path} has no frames/image; run `soft features` first")
+            why = Store(self.path).dropped_note("frames/image") or "run `soft features` first"
+            raise ConfigError(f"store {self.path} has no frames/image: {why}")
         self.n_frames = int(self.root["frames/image"].shape[0])
         self.attrs = dict(self.root.attrs)
 

@@ -26,6 +26,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from schemas import SCHEMA_VERSION, SPECS, SchemaError, validate_arrays
+from schemas.specs import RETENTION
 
 MANIFEST_ATTR = "soft_manifest"
 
@@ -163,9 +164,13 @@ class Store:
         trash.mkdir(parents=True, exist_ok=True)
         if not self.exists():
             open_root(self.path, "a")
-        for g in groups:
-            if not (src / g).exists():
-                continue
+        built = [g for g in groups if (src / g).exists()]
+        # what the stage wrote: retention may drop some later, and the planner tells dropped from never-made
+        manifest = {
+            **manifest,
+            "arrays": sorted(f"{g}/{a}" for g in built for a, _ in open_root(src / g).arrays()),
+        }
+        for g in built:
             g_attrs = open_root(src / g, "a").attrs
             g_attrs[MANIFEST_ATTR] = json.loads(json.dumps(manifest, default=str))
             if (self.path / g).exists():
@@ -173,6 +178,52 @@ class Store:
             os.replace(src / g, self.path / g)
         shutil.rmtree(src, ignore_errors=True)
         shutil.rmtree(trash, ignore_errors=True)
+
+    def drop_arrays(self, names: Iterable[str], retention: str) -> int:
+        """Remove published arrays (retention); their group's manifest records it. Returns bytes freed.
+
+        The manifest is written first: a kill in between leaves an array that is still there but listed
+        as dropped, which is harmless, since the planner goes by what is on disk.
+        """
+        by_group: dict[str, list[str]] = {}
+        for n in names:
+            by_group.setdefault(n.split("/", 1)[0], []).append(n)
+        freed = 0
+        trash = self.work / "trash" / f"retention-{time.time_ns()}"
+        for g, arrays in by_group.items():
+            attrs = open_root(self.path / g, "a").attrs
+            manifest = dict(attrs.get(MANIFEST_ATTR) or {})
+            manifest["dropped"] = sorted(set(manifest.get("dropped", [])) | set(arrays))
+            manifest["retention"] = retention
+            attrs[MANIFEST_ATTR] = manifest
+            for n in arrays:
+                src = self.path / n
+                if src.exists():
+                    freed += sum(p.stat().st_size for p in src.rglob("*") if p.is_file())
+                    (trash / g).mkdir(parents=True, exist_ok=True)
+                    os.replace(src, trash / n)
+        shutil.rmtree(trash, ignore_errors=True)
+        return freed
+
+    def dropped_note(self, name: str) -> str:
+        """Why a published array is absent, when retention dropped it ("" otherwise)."""
+        manifest = self.manifest(name.split("/", 1)[0]) or {}
+        if name not in manifest.get("dropped", ()):
+            return ""
+        keep = "all" if name in RETENTION["compact"] else "compact"
+        return (
+            f"{name} was dropped under run.retention={manifest.get('retention')}; "
+            f"`soft features --set run.retention={keep}` recomputes it and keeps it"
+        )
+
+    def missing_arrays(self, group: str) -> list[str]:
+        """Arrays the group's stage published that are not on disk now (dropped by retention)."""
+        manifest = self.manifest(group) or {}
+        return [
+            n
+            for n in manifest.get("arrays", [])
+            if n.split("/", 1)[0] == group and not (self.path / n).is_dir()
+        ]
 
 
 def mark_chunk_done(building: Path, chunk: int | str) -> None:

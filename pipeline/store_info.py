@@ -35,6 +35,8 @@ class GroupInfo:
     code_version: str | None
     disk_bytes: int = 0  # everything under the group's folder, metadata included
     arrays: list[ArrayInfo] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)  # by retention; recomputed when a run needs them
+    current: bool | None = None  # the last run's verdict (root attrs), None when unrecorded
 
     @property
     def status(self) -> str:
@@ -44,7 +46,9 @@ class GroupInfo:
             return "not published"
         if self.code_version is not None and self.built_version != self.code_version:
             return f"stale (built by v{self.built_version}, code v{self.code_version})"
-        return "current code"
+        if self.current is False:
+            return "not current (the last run did not finish it)"
+        return "current"
 
 
 def _disk_bytes(path: Path) -> int:
@@ -79,6 +83,10 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         info = GroupInfo(
             gname, stage, manifest.get("version"), versions.get(stage or ""), _disk_bytes(store.path / gname)
         )
+        info.dropped = store.missing_arrays(gname)
+        run_state = (store.attrs().get("stages") or {}).get(stage or "")
+        if isinstance(run_state, dict) and "current" in run_state:
+            info.current = bool(run_state["current"])
         for aname, arr in sorted(group.arrays()):
             raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
             info.arrays.append(
@@ -107,10 +115,22 @@ def _size(n: float) -> str:
     return f"{n:.1f} TB"
 
 
-def format_info(path: Path | str, n_frames: int, groups: list[GroupInfo], arrays: bool = False) -> str:
+def format_info(
+    path: Path | str,
+    n_frames: int,
+    groups: list[GroupInfo],
+    arrays: bool = False,
+    retention: str | None = None,
+) -> str:
     total = sum(g.disk_bytes for g in groups)
     per = max(n_frames, 1)
     lines = [f"{path}: {n_frames} frames, {_size(total)} on disk ({_size(total / per)} per frame)"]
+    dropped = [a for g in groups for a in g.dropped]
+    if dropped:
+        lines.append(
+            f"  retention {retention or '?'}: dropped {', '.join(dropped)} "
+            "(recomputed when a run needs them; --set run.retention=all keeps them)"
+        )
     rows = [("group", "stage status", "on disk", "per frame", "share")]
     for g in sorted(groups, key=lambda g: -g.disk_bytes):
         rows.append(

@@ -139,6 +139,34 @@ _ALL = [
 
 SPECS: dict[str, ArraySpec] = {s.name: s for s in _ALL}
 
+# --- retention (`run.retention`) ------------------------------------------------------------------
+# What a store keeps once every stage reading an array is current. Every array not named here is an
+# output and always kept: what the loader, export, eval-bc, eval-probe and the mask viewers read.
+# A dropped array is recomputed, under the same fingerprint, when a later run needs it.
+BULK = frozenset(
+    # the backbone's per-patch tensors: 78% of a store, and what tuning a stage after attend reads
+    {"attend/feats", "attend/keys", "attend/rollout", "attend/cls_attn"}
+)
+INTERMEDIATE = frozenset(
+    # read by a later stage only (or, frames/image, recomputable from the source)
+    {
+        "frames/image",
+        "attend/cls_token",
+        "attend/token_norms",
+        "attend/artifact",
+        "background/score",
+        "background/keep",
+        "cluster/eigvals",
+        "describe/slots",
+        "bind/slots",  # = bind/vector reshaped to (B, D)
+    }
+)
+RETENTION: dict[str, frozenset[str]] = {
+    "all": frozenset(),  # every intermediate: best while tuning stages after attend
+    "compact": BULK,  # the default: outputs, frames and small intermediates
+    "outputs": BULK | INTERMEDIATE,  # only what consumers read
+}
+
 # group -> stage that writes it
 GROUP_STAGE: dict[str, str] = {s.group: s.stage for s in _ALL}
 

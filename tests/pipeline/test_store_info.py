@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import shutil
 
+import numpy as np
+
 from pipeline.cli import main
 from pipeline.store import Store
 from pipeline.store_info import store_info
@@ -13,7 +15,7 @@ def _disk(path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
 
-def test_sizes_add_up_to_the_files_on_disk(tiny_store):
+def test_sizes_add_up_to_the_files_on_disk(tiny_store, capsys):
     n_frames, groups = store_info(tiny_store)
     assert n_frames == Store(tiny_store).attrs()["n_frames"] > 0
     by_name = {g.name: g for g in groups}
@@ -21,9 +23,18 @@ def test_sizes_add_up_to_the_files_on_disk(tiny_store):
     for g in groups:
         assert g.disk_bytes == _disk(tiny_store / g.name), g.name
         if g.stage is not None:
-            assert g.status == "current code", (g.name, g.status)
-    feats = next(a for a in by_name["attend"].arrays if a.name == "attend/feats")
-    assert feats.raw_bytes == n_frames * feats.shape[1] * feats.shape[2] * 2 and feats.disk_bytes > 0
+            assert g.status == "current", (g.name, g.status)
+    image = next(a for a in by_name["frames"].arrays if a.name == "frames/image")
+    assert image.raw_bytes == n_frames * int(np.prod(image.shape[1:])) and image.disk_bytes > 0
+    # the default retention (compact) dropped the backbone's tensors, and info says so
+    assert set(by_name["attend"].dropped) == {
+        "attend/feats",
+        "attend/keys",
+        "attend/cls_attn",
+        "attend/rollout",
+    }
+    assert main(["info", str(tiny_store)]) == 0
+    assert "retention compact: dropped attend/" in capsys.readouterr().out
 
 
 def test_a_group_built_by_other_code_is_flagged(tiny_store, tmp_path, capsys):
@@ -37,6 +48,6 @@ def test_a_group_built_by_other_code_is_flagged(tiny_store, tmp_path, capsys):
     meta.write_text(json.dumps(doc))
     assert main(["info", str(store), "--arrays"]) == 0
     out = capsys.readouterr().out
-    assert "stale (built by v0" in out and "attend/feats" in out and "per frame" in out
+    assert "stale (built by v0" in out and "attend/grid_shape" in out and "per frame" in out
     assert main(["info", str(tmp_path / "none.zarr")]) == 2
     assert "no store here" in capsys.readouterr().err
