@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, ZstdCodec
 
 from schemas import SCHEMA_VERSION, SPECS, SchemaError, validate_arrays
 from schemas.specs import RETENTION
@@ -39,14 +39,46 @@ def compressors_for(dtype: str):
     )
 
 
+TRIAL_MIN_BYTES = 1 << 16  # smaller first chunks are too small to tell the codecs apart
+
+
+def compressors_for_data(dtype: str, sample: np.ndarray | None):
+    """Blosc zstd-3 with (bit)shuffle, or plain zstd-3 over the whole chunk, whichever packs the
+    first chunk smaller.
+
+    Blosc compresses in blocks of a few hundred KB, so it cannot see that frame t+1 repeats frame t;
+    zstd over a 16-frame chunk can. On simulator renders (static background) that is 10x smaller
+    frames (64 -> 7 KB/frame on sim_pickupcup); with camera noise bit-shuffled Blosc wins (95 vs
+    115 KB/frame). Both are lossless and decode faster than a frame is read, so the data decides.
+    """
+    default = compressors_for(dtype)
+    if dtype == "str" or sample is None or sample.nbytes < TRIAL_MIN_BYTES:
+        return default
+    import numcodecs
+
+    sample = np.ascontiguousarray(sample)
+    shuffle = numcodecs.Blosc.SHUFFLE if sample.dtype.itemsize > 1 else numcodecs.Blosc.BITSHUFFLE
+    blosc = len(numcodecs.Blosc(cname="zstd", clevel=3, shuffle=shuffle).encode(sample))
+    zstd = len(numcodecs.Zstd(level=3).encode(sample))
+    return ZstdCodec(level=3) if zstd < blosc else default
+
+
 def open_root(path: Path | str, mode: str = "r") -> zarr.Group:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return zarr.open_group(str(path), mode=mode, zarr_format=3)
 
 
-def create_frame_array(root: Path, name: str, n_frames: int, row_shape: tuple[int, ...], chunk_frames: int):
-    """Create (or reopen, when it already has this shape) a frame-chunked array under `root`."""
+def create_frame_array(
+    root: Path,
+    name: str,
+    n_frames: int,
+    row_shape: tuple[int, ...],
+    chunk_frames: int,
+    sample: np.ndarray | None = None,
+):
+    """Create (or reopen, when it already has this shape) a frame-chunked array under `root`;
+    `sample` (the first chunk) picks the codec, see `compressors_for_data`."""
     s = SPECS[name]
     shape = (n_frames, *row_shape)
     chunks = (chunk_frames, *(max(1, d) for d in row_shape))
@@ -60,7 +92,7 @@ def create_frame_array(root: Path, name: str, n_frames: int, row_shape: tuple[in
         shape=shape,
         chunks=chunks,
         dtype=s.dtype,
-        compressors=compressors_for(s.dtype),
+        compressors=compressors_for_data(s.dtype, sample),
         dimension_names=s.dims,
         overwrite=True,
     )

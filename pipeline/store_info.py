@@ -59,7 +59,10 @@ def _codec(arr) -> str:
     comps = getattr(arr, "compressors", ()) or ()
     return (
         ", ".join(
-            type(c).__name__ + (f"({c.cname}, {c.clevel})" if hasattr(c, "cname") else "") for c in comps
+            type(c).__name__
+            + (f"({c.cname}, {c.clevel}, {c.shuffle})" if hasattr(c, "cname") else "")
+            + (f"({c.level})" if hasattr(c, "level") else "")
+            for c in comps
         )
         or "-"
     )

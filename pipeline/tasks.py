@@ -131,7 +131,7 @@ def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
             raise StageError(f"stage {job.stage} returned {value.shape[0]} rows of {name} for {n} frames")
         if job.create:
             arr = create_frame_array(
-                Path(job.out_root), name, job.n_frames, value.shape[1:], job.chunk_frames
+                Path(job.out_root), name, job.n_frames, value.shape[1:], job.chunk_frames, sample=value
             )
         else:
             arr = open_root(job.out_root, "r+")[name]
