@@ -47,8 +47,12 @@ def _features(args: argparse.Namespace) -> int:
     )
     if not args.dry_run and not args.no_report:
         from pipeline.show_masks import default_report_dir, write_report
+        from pipeline.store import Store
 
-        if sum(r.chunks_run for r in report.stages) or not default_report_dir(store).exists():
+        dropped = Store(store).dropped_note("frames/image")
+        if dropped:
+            print(f"contact sheet: not written ({dropped})")
+        elif sum(r.chunks_run for r in report.stages) or not default_report_dir(store).exists():
             print(f"contact sheet: {write_report(store)}")
     return 0
 

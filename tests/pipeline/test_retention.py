@@ -108,3 +108,18 @@ def test_a_failing_run_after_a_restore_keeps_the_outputs_and_wastes_nothing(regi
     again = features("tiny", store, ["ingest.size=16"])
     assert all(r.chunks_run == 0 for r in again.stages), again.table()
     assert not set(on_disk(store)) & BULK
+
+
+def test_features_command_under_outputs_says_why_there_is_no_contact_sheet(registry, tmp_path, capsys):
+    from fixtures_data import FAST_STORE
+
+    from pipeline.cli import main
+
+    store = tmp_path / "s.zarr"
+    sets = [a for s in (*FAST_STORE, "run.retention=outputs") for a in ("--set", s)]
+    assert main(["features", "--dataset", "tiny", "--store", str(store), "--no-progress", *sets]) == 0
+    out = capsys.readouterr().out
+    assert "retention outputs: dropped" in out and "frames/image" in out
+    assert "contact sheet: not written (frames/image was dropped under run.retention=outputs" in out
+    assert main(["show", "masks", "--store", str(store), "--frames", "0", "--out", str(tmp_path / "m")]) == 2
+    assert "run.retention=compact" in capsys.readouterr().err
