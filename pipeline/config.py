@@ -256,5 +256,9 @@ def fingerprint_params(obj: Any) -> dict[str, Any]:
         if not f.metadata.get("fingerprint", True):
             continue
         v = getattr(obj, f.name)
+        if f.metadata.get("file") and v and Path(v).is_file():
+            from pipeline.fingerprints import file_digests
+
+            v = {"path": str(v), "sha256": file_digests([Path(v)])[Path(v)][:20]}
         out[f.name] = fingerprint_params(v) if dataclasses.is_dataclass(v) else v
     return out

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, fingerprint_params, override
+from pipeline.fingerprints import code_identity
 from pipeline.loader import FEATURE_SETS
 from pipeline.registry import all_stages
 from pipeline.runner import is_enabled
@@ -201,6 +202,13 @@ class OnlineFeatures:
                 raise ConfigError(
                     f"store {self.store_path}: stage {s.name} was built by code version "
                     f"{manifest.get('version')}, this code is {s.version}; rebuild the store"
+                )
+            built, now_code = manifest.get("code") or {}, code_identity(s.code_modules)
+            edited = sorted(m for m in now_code if built.get(m) != now_code[m])
+            if edited:
+                raise ConfigError(
+                    f"store {self.store_path}: stage {s.name} was built by other code ({', '.join(edited)} "
+                    "differ); run `soft features` on it first"
                 )
             stored = manifest.get("params")
             now = _jsonable(fingerprint_params(self.config.params(s.name)))

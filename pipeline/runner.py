@@ -22,6 +22,7 @@ import numpy as np
 
 import pipeline
 from pipeline.config import Config, ConfigError, fingerprint_params
+from pipeline.fingerprints import code_identity, import_closure
 from pipeline.lock import StoreLock
 from pipeline.registry import all_stages, downstream_of, producers
 from pipeline.scheduling import check_scheduler, execute_graph
@@ -169,11 +170,16 @@ def plan(
         identity = {
             "stage": s.name,
             "version": s.version,
+            "code": code_identity(s.code_modules),
             "params": fingerprint_params(params),
             "upstream": up_fps,
         }
         if s.name == INGEST:
             identity["source"] = source.describe()
+            # the reader's code defines what ingest stores as much as the stage's does
+            identity["code"].update(
+                code_identity(import_closure([type(source).__module__], "pipeline.sources"))
+            )
             identity["chunk_frames"] = chunk
             identity["n_frames"] = index.n_frames
         fp = digest(identity)
@@ -294,20 +300,32 @@ def _primary_group(stage: Stage) -> str:
 
 
 def _why_stale(published: dict, identity: dict, stage: Stage) -> str:
+    """Every reason the published build differs from this one: version, code, parameter, upstream, source."""
+    reasons = []
     if published.get("version") != identity["version"]:
-        return f"code version {published.get('version')} -> {identity['version']}"
+        reasons.append(f"code version {published.get('version')} -> {identity['version']}")
+    old_code, new_code = published.get("code") or {}, identity.get("code") or {}
+    if not old_code:
+        reasons.append("built before code was fingerprinted")
+    elif old_code != new_code:
+        edited = sorted(m for m in {*old_code, *new_code} if old_code.get(m) != new_code.get(m))
+        reasons.append("code changed: " + ", ".join(edited))
     old, new = published.get("params", {}), json.loads(json.dumps(identity["params"], default=str))
     changed = [f"{stage.name}.{k}: {old.get(k)!r} -> {new[k]!r}" for k in new if old.get(k) != new[k]]
     if changed:
-        return "parameters changed: " + ", ".join(changed)
+        reasons.append("parameters changed: " + ", ".join(changed))
     if published.get("upstream") != identity["upstream"]:  # fingerprints: plain strings
         moved = [
             u for u in identity["upstream"] if published.get("upstream", {}).get(u) != identity["upstream"][u]
         ]
-        return "upstream changed: " + ", ".join(moved)
+        reasons.append("upstream changed: " + ", ".join(moved))
     if "source" in identity and published.get("source") != identity["source"]:
-        return "source changed"
-    return "fingerprint changed"
+        old_src = published.get("source") or {}
+        keys = sorted(
+            k for k in {*old_src, *identity["source"]} if old_src.get(k) != identity["source"].get(k)
+        )
+        reasons.append("source changed: " + ", ".join(keys))
+    return "; ".join(reasons) or "fingerprint changed"
 
 
 def describe_plan(plans: list[StagePlan]) -> str:

@@ -19,14 +19,15 @@ Arrays = Mapping[str, np.ndarray]
 """Arrays keyed by their store name, e.g. ``"attend/keys"``; axis 0 is frames."""
 
 
-def param(default: Any, *, help: str = "", fingerprint: bool = True) -> Any:
+def param(default: Any, *, help: str = "", fingerprint: bool = True, file: bool = False) -> Any:
     """A parameter field with a help text.
 
     ``fingerprint=False`` marks settings that change how a result is computed but
     not what it is (device, batch size, threads): changing them never triggers a
-    recompute.
+    recompute. ``file=True`` marks a path whose file's content, not its name, is
+    what the fingerprint holds (weights): replacing the file recomputes.
     """
-    kw: dict[str, Any] = {"metadata": {"help": help, "fingerprint": fingerprint}}
+    kw: dict[str, Any] = {"metadata": {"help": help, "fingerprint": fingerprint, "file": file}}
     if isinstance(default, (list, dict, set)) or dataclasses.is_dataclass(default):
         kw["default_factory"] = (
             (lambda d=default: d) if not dataclasses.is_dataclass(default) else type(default)
@@ -56,8 +57,12 @@ class Stage:
     writes:   store arrays it produces; each must be declared in `schemas.specs`.
     compute:  ``compute(params, inputs, state) -> {array name: array}``; arrays
               with frames on axis 0, one row per input frame.
-    version:  bump when the code's output changes for the same parameters, so
-              stores built by older code recompute this stage.
+    version:  a manual override: bump it to recompute a stage whose code did
+              not change (the code itself is fingerprinted, see `helpers`).
+    helpers:  modules besides the stage's own whose code defines its result
+              (``"stages.spectral"``); their syntax trees, with the stage
+              module's, are its code identity (pipeline/fingerprints.py). A test
+              checks that every project module a stage imports is declared.
     optional_reads: arrays passed when their producing stage is enabled (e.g.
               CRF masks when refinement is on), absent from `inputs` otherwise.
     optional_writes: arrays a stage may or may not produce (ground truth
@@ -94,7 +99,13 @@ class Stage:
     enabled: Callable[[Any], bool] | None = None
     summary: Callable[[Arrays], str] | None = None
     summary_reads: tuple[str, ...] = ()
+    helpers: tuple[str, ...] = ()
     doc: str = ""
+
+    @property
+    def code_modules(self) -> tuple[str, ...]:
+        """The modules whose code defines this stage's result: its own, then its helpers."""
+        return (self.compute.__module__, *self.helpers)
 
     @property
     def upstream_groups(self) -> set[str]:

@@ -34,7 +34,7 @@ QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv 
 class BackboneParams:
     name: str = param(DEFAULT_BACKBONE, help="backbone name (see pipeline/backbones.py BACKBONES)")
     weights: str | None = param(
-        None, help="local checkpoint (.safetensors or .pth) instead of embedded/hub weights"
+        None, help="local checkpoint (.safetensors or .pth) instead of embedded/hub weights", file=True
     )
     device: str = param("auto", help="auto (cuda when available), cpu, cuda, cuda:1, ...", fingerprint=False)
     input_size: int = param(
@@ -269,5 +269,6 @@ STAGE = Stage(
     optional_writes=("attend/cls_attn", "attend/rollout"),
     compute=compute,
     version="1",
+    helpers=("pipeline.attention", "pipeline.backbones", "pipeline.embedded"),
     doc=__doc__ or "",
 )

@@ -310,6 +310,7 @@ STAGE = Stage(
     reads=("attend/keys",),
     optional_reads=("attend/artifact",),
     writes=("background/score", "background/keep"),
+    helpers=("pipeline.backbones", "pipeline.embedded"),
     compute=compute,
     version="2",
     fit=fit,

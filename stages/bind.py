@@ -267,6 +267,7 @@ STAGE = Stage(
         "bind/assignment",
         "bind/present",
     ),
+    helpers=("stages.describe",),
     compute=compute,
     version="4",
     fit=fit,

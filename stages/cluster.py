@@ -220,6 +220,7 @@ STAGE = Stage(
     reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
     optional_reads=("attend/rollout", "background/keep"),
     writes=("cluster/labels", "cluster/n_objects", "cluster/eigvals"),
+    helpers=("stages.spectral",),
     compute=compute,
     version="2",
     doc="Spectral clustering of rollout-profile affinity over kept patches, k by kNN-graph eigengap.",

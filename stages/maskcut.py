@@ -162,6 +162,7 @@ STAGE = Stage(
     params=MaskCutParams,
     reads=("attend/keys", "attend/grid_shape"),
     writes=("maskcut/labels", "maskcut/n_objects"),
+    helpers=("stages.key_labels", "stages.odin", "stages.cluster", "stages.spectral"),
     compute=compute,
     version="2",
     doc="baseline: CutLER's MaskCut (iterative normalised cut on last-layer keys)",

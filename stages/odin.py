@@ -73,6 +73,7 @@ STAGE = Stage(
     params=OdinParams,
     reads=("attend/keys", "attend/grid_shape"),
     writes=("odin/labels", "odin/n_objects"),
+    helpers=("stages.cluster", "stages.key_labels", "stages.spectral"),
     compute=compute,
     version="2",
     doc="baseline: k-means of last-layer keys (k fixed or by eigengap)",

@@ -17,7 +17,6 @@ sizes, that each episode's video opens and decodes its first frame) so that
 from __future__ import annotations
 
 import functools
-import hashlib
 import io
 import json
 import os
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.fingerprints import folder_files, tree_digest
 from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
 
 GT_SIDECAR = "soft_ground_truth.zarr"
@@ -275,10 +275,6 @@ class LeRobotSource(OpenFilesPerThread):
     # ---- Source protocol
     def describe(self) -> dict:
         root = self._resolve_root()
-        sig = hashlib.sha256((root / "meta" / "info.json").read_bytes())
-        for p in sorted((root / "meta").rglob("*")):
-            if p.is_file() and p.name != "info.json":
-                sig.update(f"{p.relative_to(root)}:{p.stat().st_size};".encode())
         return {
             "kind": self.kind,
             "root": str(root.resolve()),
@@ -288,7 +284,8 @@ class LeRobotSource(OpenFilesPerThread):
             "state_key": self.state_key,
             "episodes": list(self.episodes) if self.episodes is not None else None,
             "on_error": self.on_error,
-            "meta_signature": sig.hexdigest()[:20],
+            # bytes of every file (meta, parquet, videos, GT sidecar), cached by size and mtime
+            "content": tree_digest(folder_files(root), root),
         }
 
     def scan(self) -> SourceIndex:

@@ -27,7 +27,6 @@ the same file stopped, so a full pass stays linear.
 
 from __future__ import annotations
 
-import hashlib
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.fingerprints import tree_digest
 from pipeline.sources.align import align, check_rule, derive_action
 from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
 from pipeline.sources.mcap_decode import (
@@ -315,15 +315,8 @@ class McapSource(OpenFilesPerThread):
 
     # ---- Source protocol
     def describe(self) -> dict:
-        eps = episode_files(self.path)
-        sig = hashlib.sha256()
-        for _, files in eps:
-            for f in _signature_files(files):
-                size = f.stat().st_size
-                sig.update(f"{f.name}:{size};".encode())
-                with open(f, "rb") as fh:
-                    fh.seek(max(size - 4096, 0))
-                    sig.update(fh.read())
+        files = [f for _, ep in episode_files(self.path) for f in _signature_files(ep)]
+        root = self.path if self.path.is_dir() else self.path.parent
         return {
             "kind": self.kind,
             "path": str(self.path.resolve()),
@@ -338,7 +331,7 @@ class McapSource(OpenFilesPerThread):
             "time_base": self.time_base,
             "action_from_state": self.action_from_state,
             "on_error": self.on_error,
-            "files_signature": sig.hexdigest()[:20],
+            "content": tree_digest(files, root),  # bytes of every file, cached by size and mtime
         }
 
     def scan(self) -> SourceIndex:

@@ -26,7 +26,6 @@ naming any other class is refused.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import pickle
 import re
@@ -36,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.fingerprints import folder_files, tree_digest
 from pipeline.sources.base import EpisodeInfo, SourceError, SourceIndex, read_by_episode
 
 LOW_DIM_PICKLE = "low_dim_obs.pkl"
@@ -184,12 +184,7 @@ class RLBenchSource:
         return out
 
     def describe(self) -> dict:
-        sig = hashlib.sha256()
-        for folder in self._folders():
-            for p in sorted(folder.rglob("*")):
-                if p.is_file():
-                    st = p.stat()
-                    sig.update(f"{p.relative_to(self.root)}:{st.st_size}:{st.st_mtime_ns};".encode())
+        files = [p for folder in self._folders() for p in folder_files(folder)]
         return {
             "kind": self.kind,
             "root": str(self.root.resolve()),
@@ -198,7 +193,7 @@ class RLBenchSource:
             "fps": self.fps,
             "mask_background_fraction": self.mask_background_fraction,
             "on_error": self.on_error,
-            "files_signature": sig.hexdigest()[:20],
+            "content": tree_digest(files, self.root),  # bytes of every file, cached by size and mtime
         }
 
     # ---- scan

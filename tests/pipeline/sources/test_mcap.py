@@ -148,7 +148,7 @@ def test_ros2_bag_directory_and_directory_of_episodes(tmp_path):
     np.testing.assert_allclose(full["state"][12 + 3], expected_state(1, 3))
     clone = pickle.loads(pickle.dumps(src))
     np.testing.assert_array_equal(clone.read(10, 14)["image"], full["image"][10:14])
-    assert clone.describe()["files_signature"] == src.describe()["files_signature"]
+    assert clone.describe()["content"] == src.describe()["content"]
 
 
 # ---- bad input -------------------------------------------------------------------------------
