@@ -15,6 +15,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -38,12 +39,29 @@ INGEST = "ingest"
 DEFAULT_RETENTION = "compact"
 
 
+class Status(StrEnum):
+    """What the planner decided for a stage (a str: reports and tests compare with plain names)."""
+
+    FRESH = "fresh"  # published with this fingerprint: skipped
+    NEW = "new"  # not in the store yet
+    STALE = "stale"  # published under another fingerprint: recomputed (`reason` says why)
+    RESUME = "resume"  # an interrupted build of this fingerprint: only its missing chunks run
+    FORCED = "forced"  # --force / --from
+    RESTORE = "restore"  # fresh, but retention dropped arrays a run needs: recomputed, same fingerprint
+    DISABLED = "disabled"  # off in the configuration: its arrays are absent
+    SKIPPED = "skipped"  # not selected by --only
+
+    @property
+    def runs(self) -> bool:
+        return self not in (Status.FRESH, Status.DISABLED, Status.SKIPPED)
+
+
 @dataclass
 class StagePlan:
     stage: Stage
     params: Any
     fingerprint: str
-    status: str  # fresh | new | stale | resume | forced | restore | disabled | skipped
+    status: Status
     reason: str
     n_chunks: int
     todo: list[int] = field(default_factory=list)
@@ -52,7 +70,7 @@ class StagePlan:
 
     @property
     def runs(self) -> bool:
-        return self.status not in ("fresh", "disabled", "skipped")
+        return Status(self.status).runs
 
     @property
     def groups(self) -> list[str]:
@@ -160,13 +178,17 @@ def plan(
     for s in stages:
         params = config.params(s.name)
         if not is_enabled(s, config):
-            plans[s.name] = StagePlan(s, params, "", "disabled", "disabled in the configuration", n_chunks)
+            plans[s.name] = StagePlan(
+                s, params, "", Status.DISABLED, "disabled in the configuration", n_chunks
+            )
             continue
         ups = sorted(producers(s))
         for u in ups:
-            if plans[u].status == "disabled" and any(r.startswith(_groups_prefix(plans[u])) for r in s.reads):
+            if plans[u].status == Status.DISABLED and any(
+                r.startswith(_groups_prefix(plans[u])) for r in s.reads
+            ):
                 raise ConfigError(f"stage {s.name} needs {u}, which is disabled")
-        up_fps = {u: plans[u].fingerprint for u in ups if plans[u].status != "disabled"}
+        up_fps = {u: plans[u].fingerprint for u in ups if plans[u].status != Status.DISABLED}
         identity = {
             "stage": s.name,
             "version": s.version,
@@ -186,19 +208,19 @@ def plan(
         published = store.manifest(_primary_group(s))
         done = store.completed_chunks(s.name, fp)
         if s.name in forced:
-            status, reason, done = "forced", "forced from the command line", set()
+            status, reason, done = Status.FORCED, "forced from the command line", set()
             store_fit_done = False
         elif published and published.get("fingerprint") == fp:
-            plans[s.name] = StagePlan(s, params, fp, "fresh", "up to date", n_chunks, identity=identity)
+            plans[s.name] = StagePlan(s, params, fp, Status.FRESH, "up to date", n_chunks, identity=identity)
             continue
         else:
             store_fit_done = store.fit_done(s.name, fp)
             if done or store_fit_done:
-                status, reason = "resume", f"{len(done)} of {n_chunks} chunks already done"
+                status, reason = Status.RESUME, f"{len(done)} of {n_chunks} chunks already done"
             elif published:
-                status, reason = "stale", _why_stale(published, identity, s)
+                status, reason = Status.STALE, _why_stale(published, identity, s)
             else:
-                status, reason = "new", "not in the store yet"
+                status, reason = Status.NEW, "not in the store yet"
         todo = [i for i in range(n_chunks) if i not in done]
         needs_fit = s.fit is not None and not store_fit_done
         plans[s.name] = StagePlan(s, params, fp, status, reason, n_chunks, todo, needs_fit, identity)
@@ -211,7 +233,9 @@ def plan(
                     f"--only {only}: upstream stage {name} is not up to date ({p.reason}); "
                     f"run without --only, or with --from {name}"
                 )
-            plans[name] = dataclasses.replace(p, status="skipped", reason="not selected (--only)", todo=[])
+            plans[name] = dataclasses.replace(
+                p, status=Status.SKIPPED, reason="not selected (--only)", todo=[]
+            )
     _plan_restores(plans, store, retention or effective_retention(None, store))
     return list(plans.values())
 
@@ -230,15 +254,15 @@ def _plan_restores(plans: dict[str, StagePlan], store: Store, retention: str) ->
     drop = RETENTION[retention]
     missing: dict[str, set[str]] = {}
     for name, p in plans.items():
-        if p.status == "fresh":
+        if p.status == Status.FRESH:
             missing[name] = {a for g in p.groups for a in store.missing_arrays(g)}
 
     def restore(p: StagePlan, why: str) -> None:
-        if p.status != "fresh":
+        if p.status != Status.FRESH:
             return
         s, fp = p.stage, p.fingerprint
         done = store.completed_chunks(s.name, fp)
-        p.status, p.reason = "restore", why
+        p.status, p.reason = Status.RESTORE, why
         p.todo = [i for i in range(p.n_chunks) if i not in done]
         p.needs_fit = s.fit is not None and not store.fit_done(s.name, fp)
 
@@ -270,7 +294,7 @@ def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> lis
     drop = RETENTION[retention]
     if not drop or not store.exists():
         return []
-    live = [p for p in plans if p.status != "disabled"]
+    live = [p for p in plans if p.status != Status.DISABLED]
     current = {
         p.stage.name
         for p in live
@@ -432,7 +456,7 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
             continue
         s = p.stage
         # abandoned builds of other fingerprints go; a forced stage also restarts its own
-        store.discard_building(s.name, keep=None if p.status == "forced" else p.fingerprint)
+        store.discard_building(s.name, keep=None if p.status == Status.FORCED else p.fingerprint)
         out_root = store.building(s.name, p.fingerprint)
         out_root.mkdir(parents=True, exist_ok=True)
         if s.name == INGEST:
@@ -440,7 +464,7 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
         reads = list(s.reads) + [
             r
             for r in s.optional_reads
-            if not r.startswith(SOURCE_PREFIX) and by_name[SPECS[r].stage].status != "disabled"
+            if not r.startswith(SOURCE_PREFIX) and by_name[SPECS[r].stage].status != Status.DISABLED
         ]
         chunk_inputs = tuple((r, location(r)[0]) for r in reads if not r.startswith(SOURCE_PREFIX))
         fit_key = None
