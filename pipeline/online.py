@@ -35,8 +35,8 @@ import numpy as np
 from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, fingerprint_params, override
 from pipeline.fingerprints import code_identity
 from pipeline.loader import FEATURE_SETS
+from pipeline.planner import is_enabled
 from pipeline.registry import all_stages
-from pipeline.runner import is_enabled
 from pipeline.stage import Stage
 from pipeline.store import Store, open_root
 from pipeline.tasks import SOURCE_PREFIX, read_fit_state

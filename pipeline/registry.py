@@ -7,10 +7,9 @@ import importlib
 from graphlib import CycleError, TopologicalSorter
 
 import stages
+from pipeline.planner import downstream, producers_of, writers
 from pipeline.stage import Stage
-from schemas.specs import GROUP_STAGE, SPECS
-
-SOURCE_GROUP = "source"
+from schemas.specs import SPECS
 
 
 @functools.cache
@@ -29,19 +28,13 @@ def all_stages() -> tuple[Stage, ...]:
                         f"stage {s.name!r} writes {name!r}, which schemas/specs.py does not declare"
                     )
             found[s.name] = s
-    graph = {name: producers(s) for name, s in found.items()}
+    by_group = writers(list(found.values()))
+    graph = {name: producers_of(s, by_group) for name, s in found.items()}
     try:
         order = list(TopologicalSorter(graph).static_order())
     except CycleError as e:
         raise RuntimeError(f"stage dependencies form a cycle: {e.args[1]}") from None
     return tuple(found[n] for n in order if n in found)
-
-
-def producers(stage: Stage) -> set[str]:
-    """Names of the stages whose arrays `stage` reads."""
-    return {GROUP_STAGE[g] for g in stage.upstream_groups if g != SOURCE_GROUP and g in GROUP_STAGE} - {
-        stage.name
-    }
 
 
 def stage_by_name(name: str) -> Stage:
@@ -52,9 +45,5 @@ def stage_by_name(name: str) -> Stage:
 
 
 def downstream_of(name: str) -> set[str]:
-    """`name` and every stage that depends on it, directly or not."""
-    out = {name}
-    for s in all_stages():
-        if producers(s) & out:
-            out.add(s.name)
-    return out
+    """`name` and every registered stage that depends on it, directly or not."""
+    return downstream(name, all_stages())

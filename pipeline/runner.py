@@ -1,31 +1,37 @@
-"""The runner: plans which stages and chunks must run, runs them on Dask, publishes results.
+"""The runner: reads the store's state, asks the planner (pipeline/planner.py) what must run,
+runs it on Dask, publishes results and applies the retention policy.
 
-Each stage's fingerprint is a hash of its name, its result-defining parameters,
-its code version and the fingerprints of the stages it reads (the ingest stage:
-the source's description instead). A stage whose published fingerprint matches
-is fresh and skipped; otherwise it is rebuilt in a building folder, chunk by
-chunk, resuming from completion markers, and swapped in when complete.
+A stage that runs is rebuilt in a building folder, chunk by chunk, resuming from
+completion markers, and swapped in when complete.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import pipeline
-from pipeline.config import Config, ConfigError, fingerprint_params
+from pipeline.config import Config, ConfigError
 from pipeline.fingerprints import code_identity, import_closure
 from pipeline.lock import StoreLock
-from pipeline.registry import all_stages, downstream_of, producers
+from pipeline.planner import (
+    DEFAULT_RETENTION,
+    INGEST,
+    PublishedState,
+    StagePlan,
+    Status,
+    describe_plan,
+    group_of,
+    retention_of,
+)
+from pipeline.planner import plan as plan_stages
+from pipeline.registry import all_stages
 from pipeline.scheduling import check_scheduler, execute_graph
 from pipeline.sources.base import Source, SourceIndex
 from pipeline.stage import FitContext, Stage
@@ -34,47 +40,6 @@ from pipeline.tables import aligned
 from pipeline.tasks import SOURCE_PREFIX, ChunkJob, FitJob, run_chunk, run_fit
 from schemas import SCHEMA_VERSION, SPECS
 from schemas.specs import RETENTION
-
-INGEST = "ingest"
-DEFAULT_RETENTION = "compact"
-
-
-class Status(StrEnum):
-    """What the planner decided for a stage (a str: reports and tests compare with plain names)."""
-
-    FRESH = "fresh"  # published with this fingerprint: skipped
-    NEW = "new"  # not in the store yet
-    STALE = "stale"  # published under another fingerprint: recomputed (`reason` says why)
-    RESUME = "resume"  # an interrupted build of this fingerprint: only its missing chunks run
-    FORCED = "forced"  # --force / --from
-    RESTORE = "restore"  # fresh, but retention dropped arrays a run needs: recomputed, same fingerprint
-    DISABLED = "disabled"  # off in the configuration: its arrays are absent
-    SKIPPED = "skipped"  # not selected by --only
-
-    @property
-    def runs(self) -> bool:
-        return self not in (Status.FRESH, Status.DISABLED, Status.SKIPPED)
-
-
-@dataclass
-class StagePlan:
-    stage: Stage
-    params: Any
-    fingerprint: str
-    status: Status
-    reason: str
-    n_chunks: int
-    todo: list[int] = field(default_factory=list)
-    needs_fit: bool = False
-    identity: dict = field(default_factory=dict)  # what the fingerprint hashes
-
-    @property
-    def runs(self) -> bool:
-        return Status(self.status).runs
-
-    @property
-    def groups(self) -> list[str]:
-        return sorted({SPECS[n].group for n in self.stage.writes + self.stage.optional_writes})
 
 
 @dataclass
@@ -126,17 +91,6 @@ class RunReport:
         return "\n".join(lines)
 
 
-def digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def is_enabled(stage: Stage, config: Config) -> bool:
-    params = config.params(stage.name)
-    if getattr(params, "enabled", True) is False:
-        return False
-    return stage.enabled(config) if stage.enabled else True
-
-
 def fit_context(index: SourceIndex) -> FitContext:
     start, stop = index.episode_bounds()
     return FitContext(
@@ -145,6 +99,43 @@ def fit_context(index: SourceIndex) -> FitContext:
         episode_to=stop,
         n_frames=index.n_frames,
     )
+
+
+def published_state(store: Store, stages: tuple[Stage, ...]) -> PublishedState:
+    """The planner's view of `store`: manifests, unfinished builds, dropped arrays, retention."""
+    groups = sorted({group_of(a) for s in stages for a in s.writes + s.optional_writes})
+    chunks, fits = {}, set()
+    base = store.work / "building"
+    for d in sorted(base.iterdir()) if base.is_dir() else ():
+        stage, _, prefix = d.name.rpartition("-")
+        marks = d / "chunks"
+        if not stage or not marks.is_dir():
+            continue
+        chunks[(stage, prefix)] = frozenset(int(m.name) for m in marks.iterdir() if m.name.isdigit())
+        if (marks / "fit").exists():
+            fits.add((stage, prefix))
+    manifests = {g: m for g in groups if (m := store.manifest(g))}
+    return PublishedState(
+        manifests=manifests,
+        chunks=chunks,
+        fits=frozenset(fits),
+        missing={g: frozenset(store.missing_arrays(g)) for g in manifests},
+        retention=store.attrs().get("retention"),
+    )
+
+
+def source_identity(source: Source) -> dict[str, Any]:
+    """What ingest's fingerprint holds of the source: its description (file contents included) and
+    the code of its reader."""
+    return {
+        "source": source.describe(),
+        "code": code_identity(import_closure([type(source).__module__], "pipeline.sources")),
+    }
+
+
+def effective_retention(asked: str | None, store: Store) -> str:
+    """`run.retention` when given, else what the store was last built with, else "compact"."""
+    return retention_of(asked, PublishedState(retention=store.attrs().get("retention")))
 
 
 def plan(
@@ -158,132 +149,19 @@ def plan(
     force: bool = False,
     retention: str | None = None,
 ) -> list[StagePlan]:
-    """Decide, per stage, whether it is fresh, resumes, or (re)computes, and why.
-
-    `retention` (default: the store's, see `effective_retention`) decides which dropped arrays come back.
-    """
+    """The planner (pipeline/planner.py) over the registered stages and this store's state."""
     stages = all_stages()
-    names = [s.name for s in stages]
-    for flag, value in (("--only", only), ("--from", from_stage)):
-        if value is not None and value not in names:
-            raise ConfigError(f"{flag} {value!r}: no such stage; stages: {', '.join(names)}")
-    forced: set[str] = set()
-    if from_stage:
-        forced |= downstream_of(from_stage)
-    if force:
-        forced |= {only} if only else set(names)
-    chunk = config.run.chunk_frames
-    n_chunks = -(-index.n_frames // chunk)
-    plans: dict[str, StagePlan] = {}
-    for s in stages:
-        params = config.params(s.name)
-        if not is_enabled(s, config):
-            plans[s.name] = StagePlan(
-                s, params, "", Status.DISABLED, "disabled in the configuration", n_chunks
-            )
-            continue
-        ups = sorted(producers(s))
-        for u in ups:
-            if plans[u].status == Status.DISABLED and any(
-                r.startswith(_groups_prefix(plans[u])) for r in s.reads
-            ):
-                raise ConfigError(f"stage {s.name} needs {u}, which is disabled")
-        up_fps = {u: plans[u].fingerprint for u in ups if plans[u].status != Status.DISABLED}
-        identity = {
-            "stage": s.name,
-            "version": s.version,
-            "code": code_identity(s.code_modules),
-            "params": fingerprint_params(params),
-            "upstream": up_fps,
-        }
-        if s.name == INGEST:
-            identity["source"] = source.describe()
-            # the reader's code defines what ingest stores as much as the stage's does
-            identity["code"].update(
-                code_identity(import_closure([type(source).__module__], "pipeline.sources"))
-            )
-            identity["chunk_frames"] = chunk
-            identity["n_frames"] = index.n_frames
-        fp = digest(identity)
-        published = store.manifest(_primary_group(s))
-        done = store.completed_chunks(s.name, fp)
-        if s.name in forced:
-            status, reason, done = Status.FORCED, "forced from the command line", set()
-            store_fit_done = False
-        elif published and published.get("fingerprint") == fp:
-            plans[s.name] = StagePlan(s, params, fp, Status.FRESH, "up to date", n_chunks, identity=identity)
-            continue
-        else:
-            store_fit_done = store.fit_done(s.name, fp)
-            if done or store_fit_done:
-                status, reason = Status.RESUME, f"{len(done)} of {n_chunks} chunks already done"
-            elif published:
-                status, reason = Status.STALE, _why_stale(published, identity, s)
-            else:
-                status, reason = Status.NEW, "not in the store yet"
-        todo = [i for i in range(n_chunks) if i not in done]
-        needs_fit = s.fit is not None and not store_fit_done
-        plans[s.name] = StagePlan(s, params, fp, status, reason, n_chunks, todo, needs_fit, identity)
-    if only:
-        for name, p in plans.items():
-            if name == only or not p.runs:
-                continue
-            if only in downstream_of(name):
-                raise ConfigError(
-                    f"--only {only}: upstream stage {name} is not up to date ({p.reason}); "
-                    f"run without --only, or with --from {name}"
-                )
-            plans[name] = dataclasses.replace(
-                p, status=Status.SKIPPED, reason="not selected (--only)", todo=[]
-            )
-    _plan_restores(plans, store, retention or effective_retention(None, store))
-    return list(plans.values())
-
-
-def effective_retention(asked: str | None, store: Store) -> str:
-    """`run.retention` when given, else what the store was last built with, else "compact"."""
-    return asked or store.attrs().get("retention") or DEFAULT_RETENTION
-
-
-def _plan_restores(plans: dict[str, StagePlan], store: Store, retention: str) -> None:
-    """Recompute fresh stages whose dropped arrays a running stage reads, or the retention now keeps.
-
-    Walks downstream to upstream, so a restored stage's own inputs are restored in turn (frames for
-    attend). A restore recomputes under the same fingerprint: what it publishes is what was dropped.
-    """
-    drop = RETENTION[retention]
-    missing: dict[str, set[str]] = {}
-    for name, p in plans.items():
-        if p.status == Status.FRESH:
-            missing[name] = {a for g in p.groups for a in store.missing_arrays(g)}
-
-    def restore(p: StagePlan, why: str) -> None:
-        if p.status != Status.FRESH:
-            return
-        s, fp = p.stage, p.fingerprint
-        done = store.completed_chunks(s.name, fp)
-        p.status, p.reason = Status.RESTORE, why
-        p.todo = [i for i in range(p.n_chunks) if i not in done]
-        p.needs_fit = s.fit is not None and not store.fit_done(s.name, fp)
-
-    for name in reversed(list(plans)):
-        p = plans[name]
-        kept = sorted(missing.get(name, set()) - drop)
-        if kept:
-            restore(p, f"dropped arrays kept under retention {retention}: {', '.join(kept)}")
-        if not p.runs:
-            continue
-        s = p.stage
-        needed = set(s.reads) | set(s.optional_reads) | (set(s.fit_reads) if p.needs_fit else set())
-        by_owner: dict[str, list[str]] = {}
-        for r in sorted(needed):
-            if r.startswith(SOURCE_PREFIX):
-                continue
-            owner = SPECS[r].stage
-            if owner != name and r in missing.get(owner, ()):
-                by_owner.setdefault(owner, []).append(r)
-        for owner, arrays in by_owner.items():
-            restore(plans[owner], f"{', '.join(arrays)} dropped by retention, needed by {name}")
+    return plan_stages(
+        stages,
+        config,
+        published_state(store, stages),
+        source_identity(source),
+        index.n_frames,
+        only=only,
+        from_stage=from_stage,
+        force=force,
+        retention=retention,
+    )
 
 
 def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> list[tuple[str, int]]:
@@ -298,67 +176,19 @@ def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> lis
     current = {
         p.stage.name
         for p in live
-        if (store.manifest(_primary_group(p.stage)) or {}).get("fingerprint") == p.fingerprint
+        if (store.manifest(group_of(p.stage.writes[0])) or {}).get("fingerprint") == p.fingerprint
     }
+    owner = {a: p.stage.name for p in live for a in p.stage.writes + p.stage.optional_writes}
     published = store.published_arrays()
     dropped = []
     for p in live:
         if p.stage.name not in current:
             continue
-        names = []
-        for a in sorted(n for n in published if n in drop and SPECS[n].stage == p.stage.name):
+        for a in sorted(n for n in published if n in drop and owner.get(n) == p.stage.name):
             readers = [q for q in live if a in (*q.stage.reads, *q.stage.optional_reads, *q.stage.fit_reads)]
             if all(q.stage.name in current for q in readers):
-                names.append(a)
-        for a in names:
-            dropped.append((a, store.drop_arrays([a], retention)))
+                dropped.append((a, store.drop_arrays([a], retention)))
     return dropped
-
-
-def _groups_prefix(p: StagePlan) -> tuple[str, ...]:
-    return tuple(g + "/" for g in p.groups)
-
-
-def _primary_group(stage: Stage) -> str:
-    return SPECS[stage.writes[0]].group
-
-
-def _why_stale(published: dict, identity: dict, stage: Stage) -> str:
-    """Every reason the published build differs from this one: version, code, parameter, upstream, source."""
-    reasons = []
-    if published.get("version") != identity["version"]:
-        reasons.append(f"code version {published.get('version')} -> {identity['version']}")
-    old_code, new_code = published.get("code") or {}, identity.get("code") or {}
-    if not old_code:
-        reasons.append("built before code was fingerprinted")
-    elif old_code != new_code:
-        edited = sorted(m for m in {*old_code, *new_code} if old_code.get(m) != new_code.get(m))
-        reasons.append("code changed: " + ", ".join(edited))
-    old, new = published.get("params", {}), json.loads(json.dumps(identity["params"], default=str))
-    changed = [f"{stage.name}.{k}: {old.get(k)!r} -> {new[k]!r}" for k in new if old.get(k) != new[k]]
-    if changed:
-        reasons.append("parameters changed: " + ", ".join(changed))
-    if published.get("upstream") != identity["upstream"]:  # fingerprints: plain strings
-        moved = [
-            u for u in identity["upstream"] if published.get("upstream", {}).get(u) != identity["upstream"][u]
-        ]
-        reasons.append("upstream changed: " + ", ".join(moved))
-    if "source" in identity and published.get("source") != identity["source"]:
-        old_src = published.get("source") or {}
-        keys = sorted(
-            k for k in {*old_src, *identity["source"]} if old_src.get(k) != identity["source"].get(k)
-        )
-        reasons.append("source changed: " + ", ".join(keys))
-    return "; ".join(reasons) or "fingerprint changed"
-
-
-def describe_plan(plans: list[StagePlan]) -> str:
-    lines = []
-    for p in plans:
-        extra = ", fit first" if p.needs_fit and p.runs else ""
-        count = f"{len(p.todo)} of {p.n_chunks} chunks{extra}" if p.runs else "nothing to run"
-        lines.append(f"{p.stage.name:<12} {p.status:<9} {count:<24} {p.reason}")
-    return "\n".join(lines)
 
 
 def run(
@@ -547,7 +377,7 @@ def _summary(store: Store, p: StagePlan) -> str:
 
 
 def _published_state(store: Store, p: StagePlan) -> dict[str, Any]:
-    manifest = store.manifest(_primary_group(p.stage)) or {}
+    manifest = store.manifest(group_of(p.stage.writes[0])) or {}
     fp = manifest.get("fingerprint")
     return {"fingerprint": fp, "current": bool(fp) and fp == p.fingerprint, "status": p.status}
 
