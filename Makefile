@@ -13,7 +13,7 @@ export PYTHONUNBUFFERED := 1
 PYTHON312 := $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/local/bin/python3.12 /usr/bin/python3.12; do \
 	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' >/dev/null 2>&1 && { echo $$p; break; }; done)
 
-.PHONY: install features data test lint format bench bench-ingest bench-data export eval-seg eval-probe eval-bc clean-stores
+.PHONY: install features data test test-fast lint format bench bench-ingest bench-data export eval-seg eval-probe eval-bc clean-stores
 
 install: $(STAMP)
 
@@ -49,8 +49,17 @@ eval-probe: $(STAMP)
 eval-bc: $(STAMP)
 	$(VENV)/bin/soft eval-bc --dataset $(DATASET) $(ARGS)
 
+# Lint first, then the fast unit tier, then the integration tier (real stores, embedded backbone,
+# MuJoCo renders). `make test ARGS="-k runner"` narrows both tiers; exit 5 = "none selected" is fine.
 test: $(STAMP)
-	$(VENV)/bin/pytest -q $(ARGS)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/pytest -q -m "not integration" $(ARGS) || [ $$? -eq 5 ]
+	$(VENV)/bin/pytest -q -m integration $(ARGS) || [ $$? -eq 5 ]
+
+# The unit tier alone: under a minute.
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest -q -m "not integration" $(ARGS) || [ $$? -eq 5 ]
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

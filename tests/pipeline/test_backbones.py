@@ -15,6 +15,8 @@ from pipeline.backbones import (
     read_state_dict,
 )
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 
 @pytest.mark.parametrize("name", list(BACKBONES))
 def test_entry_matches_timm_architecture(name: str) -> None:

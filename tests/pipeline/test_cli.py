@@ -1,6 +1,10 @@
 from __future__ import annotations
 
+import pytest
+
 from pipeline.cli import main
+
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
 
 
 def test_unknown_dataset_exits_2_listing_known(registry, capsys):

@@ -9,6 +9,8 @@ import pytest
 
 from pipeline.eval_probe import STATE_ONLY, held_out_error, held_out_r2, object_centroids, probe_store
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 
 def test_object_centroids_by_hand():
     masks = np.zeros((2, 10, 10), np.uint8)

@@ -13,6 +13,8 @@ from pipeline.cli import main
 from pipeline.export_lerobot import export_lerobot, feature_key
 from pipeline.loader import FeatureStore, LoaderError
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 
 def build(reg, name: str, body: str, store):
     (reg / f"{name}.toml").write_text(body)

@@ -14,6 +14,8 @@ import pipeline.runner as runner
 from pipeline.fingerprints import file_digests, import_closure, project_imports, source_digest
 from pipeline.registry import all_stages, downstream_of
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 CONTRACT = {"pipeline.stage", "pipeline.config"}  # the stage API and its errors: no result is computed there
 
 

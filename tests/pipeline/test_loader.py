@@ -19,6 +19,8 @@ from fixtures_data import build_store, expected_action, expected_state
 from pipeline.loader import FeatureStore, LoaderError, StoreBusyError, StoreChangedError
 from pipeline.lock import StoreLock
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 features = build_store
 
 

@@ -12,6 +12,8 @@ from pipeline.loader import FeatureStore, LoaderError
 from pipeline.store import Store
 from schemas.specs import BULK, INTERMEDIATE, SPECS
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 features = build_store
 
 

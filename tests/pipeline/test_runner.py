@@ -17,6 +17,8 @@ from pipeline.runner import run
 from pipeline.store import Store
 from schemas import SchemaError
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 FAST = list(FAST_STORE)
 features = build_store
 

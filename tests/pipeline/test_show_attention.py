@@ -10,6 +10,8 @@ from pipeline.cli import main
 from pipeline.show_attention import pca_rgb, render_attention_png
 from pipeline.store import create_frame_array
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 
 def arrays(seed: int = 0, gh: int = 4, gw: int = 5, heads: int = 3):
     rng = np.random.default_rng(seed)

@@ -19,6 +19,8 @@ from pipeline.show_masks import (
     write_report,
 )
 
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
 SIZE = 56
 
 

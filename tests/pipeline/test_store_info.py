@@ -5,10 +5,13 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+import pytest
 
 from pipeline.cli import main
 from pipeline.store import Store
 from pipeline.store_info import store_info
+
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
 
 
 def _disk(path) -> int:
