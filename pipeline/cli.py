@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 DEFAULT_DATASET = "mw_hammer"
-DEFAULT_STORE_DIR = Path("data/stores")
 # Modules exposing add_parser(subparsers) for further commands.
 COMMAND_MODULES: list[str] = [
     "pipeline.cli_inspect",
@@ -21,15 +20,12 @@ COMMAND_MODULES: list[str] = [
 ]
 
 
-def default_store(dataset: str) -> Path:
-    return DEFAULT_STORE_DIR / f"{dataset}.zarr"
-
-
 def _features(args: argparse.Namespace) -> int:
     from pipeline.config import build_config
     from pipeline.dataset_source import open_source
     from pipeline.registry import all_stages
     from pipeline.runner import run
+    from pipeline.store import default_store
 
     config = build_config(args.dataset, list(all_stages()), args.set)
     source = open_source(config.dataset, on_error=args.on_error, progress=not args.no_progress)

@@ -25,10 +25,9 @@ def up_to_date_store(
     """
     import dataclasses
 
-    from pipeline.cli import default_store
     from pipeline.dataset_source import open_source
     from pipeline.runner import effective_retention, run
-    from pipeline.store import Store
+    from pipeline.store import Store, default_store
     from schemas.specs import RETENTION
 
     path = Path(store) if store else default_store(config.dataset.name)

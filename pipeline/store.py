@@ -29,6 +29,12 @@ from schemas import SCHEMA_VERSION, SPECS, SchemaError, validate_arrays
 from schemas.specs import RETENTION
 
 MANIFEST_ATTR = "soft_manifest"
+DEFAULT_STORE_DIR = Path("data/stores")
+
+
+def default_store(dataset: str) -> Path:
+    """Where `soft features --dataset NAME` writes without --store."""
+    return DEFAULT_STORE_DIR / f"{dataset}.zarr"
 
 
 def compressors_for(dtype: str):
