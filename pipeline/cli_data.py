@@ -11,13 +11,11 @@ from pathlib import Path
 
 
 def _parse_sets(items: list[str]) -> dict[str, str]:
-    from pipeline.builtin import BuiltinError
+    from pipeline.config import split_override
 
     out = {}
     for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise BuiltinError(f"--set {item!r}: expected KEY=VALUE, e.g. --set episodes=5")
+        key, value = split_override(item, "episodes=5")
         out[key.removeprefix("options.").removeprefix("dataset.options.")] = value
     return out
 

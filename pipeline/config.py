@@ -117,16 +117,21 @@ class Config:
         }
 
 
+def split_override(item: str, example: str = "cluster.k_max=6") -> tuple[str, str]:
+    """The one KEY=VALUE parser of `--set` and online overrides: (stripped key, value)."""
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set expects KEY=VALUE, e.g. {example}; got {item!r}")
+    return key.strip(), value
+
+
 def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -> Config:
     """Resolve a dataset name and `--set key=value` overrides into a Config."""
     entry = load_dataset(dataset)
     params = {s.name: s.params() for s in stages}
     run = RunParams()
     for item in overrides:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set expects KEY=VALUE, got {item!r}")
-        key = key.strip()
+        key, value = split_override(item)
         head, _, rest = key.partition(".")
         if head in ALIASES:
             key = ALIASES[head] + ("." + rest if rest else "")

@@ -32,7 +32,15 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.config import Config, ConfigError, DatasetEntry, RunParams, fingerprint_params, override
+from pipeline.config import (
+    Config,
+    ConfigError,
+    DatasetEntry,
+    RunParams,
+    fingerprint_params,
+    override,
+    split_override,
+)
 from pipeline.fingerprints import code_identity
 from pipeline.loader import FEATURE_SETS
 from pipeline.planner import is_enabled
@@ -110,9 +118,9 @@ def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
     """
     params = dict(config.stage_params)
     for item in overrides:
-        key, sep, value = item.partition("=")
-        head, _, rest = key.strip().partition(".")
-        if not sep or head not in params or not rest:
+        key, value = split_override(item, "attend.threads=2")
+        head, _, rest = key.partition(".")
+        if head not in params or not rest:
             raise ConfigError(f"online override {item!r}: expected STAGE.KEY=VALUE, e.g. attend.threads=2")
         new = override(params[head], head, rest, value)
         if fingerprint_params(new) != fingerprint_params(params[head]):
