@@ -38,8 +38,9 @@ import torch
 
 from pipeline.config import build_config
 from pipeline.dataset_source import open_source
+from pipeline.planner import is_enabled
 from pipeline.registry import all_stages
-from pipeline.runner import RunReport, is_enabled, run
+from pipeline.runner import RunReport, run
 from pipeline.show_masks import write_report
 from pipeline.sources.base import EpisodeInfo, SourceIndex
 from pipeline.tasks import SOURCE_PREFIX, read_fit_state, read_inputs
