@@ -160,7 +160,8 @@ def main() -> None:
     )
     args = ap.parse_args()
 
-    sets = [f"ingest.size={args.size}", *args.set]
+    # retention all: the per-stage timing below re-reads every intermediate from the store
+    sets = [f"ingest.size={args.size}", "run.retention=all", *args.set]
     config = build_config(args.dataset, list(all_stages()), sets)
     # after the stages are imported: threadpoolctl caps only the BLAS/OpenMP libraries already loaded
     from threadpoolctl import threadpool_limits
