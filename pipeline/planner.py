@@ -199,11 +199,16 @@ def plan(
         manifest = published.manifests.get(group_of(s.writes[0]))
         done = published.done(s.name, fp)
         fit_done = published.fit_done(s.name, fp)
+        behind = _groups_behind(manifest, fp, published)
         if s.name in forced:
             status, reason, done, fit_done = Status.FORCED, "forced from the command line", set(), False
-        elif manifest and manifest.get("fingerprint") == fp:
+        elif manifest and manifest.get("fingerprint") == fp and not behind:
             plans[s.name] = StagePlan(s, params, fp, Status.FRESH, "up to date", n_chunks, identity=identity)
             continue
+        elif behind and len(done) == n_chunks:
+            status, reason = Status.RESUME, f"publish interrupted: {', '.join(behind)} not swapped in yet"
+        elif behind:
+            status, reason = Status.STALE, f"partly published: {', '.join(behind)} hold another build"
         elif done or fit_done:
             status, reason = Status.RESUME, f"{len(done)} of {n_chunks} chunks already done"
         elif manifest:
@@ -227,6 +232,14 @@ def plan(
             )
     _plan_restores(plans, published, retention_of(retention, published))
     return list(plans.values())
+
+
+def _groups_behind(manifest: dict | None, fingerprint: str, published: PublishedState) -> list[str]:
+    """Groups of a stage published with `fingerprint` that do not carry it (a publish cut short)."""
+    if not manifest or manifest.get("fingerprint") != fingerprint:
+        return []
+    groups = sorted({group_of(a) for a in manifest.get("arrays", ())})
+    return [g for g in groups if (published.manifests.get(g) or {}).get("fingerprint") != fingerprint]
 
 
 def _plan_restores(plans: dict[str, StagePlan], published: PublishedState, retention: str) -> None:

@@ -401,7 +401,10 @@ def _publish(
             "chunks": p.n_chunks,
             "completed_at": time.strftime("%Y-%m-%dT%H:%M:%S"),
         }
-        store.publish(p.stage.name, p.fingerprint, p.groups, manifest)
+        # the group freshness is read from goes last: a publish cut short never looks complete
+        primary = group_of(p.stage.writes[0])
+        groups = sorted(p.groups, key=lambda g: g == primary)
+        store.publish(p.stage.name, p.fingerprint, groups, manifest)
     if not store.exists():
         return  # nothing finished on a new store: leave no empty store behind
     backbone = getattr(getattr(config.stage_params.get("attend"), "backbone", None), "name", None)

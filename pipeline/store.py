@@ -196,21 +196,33 @@ class Store:
                 shutil.rmtree(d, ignore_errors=True)
 
     def publish(self, stage: str, fingerprint: str, groups: Iterable[str], manifest: dict[str, Any]) -> None:
-        """Swap a finished build in for the stage's published groups."""
+        """Swap a finished build in for the stage's published groups.
+
+        Every group gets the stage's manifest (with the full list of arrays it wrote) before the first
+        one moves. A publish cut short (a kill between two groups' renames) leaves the rest in the
+        building folder with that manifest; the planner sees the groups' fingerprints disagree and
+        the next run finishes the publish (pipeline/planner.py, "publish interrupted").
+        """
         src = self.building(stage, fingerprint)
         trash = self.work / "trash" / f"{stage}-{time.time_ns()}"
         trash.mkdir(parents=True, exist_ok=True)
         if not self.exists():
             open_root(self.path, "a")
         built = [g for g in groups if (src / g).exists()]
-        # what the stage wrote: retention may drop some later, and the planner tells dropped from never-made
-        manifest = {
-            **manifest,
-            "arrays": sorted(f"{g}/{a}" for g in built for a, _ in open_root(src / g).arrays()),
-        }
+        prior = [dict(open_root(src / g).attrs).get(MANIFEST_ATTR) or {} for g in built]
+        if prior and all(
+            m.get("fingerprint") == manifest.get("fingerprint") and "arrays" in m for m in prior
+        ):
+            manifest = prior[0]  # finishing an interrupted publish: keep the manifest it started with
+        else:
+            # what the stage wrote: retention may drop some later, and the planner tells dropped from never-made
+            manifest = {
+                **json.loads(json.dumps(manifest, default=str)),
+                "arrays": sorted(f"{g}/{a}" for g in built for a, _ in open_root(src / g).arrays()),
+            }
+            for g in built:
+                open_root(src / g, "a").attrs[MANIFEST_ATTR] = manifest
         for g in built:
-            g_attrs = open_root(src / g, "a").attrs
-            g_attrs[MANIFEST_ATTR] = json.loads(json.dumps(manifest, default=str))
             if (self.path / g).exists():
                 os.replace(self.path / g, trash / g)
             os.replace(src / g, self.path / g)

@@ -154,3 +154,21 @@ def test_fingerprints_are_stable_values():
     assert [p.fingerprint for p in a] == [p.fingerprint for p in b]
     assert len({p.fingerprint for p in a}) == len(a)
     assert np.all([len(p.fingerprint) == 64 for p in a])
+
+
+def test_a_publish_cut_between_groups_is_finished_not_trusted():
+    stages = toy_stages()
+    stages[1] = dataclasses.replace(stages[1], writes=("attend/keys", "a/small"))  # freshness: attend/
+    first = plan(stages, config(), PublishedState(), SOURCE, N_FRAMES)
+    new = by_name(plan(stages, config(a=Toy(x=2)), PublishedState(), SOURCE, N_FRAMES))["a"]
+    arrays = ["a/small", "attend/keys"]
+    manifests = dict(published_from(first).manifests)
+    manifests["attend"] = {**new.identity, "fingerprint": new.fingerprint, "arrays": arrays}  # swapped in
+    manifests["a"] = {**manifests["a"], "arrays": arrays}  # the cut came before a/ moved
+    done = {PublishedState.key("a", new.fingerprint): frozenset({0, 1, 2})}
+    p = by_name(plan(stages, config(a=Toy(x=2)), PublishedState(manifests, done), SOURCE, N_FRAMES))["a"]
+    assert (
+        p.status == Status.RESUME and p.todo == [] and p.reason == "publish interrupted: a not swapped in yet"
+    )
+    p = by_name(plan(stages, config(a=Toy(x=2)), PublishedState(manifests), SOURCE, N_FRAMES))["a"]
+    assert p.status == Status.STALE and p.reason == "partly published: a hold another build"
