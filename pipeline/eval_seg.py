@@ -43,13 +43,9 @@ from pipeline.config import ConfigError
 from pipeline.eval_common import dataset_gt_names, up_to_date_store
 from pipeline.metrics import frame_scores, object_ious, upsample_labels
 from pipeline.tables import aligned
+from schemas.specs import GROUND_TRUTH, SEGMENTATIONS
 
-METHODS: tuple[tuple[str, str], ...] = (
-    ("SOFT", "refine/masks"),
-    ("SOFT-patch", "cluster/labels"),
-    ("ODIN", "odin/labels"),
-    ("MaskCut", "maskcut/labels"),
-)
+METHODS: tuple[tuple[str, str], ...] = tuple(SEGMENTATIONS.items())
 # Baselines also scored after SOFT's CRF: (row name, patch-label array).
 CRF_BASELINES: tuple[tuple[str, str], ...] = (
     ("ODIN + CRF", "odin/labels"),
@@ -59,7 +55,7 @@ SEGMENTATION_FITS = ("background",)  # fitted stages whose reference frames are 
 PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
 METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc")
 METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC"}
-GT = "ground_truth/masks"
+GT = GROUND_TRUTH
 DEFAULT_FRAMES = 320
 EVAL_DIR = Path("data/eval")
 

@@ -47,14 +47,8 @@ from pipeline.config import ConfigError
 from pipeline.lock import LockError, _holder_alive
 from pipeline.store import Store, open_root
 from schemas import SPECS
+from schemas.specs import FEATURE_SETS
 
-FEATURE_SETS: dict[str, str] = {
-    "soft": "bind/vector",
-    "soft_geom": "bind/vector_geom",
-    "soft_where": "bind/geometry",
-    "flat_cls": "flat_cls/vector",
-    "flat_pool": "flat_pool/vector",
-}
 ACTION, STATE = "frames/action", "frames/state"
 EPISODE_ARRAYS = ("episodes/index", "episodes/from", "episodes/to", "episodes/task")
 

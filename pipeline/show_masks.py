@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from schemas.specs import GROUND_TRUTH, SEGMENTATIONS
+
 HEADER = 18  # pixels of caption above each panel
 GAP = 4  # pixels between panels
 ALPHA = 0.55  # label colour weight over the frame
@@ -38,13 +40,7 @@ PALETTE = np.array(
     dtype=np.float32,
 )  # fmt: skip
 # (store array, panel caption); patch-grid arrays are upsampled to the frame
-LABEL_PANELS = (
-    ("cluster/labels", "SOFT patches"),
-    ("refine/masks", "SOFT CRF"),
-    ("odin/labels", "odin"),
-    ("maskcut/labels", "maskcut"),
-    ("ground_truth/masks", "ground truth"),
-)
+LABEL_PANELS = (*((name, method) for method, name in SEGMENTATIONS.items()), (GROUND_TRUTH, "ground truth"))
 
 
 @dataclass

@@ -176,3 +176,22 @@ def spec(name: str) -> ArraySpec:
         return SPECS[name]
     except KeyError:
         raise KeyError(f"no array spec {name!r}; known: {', '.join(sorted(SPECS))}") from None
+
+
+# --- roles: the arrays consumers read, declared once --------------------------------------------------
+# feature set name -> per-frame vector (loader, online features, LeRobot export, eval-bc, eval-probe)
+FEATURE_SETS: dict[str, str] = {
+    "soft": "bind/vector",
+    "soft_geom": "bind/vector_geom",
+    "soft_where": "bind/geometry",
+    "flat_cls": "flat_cls/vector",
+    "flat_pool": "flat_pool/vector",
+}
+# segmentation method -> its label array (eval-seg rows, `soft show masks` panels), in display order
+SEGMENTATIONS: dict[str, str] = {
+    "SOFT": "refine/masks",
+    "SOFT-patch": "cluster/labels",
+    "ODIN": "odin/labels",
+    "MaskCut": "maskcut/labels",
+}
+GROUND_TRUTH = "ground_truth/masks"
