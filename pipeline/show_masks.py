@@ -125,10 +125,17 @@ class StoreFrames:
             raise ConfigError(f"store {self.path} has no frames/image: {why}")
         self.n_frames = int(self.root["frames/image"].shape[0])
         self.attrs = dict(self.root.attrs)
+        runs = self.attrs.get("stages")  # the last run's verdict per stage; absent in very old stores
+        self.current = None if runs is None else {n for n, st in runs.items() if st and st.get("current")}
 
     def has(self, name: str) -> bool:
+        """Present, and written by a stage the last run left current (not a stale or disabled one's)."""
+        from schemas import SPECS
+
         group, arr = name.split("/")
-        return group in self.root and arr in self.root[group]
+        if group not in self.root or arr not in self.root[group]:
+            return False
+        return self.current is None or name not in SPECS or SPECS[name].stage in self.current
 
     def check_frames(self, frames: list[int]) -> None:
         from pipeline.config import ConfigError

@@ -12,6 +12,7 @@ from pipeline.config import ConfigError
 from pipeline.show_masks import (
     GAP,
     HEADER,
+    LABEL_PANELS,
     StoreFrames,
     parse_frames,
     pick_frames,
@@ -30,9 +31,9 @@ def store(tiny_store):
 
 
 def label_arrays(store) -> list[str]:
+    """The label panels' arrays present in `store`, in panel order."""
     g = zarr.open_group(str(store), mode="r")
-    names = ["cluster/labels", "refine/masks", "odin/labels", "maskcut/labels", "ground_truth/masks"]
-    return [n for n in names if n.split("/")[0] in g and n.split("/")[1] in g[n.split("/")[0]]]
+    return [n for n, _ in LABEL_PANELS if n.split("/")[0] in g and n.split("/")[1] in g[n.split("/")[0]]]
 
 
 def test_png_has_one_panel_per_stage_output_and_the_frame_first(store, tmp_path):
@@ -83,6 +84,21 @@ def test_cli_show_masks_and_bad_frames(store, tmp_path, capsys):
     assert "outside store" in capsys.readouterr().err
     assert main(["show", "masks", "--store", str(tmp_path / "none.zarr"), "--frames", "0"]) == 2
     assert "no feature store" in capsys.readouterr().err
+
+
+def test_a_disabled_stage_left_on_disk_gets_no_panel(registry, tmp_path):
+    from fixtures_data import build_store
+
+    store = tmp_path / "s.zarr"
+    build_store("tiny", store)
+    assert StoreFrames(store).has("odin/labels")
+    build_store("tiny", store, ["odin.enabled=false"])
+    assert (store / "odin").exists()  # the old group stays: the stage is only off
+    frames = StoreFrames(store)
+    assert not frames.has("odin/labels") and frames.has("refine/masks")
+    [png] = render_frames(frames, [3], tmp_path / "out")
+    n = 1 + len(label_arrays(store)) - 1  # every label panel but odin's
+    assert np.asarray(Image.open(png)).shape[1] == n * SIZE + (n - 1) * GAP
 
 
 def test_parse_frames():
