@@ -226,6 +226,12 @@ class Store:
             if (self.path / g).exists():
                 os.replace(self.path / g, trash / g)
             os.replace(src / g, self.path / g)
+        # a group of this stage the new build did not write (ground truth from a source without it) is
+        # the old build's: it goes, unless an interrupted publish of this build already put it there
+        for g in groups:
+            leftover = g not in built and (self.path / g).exists()
+            if leftover and (self.manifest(g) or {}).get("fingerprint") != manifest.get("fingerprint"):
+                os.replace(self.path / g, trash / g)
         shutil.rmtree(src, ignore_errors=True)
         shutil.rmtree(trash, ignore_errors=True)
 

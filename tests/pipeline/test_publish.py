@@ -72,3 +72,23 @@ def test_a_publish_cut_at_any_rename_is_finished_by_the_next_run(registry, tmp_p
             np.testing.assert_array_equal(got[name], want[name], err_msg=name)
     assert all(r.chunks_run == 0 for r in build_store("tiny", store, ["ingest.size=48"]).stages)
     shutil.rmtree(tmp_path / "reference.zarr")
+
+
+def test_a_rebuild_without_ground_truth_removes_the_old_builds(registry, tmp_path):
+    """An earlier build from a source with ground truth left ground_truth/; a rebuild from one
+    without it must not leave that group behind under the old fingerprint."""
+    import json
+
+    from pipeline.loader import FeatureStore
+
+    store = tmp_path / "s.zarr"
+    build_store("tiny", store)
+    gt = store / "ground_truth"
+    shutil.copytree(store / "episodes", gt)  # a group on disk, as an earlier build would leave it
+    meta = json.loads((gt / "zarr.json").read_text())
+    meta["attributes"]["soft_manifest"]["fingerprint"] = "an-earlier-build"
+    (gt / "zarr.json").write_text(json.dumps(meta))
+    build_store("tiny", store, ["ingest.size=48"])
+    assert not gt.exists()
+    one_version_per_stage(store)
+    assert FeatureStore(store).episodes("soft", state=False)[0].features.shape[0] == 10
