@@ -43,7 +43,7 @@ from pipeline.config import (
 )
 from pipeline.fingerprints import code_identity
 from pipeline.loader import FEATURE_SETS
-from pipeline.planner import is_enabled
+from pipeline.planner import group_of, is_enabled, upstream, writers
 from pipeline.registry import all_stages
 from pipeline.stage import Stage
 from pipeline.store import Store, open_root
@@ -176,25 +176,19 @@ class OnlineFeatures:
         self.state = {s.name: read_fit_state(str(self.store_path), s.name) for s in self.stages if s.fit}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
-        """`target` and the active stages it reads, directly or not, in registry order."""
-        need, todo = set(), [target]
-        while todo:
-            name = todo.pop()
-            if name in need:
-                continue
-            need.add(name)
-            s = by_name[name]
-            for r in s.reads:
-                if r.startswith(SOURCE_PREFIX):
-                    continue
-                up = _producer(r)
-                if up != name and up not in active:
+        """`target` and the active stages it reads, directly or not, in registry order (the planner's
+        graph walk); a required read of an inactive stage is an error."""
+        stages = all_stages()
+        need = upstream(target, [s for s in stages if s.name in active])
+        by_group = writers(stages)
+        for name in sorted(need):
+            for r in by_name[name].reads:
+                up = by_group.get(group_of(r))
+                if up is not None and up != name and up not in active:
                     raise ConfigError(
                         f"online: stage {name} reads {r}, but stage {up} is disabled or skipped"
                     )
-                todo.append(up)
-            todo += [_producer(r) for r in s.optional_reads if not r.startswith(SOURCE_PREFIX)]
-        return [s for s in all_stages() if s.name in need and s.name in active]
+        return [s for s in stages if s.name in need]
 
     def _check_published(self) -> None:
         """Every needed stage is in the store, built by this code version with these parameters."""
