@@ -15,6 +15,7 @@ import hashlib
 import importlib.util
 import json
 import os
+import sys
 import threading
 from collections.abc import Iterable
 from pathlib import Path
@@ -47,10 +48,18 @@ def source_digest(text: str) -> str:
 
 
 def module_file(module: str) -> Path:
-    spec = importlib.util.find_spec(module)
-    if spec is None or spec.origin is None or not spec.origin.endswith(".py"):
+    """The .py file of a module; a script run as __main__ (a source class defined there) included."""
+    loaded = sys.modules.get(module)
+    origin = getattr(loaded, "__file__", None)
+    if origin is None:
+        try:
+            spec = importlib.util.find_spec(module)
+        except (ImportError, ValueError):
+            spec = None
+        origin = spec.origin if spec is not None else None
+    if origin is None or not str(origin).endswith(".py"):
         raise ValueError(f"no Python source for module {module!r}")
-    return Path(spec.origin)
+    return Path(origin)
 
 
 @functools.cache
@@ -66,13 +75,23 @@ def module_digest(module: str) -> str:
 
 
 def code_identity(modules: Iterable[str]) -> dict[str, str]:
-    """{module: digest} for the modules that define a stage's result."""
-    return {m: module_digest(m) for m in dict.fromkeys(modules)}
+    """{module: digest} for the modules that define a stage's result. A module without a source file
+    (defined in a notebook cell or with exec) cannot be hashed and says so instead."""
+    out = {}
+    for m in dict.fromkeys(modules):
+        try:
+            out[m] = module_digest(m)
+        except ValueError:
+            out[m] = "no source file"
+    return out
 
 
 def project_imports(module: str) -> set[str]:
     """Modules of this project (stages, pipeline, schemas) that `module` imports directly."""
-    tree = ast.parse(module_file(module).read_text())
+    try:
+        tree = ast.parse(module_file(module).read_text())
+    except ValueError:  # no source file to read imports from
+        return set()
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):

@@ -133,3 +133,21 @@ def test_file_digests_are_cached_by_size_and_mtime(tmp_path):
     assert file_digests([f])[f] != first
     with pytest.raises(FileNotFoundError):
         file_digests([tmp_path / "missing.bin"])
+
+
+def test_code_outside_importable_modules_is_hashed_from_its_file_or_named(tmp_path, monkeypatch):
+    """A source class defined in a script (its module is __main__) or in a notebook (no file)."""
+    import sys
+    import types
+
+    from pipeline.fingerprints import code_identity
+
+    script = tmp_path / "my_script.py"
+    script.write_text("X = 1\n")
+    as_main = types.ModuleType("soft_probe_main")
+    as_main.__file__ = str(script)
+    monkeypatch.setitem(sys.modules, "soft_probe_main", as_main)
+    monkeypatch.setitem(sys.modules, "soft_probe_cell", types.ModuleType("soft_probe_cell"))
+    ids = code_identity(["soft_probe_main", "soft_probe_cell"])
+    assert ids["soft_probe_main"] == source_digest("X = 1\n")
+    assert ids["soft_probe_cell"] == "no source file"
