@@ -244,7 +244,7 @@ def plan(
             plans[name] = dataclasses.replace(
                 p, status=Status.SKIPPED, reason="not selected (--only)", todo=[]
             )
-    _plan_restores(plans, published, retention_of(retention, published))
+    _plan_restores(plans, published, retention_of(retention, published), only)
     return list(plans.values())
 
 
@@ -256,8 +256,11 @@ def _groups_behind(manifest: dict | None, fingerprint: str, published: Published
     return [g for g in groups if (published.manifests.get(g) or {}).get("fingerprint") != fingerprint]
 
 
-def _plan_restores(plans: dict[str, StagePlan], published: PublishedState, retention: str) -> None:
-    """Recompute fresh stages whose dropped arrays a running stage reads, or the retention now keeps.
+def _plan_restores(
+    plans: dict[str, StagePlan], published: PublishedState, retention: str, only: str | None = None
+) -> None:
+    """Recompute fresh stages whose dropped arrays a running stage reads, or the retention now keeps
+    (the latter not under --only, which runs one stage and what it needs).
 
     Walks downstream to upstream, so a restored stage's own inputs are restored in turn (frames for
     attend). A restore recomputes under the same fingerprint: what it publishes is what was dropped.
@@ -281,7 +284,7 @@ def _plan_restores(plans: dict[str, StagePlan], published: PublishedState, reten
 
     for name in reversed(list(plans)):
         p = plans[name]
-        kept = sorted(missing.get(name, set()) - drop)
+        kept = sorted(missing.get(name, set()) - drop) if only is None else []
         if kept:
             restore(p, f"dropped arrays kept under retention {retention}: {', '.join(kept)}")
         if not p.runs:

@@ -109,8 +109,9 @@ def published_state(store: Store, stages: tuple[Stage, ...]) -> PublishedState:
     for d in sorted(base.iterdir()) if base.is_dir() else ():
         stage, _, prefix = d.name.rpartition("-")
         marks = d / "chunks"
-        if not stage or not marks.is_dir():
-            continue
+        holds_groups = any((g / "zarr.json").exists() for g in d.iterdir() if g.name != "chunks")
+        if not stage or not marks.is_dir() or not holds_groups:
+            continue  # nothing to resume (a publish that moved every group, then stopped before cleanup)
         chunks[(stage, prefix)] = frozenset(int(m.name) for m in marks.iterdir() if m.name.isdigit())
         if (marks / "fit").exists():
             fits.add((stage, prefix))
@@ -219,21 +220,23 @@ def run(
             f"pass --set run.chunk_frames={attrs['chunk_frames']} or use a new --store"
         )
     retention = effective_retention(config.run.retention, store)
-    plans = plan(
-        config, store, source, index, only=only, from_stage=from_stage, force=force, retention=retention
-    )
+    kw = dict(only=only, from_stage=from_stage, force=force, retention=retention)
     if dry_run:
+        plans = plan(config, store, source, index, **kw)
         echo(describe_plan(plans))
         reports = [StageReport(p.stage.name, p.status, len(p.todo), 0, 0.0, p.reason) for p in plans]
         return RunReport(
             store.path, reports, time.perf_counter() - t0, index.skipped, index.dropped_frames, True
         )
+    # planned under the lock: another run's publish or retention cannot change the store in between
     with StoreLock(store.work / "lock", f"store {store.path}"):
+        plans = plan(config, store, source, index, **kw)
         try:
             seconds = _execute(config, store, source, index, plans, scheduler, progress)
         finally:
             # also after a failure or Ctrl-C: stages that did finish are swapped in, the rest resume later
             _publish(config, store, index, plans, retention)
+        notes = {p.stage.name: _summary(store, p) for p in plans if p.runs}  # before retention drops inputs
         dropped = apply_retention(store, plans, retention)
     reports = []
     chunk = config.run.chunk_frames
@@ -245,10 +248,15 @@ def run(
             "resume": "resumed",
             "restore": "restored",
         }.get(p.status, p.status)
-        note = _summary(store, p) if p.runs else ""
         reports.append(
             StageReport(
-                p.stage.name, status, len(p.todo), frames, seconds.get(p.stage.name, 0.0), p.reason, note
+                p.stage.name,
+                status,
+                len(p.todo),
+                frames,
+                seconds.get(p.stage.name, 0.0),
+                p.reason,
+                notes.get(p.stage.name, ""),
             )
         )
     report = RunReport(

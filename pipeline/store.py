@@ -209,29 +209,29 @@ class Store:
         if not self.exists():
             open_root(self.path, "a")
         built = [g for g in groups if (src / g).exists()]
-        prior = [dict(open_root(src / g).attrs).get(MANIFEST_ATTR) or {} for g in built]
-        if prior and all(
-            m.get("fingerprint") == manifest.get("fingerprint") and "arrays" in m for m in prior
-        ):
-            manifest = prior[0]  # finishing an interrupted publish: keep the manifest it started with
+        fp = manifest.get("fingerprint")
+        started = [m for g in built if (m := dict(open_root(src / g).attrs).get(MANIFEST_ATTR) or {})]
+        prior = next((m for m in started if m.get("fingerprint") == fp and "arrays" in m), None)
+        if prior is not None:
+            manifest = prior  # finishing an interrupted publish: keep the manifest it started with
         else:
             # what the stage wrote: retention may drop some later, and the planner tells dropped from never-made
             manifest = {
                 **json.loads(json.dumps(manifest, default=str)),
                 "arrays": sorted(f"{g}/{a}" for g in built for a, _ in open_root(src / g).arrays()),
             }
-            for g in built:
-                open_root(src / g, "a").attrs[MANIFEST_ATTR] = manifest
+        for g in built:  # every group carries the manifest before the first one moves
+            open_root(src / g, "a").attrs[MANIFEST_ATTR] = manifest
+        # a group of this stage the new build did not write (ground truth from a source without it) is
+        # the old build's: it goes first, unless an interrupted publish of this build already put it there
+        for g in groups:
+            leftover = g not in built and (self.path / g).exists()
+            if leftover and (self.manifest(g) or {}).get("fingerprint") != fp:
+                os.replace(self.path / g, trash / g)
         for g in built:
             if (self.path / g).exists():
                 os.replace(self.path / g, trash / g)
             os.replace(src / g, self.path / g)
-        # a group of this stage the new build did not write (ground truth from a source without it) is
-        # the old build's: it goes, unless an interrupted publish of this build already put it there
-        for g in groups:
-            leftover = g not in built and (self.path / g).exists()
-            if leftover and (self.manifest(g) or {}).get("fingerprint") != manifest.get("fingerprint"):
-                os.replace(self.path / g, trash / g)
         shutil.rmtree(src, ignore_errors=True)
         shutil.rmtree(trash, ignore_errors=True)
 

@@ -37,6 +37,7 @@ class GroupInfo:
     arrays: list[ArrayInfo] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)  # by retention; recomputed when a run needs them
     current: bool | None = None  # the last run's verdict (root attrs), None when unrecorded
+    run_status: str | None = None  # the last run's plan status of the stage (fresh, disabled, ...)
 
     @property
     def status(self) -> str:
@@ -46,6 +47,8 @@ class GroupInfo:
             return "not published"
         if self.code_version is not None and self.built_version != self.code_version:
             return f"stale (built by v{self.built_version}, code v{self.code_version})"
+        if self.run_status == "disabled":
+            return "disabled in the last run (left from an earlier one)"
         if self.current is False:
             return "not current (the last run did not finish it)"
         return "current"
@@ -90,6 +93,7 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         run_state = (store.attrs().get("stages") or {}).get(stage or "")
         if isinstance(run_state, dict) and "current" in run_state:
             info.current = bool(run_state["current"])
+            info.run_status = run_state.get("status")
         for aname, arr in sorted(group.arrays()):
             raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
             info.arrays.append(

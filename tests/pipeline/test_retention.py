@@ -125,3 +125,29 @@ def test_features_command_under_outputs_says_why_there_is_no_contact_sheet(regis
     assert "contact sheet: not written (frames/image was dropped under run.retention=outputs" in out
     assert main(["show", "masks", "--store", str(store), "--frames", "0", "--out", str(tmp_path / "m")]) == 2
     assert "run.retention=compact" in capsys.readouterr().err
+
+
+def test_markers_left_by_a_finished_publish_do_not_stand_in_for_a_restore(registry, tmp_path):
+    """A publish that moved every group and stopped before removing its building folder leaves chunk
+    markers under the published fingerprint; a later restore must compute, not trust them."""
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    fp = Store(store).manifest("attend")["fingerprint"]
+    marks = Store(store).building("attend", fp) / "chunks"
+    marks.mkdir(parents=True)
+    for c in range(5):
+        (marks / str(c)).write_text("done")
+    report = features("tiny", store, ["cluster.k_max=3"])
+    assert report.status("attend") == "restored" and report.chunks_run("attend") == 5
+    assert report.status("cluster") == "recomputed"
+
+
+def test_only_does_not_restore_for_a_retention_change(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    # bind reads only arrays compact keeps; a switch to `all` alone does not make --only restore attend
+    report = features("tiny", store, ["run.retention=all", "bind.colour_weight=0.5"], only="bind")
+    assert report.status("attend") == "fresh" and report.status("bind") == "recomputed"
+    # odin reads attend/keys, which compact dropped: that restore --only does make
+    report = features("tiny", store, ["odin.k=3"], only="odin")
+    assert report.status("attend") == "restored" and report.status("odin") == "recomputed"
