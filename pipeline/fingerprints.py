@@ -135,29 +135,41 @@ def _save_cache(cache: dict[str, list]) -> None:
         pass  # a read-only home: digests are recomputed next time, nothing is wrong
 
 
+PROGRESS_BYTES = 256 << 20  # hashing more than this (a first run on a large dataset) shows a bar
+
+
 def file_digests(paths: Iterable[Path]) -> dict[Path, str]:
     """SHA-256 of each file's bytes; unchanged (path, size, mtime) reuse the cached digest."""
     paths = [Path(p) for p in paths]
     with _CACHE_LOCK:
         cache = _load_cache()
-        out, changed = {}, False
+        out, todo = {}, []
         for p in paths:
             st = p.stat()
-            key = str(p.resolve())
-            hit = cache.get(key)
+            hit = cache.get(str(p.resolve()))
             if hit and hit[0] == st.st_size and hit[1] == st.st_mtime_ns:
                 out[p] = hit[2]
-                continue
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for block in iter(lambda: f.read(1 << 20), b""):
-                    h.update(block)
-            out[p] = h.hexdigest()
-            cache[key] = [st.st_size, st.st_mtime_ns, out[p]]
-            changed = True
-        if changed:
-            _save_cache({k: v for k, v in cache.items() if os.path.exists(k)})  # forget deleted files
-    return out
+            else:
+                todo.append((p, st))
+        if not todo:
+            return out
+        from tqdm.auto import tqdm
+
+        total = sum(st.st_size for _, st in todo)
+        with tqdm(
+            total=total, unit="B", unit_scale=True, desc="hashing source files (once)", leave=False,
+            disable=total < PROGRESS_BYTES,
+        ) as bar:  # fmt: skip
+            for p, st in todo:
+                h = hashlib.sha256()
+                with open(p, "rb") as f:
+                    for block in iter(lambda: f.read(1 << 20), b""):
+                        h.update(block)
+                        bar.update(len(block))
+                out[p] = h.hexdigest()
+                cache[str(p.resolve())] = [st.st_size, st.st_mtime_ns, out[p]]
+        _save_cache({k: v for k, v in cache.items() if os.path.exists(k)})  # forget deleted files
+    return {p: out[p] for p in paths}
 
 
 def tree_digest(files: Iterable[Path], root: Path) -> str:
