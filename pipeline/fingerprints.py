@@ -24,10 +24,6 @@ DIGEST_CHARS = 20
 _CACHE_LOCK = threading.Lock()
 
 
-def cache_dir() -> Path:
-    return Path(os.environ.get("SOFT_CACHE_DIR") or Path.home() / ".cache" / "soft-features")
-
-
 # --- code ------------------------------------------------------------------------------------------
 
 
@@ -89,9 +85,16 @@ def code_identity(modules: Iterable[str]) -> dict[str, str]:
 def project_imports(module: str) -> set[str]:
     """Modules of this project (stages, pipeline, schemas) that `module` imports directly."""
     try:
-        tree = ast.parse(module_file(module).read_text())
+        path = module_file(module)
     except ValueError:  # no source file to read imports from
         return set()
+    st = path.stat()
+    return set(_imports_of(str(path), st.st_size, st.st_mtime_ns, module))
+
+
+@functools.cache
+def _imports_of(path: str, size: int, mtime_ns: int, module: str) -> frozenset[str]:
+    tree = ast.parse(Path(path).read_text())
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
@@ -100,7 +103,9 @@ def project_imports(module: str) -> set[str]:
             found.add(node.module)
             found |= {f"{node.module}.{a.name}" for a in node.names}
     roots = ("stages", "pipeline", "schemas")
-    return {m for m in found if m.split(".")[0] in roots and m not in roots and _is_module(m)} - {module}
+    return frozenset(m for m in found if m.split(".")[0] in roots and m not in roots and _is_module(m)) - {
+        module
+    }
 
 
 def _is_module(name: str) -> bool:
@@ -114,6 +119,8 @@ def _is_module(name: str) -> bool:
 
 
 def _cache_path() -> Path:
+    from pipeline.embedded import cache_dir  # the converted weights' folder ($SOFT_CACHE_DIR)
+
     return cache_dir() / "file_digests.json"
 
 

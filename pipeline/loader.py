@@ -250,16 +250,7 @@ class FeatureStore:
 
     # ---- what is there --------------------------------------------------------------
     def _present_arrays(self) -> list[str]:
-        stages = self.attrs.get("stages") or {}
-        current = set()
-        for name, st in stages.items():
-            if not (isinstance(st, dict) and st.get("current") and st.get("fingerprint")):
-                continue
-            groups = {s.group for s in SPECS.values() if s.stage == name}
-            manifests = [self.store.manifest(g) for g in groups]
-            fps = {m.get("fingerprint") for m in manifests if m}
-            if fps == {st["fingerprint"]}:  # every published group of the stage is that version
-                current.add(name)
+        current = self.store.current_stages() or set()
         return sorted(n for n in self.store.published_arrays() if n in SPECS and SPECS[n].stage in current)
 
     def present_arrays(self) -> list[str]:

@@ -124,8 +124,7 @@ def writers(stages: tuple[Stage, ...] | list[Stage]) -> dict[str, str]:
 
 
 def producers_of(stage: Stage, by_group: dict[str, str]) -> set[str]:
-    groups = {group_of(n) for n in stage.reads + stage.optional_reads + stage.fit_reads}
-    return {by_group[g] for g in groups if g in by_group} - {stage.name}
+    return {by_group[g] for g in stage.upstream_groups if g in by_group} - {stage.name}
 
 
 def downstream(name: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:

@@ -104,23 +104,13 @@ def fit_context(index: SourceIndex) -> FitContext:
 def published_state(store: Store, stages: tuple[Stage, ...]) -> PublishedState:
     """The planner's view of `store`: manifests, unfinished builds, dropped arrays, retention."""
     groups = sorted({group_of(a) for s in stages for a in s.writes + s.optional_writes})
-    chunks, fits = {}, set()
-    base = store.work / "building"
-    for d in sorted(base.iterdir()) if base.is_dir() else ():
-        stage, _, prefix = d.name.rpartition("-")
-        marks = d / "chunks"
-        holds_groups = any((g / "zarr.json").exists() for g in d.iterdir() if g.name != "chunks")
-        if not stage or not marks.is_dir() or not holds_groups:
-            continue  # nothing to resume (a publish that moved every group, then stopped before cleanup)
-        chunks[(stage, prefix)] = frozenset(int(m.name) for m in marks.iterdir() if m.name.isdigit())
-        if (marks / "fit").exists():
-            fits.add((stage, prefix))
+    builds = store.unfinished_builds()
     manifests = {g: m for g in groups if (m := store.manifest(g))}
     return PublishedState(
         manifests=manifests,
-        chunks=chunks,
-        fits=frozenset(fits),
-        missing={g: frozenset(store.missing_arrays(g)) for g in manifests},
+        chunks={key: chunks for key, (chunks, _) in builds.items()},
+        fits=frozenset(key for key, (_, fit) in builds.items() if fit),
+        missing={g: frozenset(store.missing_arrays(g, m)) for g, m in manifests.items()},
         retention=store.attrs().get("retention"),
     )
 
@@ -185,10 +175,17 @@ def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> lis
     for p in live:
         if p.stage.name not in current:
             continue
-        for a in sorted(n for n in published if n in drop and owner.get(n) == p.stage.name):
-            readers = [q for q in live if a in (*q.stage.reads, *q.stage.optional_reads, *q.stage.fit_reads)]
-            if all(q.stage.name in current for q in readers):
-                dropped.append((a, store.drop_arrays([a], retention)))
+        names = [
+            a
+            for a in sorted(n for n in published if n in drop and owner.get(n) == p.stage.name)
+            if all(
+                q.stage.name in current
+                for q in live
+                if a in (*q.stage.reads, *q.stage.optional_reads, *q.stage.fit_reads)
+            )
+        ]
+        if names:
+            dropped += store.drop_arrays(names, retention).items()
     return dropped
 
 

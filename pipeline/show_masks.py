@@ -125,8 +125,7 @@ class StoreFrames:
             raise ConfigError(f"store {self.path} has no frames/image: {why}")
         self.n_frames = int(self.root["frames/image"].shape[0])
         self.attrs = dict(self.root.attrs)
-        runs = self.attrs.get("stages")  # the last run's verdict per stage; absent in very old stores
-        self.current = None if runs is None else {n for n, st in runs.items() if st and st.get("current")}
+        self.current = Store(self.path).current_stages()  # None: a store without a run record
 
     def has(self, name: str) -> bool:
         """Present, and written by a stage the last run left current (not a stale or disabled one's)."""

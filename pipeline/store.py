@@ -179,6 +179,39 @@ class Store:
     def building(self, stage: str, fingerprint: str) -> Path:
         return self.work / "building" / f"{stage}-{fingerprint[:16]}"
 
+    def unfinished_builds(self) -> dict[tuple[str, str], tuple[frozenset[int], bool]]:
+        """(stage, fingerprint prefix) -> (completed chunks, fit done) of every building folder that
+        still holds a group. A folder with markers only was left by a publish that moved every group
+        and stopped before removing it: nothing there to resume."""
+        out = {}
+        base = self.work / "building"
+        for d in sorted(base.iterdir()) if base.is_dir() else ():
+            stage, _, prefix = d.name.rpartition("-")
+            marks = d / "chunks"
+            holds_groups = any((g / "zarr.json").exists() for g in d.iterdir() if g.name != "chunks")
+            if stage and marks.is_dir() and holds_groups:
+                chunks = frozenset(int(m.name) for m in marks.iterdir() if m.name.isdigit())
+                out[(stage, prefix)] = (chunks, (marks / "fit").exists())
+        return out
+
+    def current_stages(self) -> set[str] | None:
+        """Stages the last run left current, each with every published group at its fingerprint;
+        None when the store has no record of a run."""
+        runs = self.attrs().get("stages")
+        if runs is None:
+            return None
+        groups: dict[str, set[str]] = {}
+        for s in SPECS.values():
+            groups.setdefault(s.stage, set()).add(s.group)
+        current = set()
+        for name, st in runs.items():
+            if not (isinstance(st, dict) and st.get("current") and st.get("fingerprint")):
+                continue
+            fps = {m.get("fingerprint") for g in groups.get(name, ()) if (m := self.manifest(g))}
+            if fps == {st["fingerprint"]}:
+                current.add(name)
+        return current
+
     def completed_chunks(self, stage: str, fingerprint: str) -> set[int]:
         d = self.building(stage, fingerprint) / "chunks"
         return {int(p.name) for p in d.iterdir() if p.name.isdigit()} if d.is_dir() else set()
@@ -235,8 +268,9 @@ class Store:
         shutil.rmtree(src, ignore_errors=True)
         shutil.rmtree(trash, ignore_errors=True)
 
-    def drop_arrays(self, names: Iterable[str], retention: str) -> int:
-        """Remove published arrays (retention); their group's manifest records it. Returns bytes freed.
+    def drop_arrays(self, names: Iterable[str], retention: str) -> dict[str, int]:
+        """Remove published arrays (retention); their group's manifest records it. Returns the bytes
+        each freed.
 
         The manifest is written first: a kill in between leaves an array that is still there but listed
         as dropped, which is harmless, since the planner goes by what is on disk.
@@ -244,7 +278,7 @@ class Store:
         by_group: dict[str, list[str]] = {}
         for n in names:
             by_group.setdefault(n.split("/", 1)[0], []).append(n)
-        freed = 0
+        freed = {}
         trash = self.work / "trash" / f"retention-{time.time_ns()}"
         for g, arrays in by_group.items():
             attrs = open_root(self.path / g, "a").attrs
@@ -255,7 +289,7 @@ class Store:
             for n in arrays:
                 src = self.path / n
                 if src.exists():
-                    freed += sum(p.stat().st_size for p in src.rglob("*") if p.is_file())
+                    freed[n] = disk_bytes(src)
                     (trash / g).mkdir(parents=True, exist_ok=True)
                     os.replace(src, trash / n)
         shutil.rmtree(trash, ignore_errors=True)
@@ -272,14 +306,20 @@ class Store:
             f"`soft features --set run.retention={keep}` recomputes it and keeps it"
         )
 
-    def missing_arrays(self, group: str) -> list[str]:
-        """Arrays the group's stage published that are not on disk now (dropped by retention)."""
-        manifest = self.manifest(group) or {}
+    def missing_arrays(self, group: str, manifest: dict[str, Any] | None = None) -> list[str]:
+        """Arrays the group's stage published that are not on disk now (dropped by retention);
+        `manifest`: the group's, when the caller has read it already."""
+        manifest = (manifest if manifest is not None else self.manifest(group)) or {}
         return [
             n
             for n in manifest.get("arrays", [])
             if n.split("/", 1)[0] == group and not (self.path / n).is_dir()
         ]
+
+
+def disk_bytes(path: Path) -> int:
+    """Bytes of every file under `path` (what a group or array costs on disk)."""
+    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
 
 
 def mark_chunk_done(building: Path, chunk: int | str) -> None:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.store import Store, open_root
+from pipeline.store import Store, disk_bytes, open_root
 from pipeline.tables import aligned
 
 
@@ -54,10 +54,6 @@ class GroupInfo:
         return "current"
 
 
-def _disk_bytes(path: Path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.exists() else 0
-
-
 def _codec(arr) -> str:
     comps = getattr(arr, "compressors", ()) or ()
     return (
@@ -81,18 +77,21 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         raise FileNotFoundError(f"{path}: no store here (no zarr.json)")
     versions = {s.name: s.version for s in all_stages()}
     root = open_root(store.path)
-    n_frames = int(store.attrs().get("n_frames") or 0)
+    attrs = store.attrs()
+    n_frames = int(attrs.get("n_frames") or 0)
+    runs = attrs.get("stages") or {}
+    current = store.current_stages()
     groups = []
     for gname, group in sorted(root.groups()):
         stage = next((s.stage for s in SPECS.values() if s.group == gname), None)
         manifest = store.manifest(gname) or {}
         info = GroupInfo(
-            gname, stage, manifest.get("version"), versions.get(stage or ""), _disk_bytes(store.path / gname)
+            gname, stage, manifest.get("version"), versions.get(stage or ""), disk_bytes(store.path / gname)
         )
-        info.dropped = store.missing_arrays(gname)
-        run_state = (store.attrs().get("stages") or {}).get(stage or "")
-        if isinstance(run_state, dict) and "current" in run_state:
-            info.current = bool(run_state["current"])
+        info.dropped = store.missing_arrays(gname, manifest)
+        run_state = runs.get(stage or "")
+        if isinstance(run_state, dict) and current is not None:
+            info.current = stage in current
             info.run_status = run_state.get("status")
         for aname, arr in sorted(group.arrays()):
             raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
@@ -103,13 +102,13 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
                     str(arr.dtype),
                     tuple(arr.chunks),
                     _codec(arr),
-                    _disk_bytes(store.path / gname / aname),
+                    disk_bytes(store.path / gname / aname),
                     raw,
                 )
             )
         fit = store.path / gname / "fit"
         if fit.exists():
-            info.arrays.append(ArrayInfo(f"{gname}/fit/*", (), "", (), "", _disk_bytes(fit), 0))
+            info.arrays.append(ArrayInfo(f"{gname}/fit/*", (), "", (), "", disk_bytes(fit), 0))
         groups.append(info)
     return n_frames, groups
 
