@@ -54,6 +54,7 @@ eval-bc: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 	$(VENV)/bin/pytest -q -m "not integration" $(ARGS) || [ $$? -eq 5 ]
 	$(VENV)/bin/pytest -q -m integration $(ARGS) || [ $$? -eq 5 ]
 
@@ -64,6 +65,7 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/lint-imports
 
 format: $(STAMP)
 	$(VENV)/bin/ruff check --fix .

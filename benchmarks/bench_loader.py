@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from pipeline.loader import FeatureStore
+from pipeline.consumers.loader import FeatureStore
 
 
 def timed(label: str, n: int, fn) -> None:

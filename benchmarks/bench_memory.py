@@ -1,6 +1,6 @@
 """Peak memory of a full pipeline run at N and 5N frames (goal: 5N peak <= 1.2x the N peak).
 
-Each size runs `pipeline.runner.run` on the first N frames of the built-in mw_hammer dataset, in a
+Each size runs `pipeline.engine.runner.run` on the first N frames of the built-in mw_hammer dataset, in a
 fresh child process with a fresh store, every stage new. The peak resident set size is the child's
 ru_maxrss (os.wait4), so nothing this process loaded counts. The baseline row is a child that only
 imports the pipeline and loads the backbone: the memory that does not depend on frames.
@@ -24,10 +24,10 @@ CHILD = r"""
 import sys, time
 sys.path.insert(0, "benchmarks")
 from bench_pipeline import FirstFrames
-from pipeline.config import build_config
-from pipeline.dataset_source import open_source
-from pipeline.registry import all_stages
-from pipeline.runner import run
+from pipeline.engine.config import build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import run
 from stages.attend import _load
 
 n, store, dataset, *sets = sys.argv[1:]

@@ -4,7 +4,7 @@ On the first N frames (default 64) of the built-in mw_hammer dataset at 224 px:
 
 1. forward only: timm `forward_features` of the embedded dinov2_vits14 on those frames (batches of
    attend.batch_size, the attend stage's torch thread count), measured before and after the run;
-2. the full pipeline: `pipeline.runner.run` (threads scheduler) into a fresh store under data/bench/,
+2. the full pipeline: `pipeline.engine.runner.run` (threads scheduler) into a fresh store under data/bench/,
    every stage new, CRF on; its frames/s and the ratio to (1) (goal >= 0.7);
 3. per stage: the runner's wall span (first chunk start to last chunk end; spans overlap, stages run
    side by side) and, separately, the stage's own compute ms/frame re-run on the store's arrays one
@@ -36,14 +36,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipeline.config import build_config
-from pipeline.dataset_source import open_source
-from pipeline.planner import is_enabled
-from pipeline.registry import all_stages
-from pipeline.runner import RunReport, run
-from pipeline.show_masks import write_report
+from pipeline.engine.config import build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.planner import is_enabled
+from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import RunReport, run
+from pipeline.engine.tasks import SOURCE_PREFIX, read_fit_state, read_inputs
 from pipeline.sources.base import EpisodeInfo, SourceIndex
-from pipeline.tasks import SOURCE_PREFIX, read_fit_state, read_inputs
+from pipeline.viz.masks import write_report
 
 BENCH_DIR = Path("data/bench/pipeline")
 
@@ -104,7 +104,7 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
         fit_s = 0.0
         state = {}
         if s.fit is not None:
-            from pipeline.runner import fit_context
+            from pipeline.engine.runner import fit_context
 
             frames = np.unique(np.asarray(s.select_fit_frames(params, fit_context(source.scan()))))
             fit_in = read_inputs(tuple((r, str(store)) for r in s.fit_reads), frames, s.optional_reads)

@@ -1,3 +1,4 @@
-"""soft-features orchestration: config, dataset registry, runner, store I/O, CLI, loader."""
+"""soft-features around the pure stages: engine, store, sources, models, consumers, eval, viz, CLI
+(layers in docs/architecture.md)."""
 
 __version__ = "0.1.0"

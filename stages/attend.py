@@ -1,6 +1,6 @@
 """The `attend` stage: one frozen backbone forward per frame, keeping what SOFT reads.
 
-From a single `forward_features` call with hooks (pipeline/attention.py) it keeps
+From a single `forward_features` call with hooks (pipeline/models/attention.py) it keeps
 patch features of a chosen layer and facet, the last layer's keys, CLS
 attention per head, CLS token and token norms, and the attention rollout of
 eq. (1) over patch tokens. Prefix tokens (CLS, registers) take part in the
@@ -22,9 +22,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from pipeline.attention import capture, fill_from_neighbours, high_norm_tokens, patch_rollout, rollout
-from pipeline.backbones import DEFAULT_BACKBONE, BackboneInfo, backbone_info, load_backbone
-from pipeline.stage import Stage, param
+from pipeline.engine.stage import Stage, param
+from pipeline.models.attention import capture, fill_from_neighbours, high_norm_tokens, patch_rollout, rollout
+from pipeline.models.backbones import DEFAULT_BACKBONE, BackboneInfo, backbone_info, load_backbone
 
 FACETS = ("token", "key", "query", "value")
 QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
@@ -32,7 +32,7 @@ QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv 
 
 @dataclass(frozen=True)
 class BackboneParams:
-    name: str = param(DEFAULT_BACKBONE, help="backbone name (see pipeline/backbones.py BACKBONES)")
+    name: str = param(DEFAULT_BACKBONE, help="backbone name (see pipeline/models/backbones.py BACKBONES)")
     weights: str | None = param(
         None, help="local checkpoint (.safetensors or .pth) instead of embedded/hub weights", file=True
     )
@@ -269,6 +269,11 @@ STAGE = Stage(
     optional_writes=("attend/cls_attn", "attend/rollout"),
     compute=compute,
     version="1",
-    helpers=("pipeline.attention", "pipeline.backbones", "pipeline.embedded"),
+    helpers=(
+        "pipeline.models.attention",
+        "pipeline.models.backbones",
+        "pipeline.models.embedded",
+        "pipeline.engine.paths",
+    ),
     doc=__doc__ or "",
 )

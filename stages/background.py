@@ -39,9 +39,9 @@ import numpy as np
 import torch
 from sklearn.cluster import KMeans
 
-from pipeline.backbones import backbone_info
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, FitContext, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, FitContext, Stage, param
+from pipeline.models.backbones import backbone_info
 
 
 @dataclass(frozen=True)
@@ -310,7 +310,7 @@ STAGE = Stage(
     reads=("attend/keys",),
     optional_reads=("attend/artifact",),
     writes=("background/score", "background/keep"),
-    helpers=("pipeline.backbones", "pipeline.embedded"),
+    helpers=("pipeline.models.backbones", "pipeline.models.embedded"),
     compute=compute,
     version="2",
     fit=fit,

@@ -49,8 +49,8 @@ from typing import Literal
 
 import numpy as np
 
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, Stage, param
 from stages.spectral import minmax, spectral_clusters
 
 

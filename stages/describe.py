@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, Stage, param
 
 
 @dataclass(frozen=True)

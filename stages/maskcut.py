@@ -37,8 +37,8 @@ from typing import Literal
 import numpy as np
 from scipy import ndimage
 
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, Stage, param
 from stages.key_labels import label_key_frames
 from stages.odin import unit_rows
 from stages.spectral import spectral_embedding

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, Stage, param
 from stages.cluster import Params as ClusterParams
 from stages.key_labels import label_key_frames
 from stages.spectral import choose_k, kmeans_labels

@@ -30,8 +30,8 @@ import torch
 import torch.nn.functional as F
 from pydensecrf.utils import unary_from_softmax
 
-from pipeline.config import ConfigError
-from pipeline.stage import Arrays, Stage, param
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, Stage, param
 
 
 @dataclass(frozen=True)

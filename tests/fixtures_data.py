@@ -523,10 +523,10 @@ FAST_STORE = ("run.chunk_frames=4", "ingest.size=56", "background.enabled=false"
 def build_store(dataset: str, store: str | Path, sets=(), **run_kw):
     """Run the real pipeline on a registered dataset (SOFT_DATASETS must name its registry dir);
     returns the RunReport."""
-    from pipeline.config import build_config
-    from pipeline.dataset_source import open_source
-    from pipeline.registry import all_stages
-    from pipeline.runner import run
+    from pipeline.engine.config import build_config
+    from pipeline.engine.dataset_source import open_source
+    from pipeline.engine.registry import all_stages
+    from pipeline.engine.runner import run
 
     config = build_config(dataset, list(all_stages()), [*FAST_STORE, *sets])
     source = open_source(config.dataset, on_error=run_kw.pop("on_error", "raise"), progress=False)

@@ -1,6 +1,6 @@
 """Errors of the built-in generators: user/environment problems, printed as one line by the CLI."""
 
-from pipeline.config import ConfigError
+from pipeline.engine.errors import ConfigError
 
 
 class BuiltinError(ConfigError):

@@ -145,7 +145,7 @@ def data_available(kind: str, options: dict[str, Any]) -> bool:
 def missing_data_message(name: str, entry: Any) -> str:
     """What to tell a user whose dataset `name` is not here: where to put it, how to make it, what runs offline.
 
-    `entry` is a pipeline.config.DatasetEntry or the raw settings dict.
+    `entry` is a pipeline.engine.config.DatasetEntry or the raw settings dict.
     """
     settings = dict(getattr(entry, "settings", entry) or {})
     kind = getattr(entry, "kind", settings.get("kind", "lerobot"))

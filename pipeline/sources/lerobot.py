@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.fingerprints import folder_files, tree_digest
+from pipeline.engine.fingerprints import folder_files, tree_digest
 from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
 
 GT_SIDECAR = "soft_ground_truth.zarr"

@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from pipeline.backbones import backbone_info, create_model, load_backbone
+from pipeline.models.backbones import backbone_info, create_model, load_backbone
 from schemas.specs import SPECS
 from stages.attend import STAGE, BackboneParams, Params, compute, preprocess, written
 

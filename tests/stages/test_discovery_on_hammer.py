@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import zarr
 
-from pipeline.config import build_config
-from pipeline.dataset_source import open_source
-from pipeline.metrics import mean_scores
-from pipeline.registry import all_stages
-from pipeline.runner import run
+from pipeline.engine.config import build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import run
+from pipeline.eval.metrics import mean_scores
 
 pytestmark = pytest.mark.integration
 

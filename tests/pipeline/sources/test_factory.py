@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from fixtures_data import make_lerobot_dataset, make_rlbench_task
 
-from pipeline.config import load_dataset
+from pipeline.engine.config import load_dataset
 from pipeline.sources import SourceError, data_available, make_source, missing_data_message
 
 

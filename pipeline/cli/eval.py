@@ -1,0 +1,153 @@
+"""`soft eval-seg` and `soft eval-bc`: the paper's two evaluations (docs/eval.md)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def _ints(text: str) -> list[int]:
+    return [int(t) for t in text.split(",") if t.strip()] if text and text != "none" else []
+
+
+def _seg(args: argparse.Namespace) -> int:
+    from pipeline.eval.seg import eval_seg
+
+    eval_seg(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        frames=args.frames,
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        scheduler=args.scheduler,
+        progress=not args.no_progress,
+        background_ids=_ints(args.background_ids),
+        calibration=not args.no_calibration,
+    )
+    return 0
+
+
+def bc_protocol(args: argparse.Namespace):
+    """The eval-bc protocol of the command line: the defaults (or --quick's) with the flags given."""
+    import dataclasses
+
+    from pipeline.eval.bc import Protocol
+
+    base = Protocol.quick() if args.quick else Protocol()
+    given = {
+        "demos": args.demos,
+        "seeds": args.seeds,
+        "screen": args.screen,
+        "fresh": args.fresh,
+        "horizon": args.horizon,
+        "envs": args.envs,
+        "scene_offset": args.scene_offset,
+    }
+    protocol = dataclasses.replace(
+        base, with_state=not args.no_state, **{k: v for k, v in given.items() if v is not None}
+    )
+    train = {"steps": args.train_steps, "checkpoints": args.checkpoints}
+    train = {k: v for k, v in train.items() if v is not None}
+    if train:
+        protocol = dataclasses.replace(protocol, train=dataclasses.replace(protocol.train, **train))
+    return protocol
+
+
+def _bc(args: argparse.Namespace) -> int:
+    from pipeline.eval.bc import eval_bc
+
+    protocol = bc_protocol(args)
+    eval_bc(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        protocol=protocol,
+        feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
+        calibration=not args.no_calibration,
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def _probe(args: argparse.Namespace) -> int:
+    from pipeline.eval.probe import eval_probe
+
+    eval_probe(
+        args.dataset,
+        store=Path(args.store) if args.store else None,
+        feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
+        folds=args.folds,
+        overrides=args.set,
+        out_dir=Path(args.out) if args.out else None,
+        progress=not args.no_progress,
+    )
+    return 0
+
+
+def add_parser(subparsers) -> None:
+    s = subparsers.add_parser(
+        "eval-seg", help="segmentation metrics (ARI, FG-ARI, MSC) of SOFT, ODIN, MaskCut vs ground truth"
+    )
+    s.add_argument("--dataset", default="mw_hammer", help="registry name of a dataset with GT masks")
+    s.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    s.add_argument("--frames", type=int, default=320, help="frames scored, evenly spaced (default 320)")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    s.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    s.add_argument("--scheduler", default="threads", help="scheduler of the pipeline run (see soft features)")
+    s.add_argument(
+        "--background-ids",
+        default="",
+        metavar="IDS",
+        help="ground-truth ids scored as background, e.g. 5 or 4,7 (built-in datasets already label "
+        "furniture 0)",
+    )
+    s.add_argument(
+        "--no-calibration", action="store_true", help="skip the oracle rows (oracle k, oracle fg, GT patches)"
+    )
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=_seg)
+
+    pr = subparsers.add_parser(
+        "eval-probe", help="held-out linear probes: action and object positions per feature set (seconds)"
+    )
+    pr.add_argument(
+        "--dataset", default="mw_hammer", help="registry name of a dataset with actions and state"
+    )
+    pr.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    pr.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
+    pr.add_argument("--folds", type=int, default=5, help="episode-wise folds (default 5)")
+    pr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    pr.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.set_defaults(func=_probe)
+
+    b = subparsers.add_parser("eval-bc", help="behaviour-cloning success in the simulator per feature set")
+    b.add_argument("--dataset", default="mw_hammer", help="mw_hammer, mw_hammer_mcap or sim_pickupcup")
+    b.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
+    b.add_argument(
+        "--demos", type=int, help="training demonstrations (default: mw_hammer 10, sim_pickupcup 100)"
+    )
+    b.add_argument("--seeds", type=int, help="seeds: demo draw, policy init, scenes (default 3; --quick 1)")
+    b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 3; --quick 2)")
+    b.add_argument("--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 15; --quick 8)")
+    b.add_argument(
+        "--horizon", type=int, help="episode step limit (default 3 x the longest demo, at most 500)"
+    )
+    b.add_argument("--envs", type=int, help="environments stepped in lockstep (default 8)")
+    b.add_argument(
+        "--scene-offset",
+        type=int,
+        help="shift the screening and fresh scene bases by N (default 0): a confirmation on scenes "
+        "no earlier run saw",
+    )
+    b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
+    b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 3; --quick 2)")
+    b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
+    b.add_argument("--no-calibration", action="store_true", help="leave out the blind and oracle rows")
+    b.add_argument("--no-state", action="store_true", help="feature only, no proprioception (paper eq. 2)")
+    b.add_argument("--quick", action="store_true", help="one seed, fewer steps and scenes: under 20 min")
+    b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
+    b.add_argument("--out", help="output folder (default data/eval/<dataset>)")
+    b.add_argument("--no-progress", action="store_true")
+    b.set_defaults(func=_bc)

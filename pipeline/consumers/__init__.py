@@ -1,0 +1,1 @@
+"""Readers of a built store: the training loader, online features, LeRobot export, store info."""

@@ -1,0 +1,303 @@
+"""Features for one frame at a time, through the same stage code the runner uses.
+
+A policy rolled out in a simulator sees one new image per step and must get the
+feature vector it was trained on. `OnlineFeatures` opens a finished store,
+rebuilds the effective configuration the store was made with (root attribute
+``config``), loads every fitted stage's state (``<stage>/fit/`` arrays: the
+background reference keys, the bind reference slots) and then, for each new
+frame, calls ``compute(params, inputs, state)`` of every stage the requested
+feature set depends on, in registry order, starting from ``ingest`` on the raw
+``source/*`` arrays. Nothing is refitted, so a frame of the store gives the
+store's own values (up to the float rounding of a different batch size in
+``attend``; see docs/eval.md).
+
+Stages the feature set does not depend on are not run (odin, maskcut for
+``soft``), and neither is the attention rollout when nothing needed reads it
+(``flat_cls``, ``flat_pool``). ``skip`` leaves further stages out as if disabled: their arrays are
+absent and downstream ``optional_reads`` are missing, exactly as the runner
+does. ``skip=("refine",)`` is how eval-bc runs ``soft`` and ``soft_geom``: describe
+uses the CRF masks only for its own slot geometry, which neither vector reads
+(``soft_geom``'s geometry is on the patch grid), so the vectors do not change
+(the tests check this), and the dense CRF is the costliest per-frame step after
+the backbone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.consumers.loader import FEATURE_SETS
+from pipeline.engine.config import (
+    Config,
+    ConfigError,
+    DatasetEntry,
+    RunParams,
+    fingerprint_params,
+    override,
+    split_override,
+)
+from pipeline.engine.fingerprints import code_identity
+from pipeline.engine.planner import group_of, is_enabled, upstream, writers
+from pipeline.engine.registry import all_stages
+from pipeline.engine.stage import Stage
+from pipeline.engine.tasks import SOURCE_PREFIX, read_fit_state
+from pipeline.store import Store, open_root
+from schemas import SPECS
+
+
+def feature_array(feature_set: str) -> str:
+    """Store array of a feature set name (or an explicit ``group/array`` name)."""
+    if feature_set in FEATURE_SETS:
+        return FEATURE_SETS[feature_set]
+    if feature_set in SPECS:
+        return feature_set
+    raise ConfigError(
+        f"unknown feature set {feature_set!r}; known: {', '.join(FEATURE_SETS)} (or any store array name)"
+    )
+
+
+# --- configuration from a store -----------------------------------------------------------------
+
+
+def rebuild_params(cls: type, data: Mapping[str, Any]) -> Any:
+    """A Params dataclass from its stored ``dataclasses.asdict`` form (JSON: tuples became lists)."""
+    hints = typing.get_type_hints(cls)
+    kw = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue  # a field added after the store was written: its default
+        value, hint = data[f.name], hints[f.name]
+        if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+            value = rebuild_params(hint, value)
+        elif typing.get_origin(hint) is tuple or hint is tuple:
+            value = tuple(value)
+        kw[f.name] = value
+    return cls(**kw)
+
+
+def config_from_store(store_path: Path | str, stages: Iterable[Stage] | None = None) -> Config:
+    """The effective configuration a store was built with (its root attribute ``config``)."""
+    store = Store(store_path)
+    if not store.exists():
+        raise ConfigError(f"no feature store at {store.path}; run `soft features` first")
+    stored = store.attrs().get("config")
+    if not stored:
+        raise ConfigError(f"store {store.path} has no recorded configuration (root attribute 'config')")
+    ds = dict(stored["dataset"])
+    entry = DatasetEntry(
+        name=ds.pop("name"),
+        kind=ds.pop("kind"),
+        options=dict(ds.pop("options", {})),
+        settings=ds,
+        file=Path("<store>"),
+    )
+    params = {}
+    for s in stages if stages is not None else all_stages():
+        data = stored.get("stages", {}).get(s.name)
+        try:
+            params[s.name] = rebuild_params(s.params, data) if data is not None else s.params()
+        except (TypeError, ValueError) as e:
+            raise ConfigError(
+                f"store {store.path}: stored parameters of stage {s.name} invalid: {e}"
+            ) from None
+    run = rebuild_params(RunParams, stored.get("run", {}))
+    return Config(dataset=entry, stage_params=params, run=run)
+
+
+def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
+    """`stage.key=value` overrides that do not change results (device, threads, batch size).
+
+    A fingerprinted parameter would make the online features differ from the
+    store's: refused with the key named.
+    """
+    params = dict(config.stage_params)
+    for item in overrides:
+        key, value = split_override(item, "attend.threads=2")
+        head, _, rest = key.partition(".")
+        if head not in params or not rest:
+            raise ConfigError(f"online override {item!r}: expected STAGE.KEY=VALUE, e.g. attend.threads=2")
+        new = override(params[head], head, rest, value)
+        if fingerprint_params(new) != fingerprint_params(params[head]):
+            raise ConfigError(
+                f"online override {item!r} changes a result-defining parameter; the online features would "
+                "no longer match the store (only device, threads, batch size may change)"
+            )
+        params[head] = new
+    return dataclasses.replace(config, stage_params=params)
+
+
+# --- the online computation ---------------------------------------------------------------------
+
+
+def _producer(array_name: str) -> str:
+    return SPECS[array_name].stage
+
+
+class OnlineFeatures:
+    """Compute a store's feature set for new frames, one (or a few) at a time.
+
+    ``OnlineFeatures(store, "soft").vector(image, state=state)`` gives the same
+    vector the runner stores for a frame with that image.
+    """
+
+    def __init__(
+        self,
+        store_path: Path | str,
+        feature_set: str = "soft",
+        *,
+        skip: Iterable[str] = (),
+        overrides: Iterable[str] = (),
+    ) -> None:
+        self.store_path = Path(store_path)
+        self.output = feature_array(feature_set)
+        self.config = apply_overrides(config_from_store(self.store_path), overrides)
+        by_name = {s.name: s for s in all_stages()}
+        skip = set(skip)
+        unknown = skip - set(by_name)
+        if unknown:
+            raise ConfigError(
+                f"online: unknown stage(s) to skip {sorted(unknown)}; stages: {', '.join(by_name)}"
+            )
+        active = {n for n, s in by_name.items() if n not in skip and is_enabled(s, self.config)}
+        target = _producer(self.output)
+        if target not in active:
+            raise ConfigError(
+                f"online: {self.output} comes from stage {target}, which is disabled or skipped"
+            )
+        self.stages = self._needed(target, by_name, active)
+        self._check_published()
+        self.config = _without_unread_rollout(self.config, self.stages)
+        self.state = {s.name: read_fit_state(str(self.store_path), s.name) for s in self.stages if s.fit}
+
+    def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
+        """`target` and the active stages it reads, directly or not, in registry order (the planner's
+        graph walk); a required read of an inactive stage is an error."""
+        stages = all_stages()
+        need = upstream(target, [s for s in stages if s.name in active])
+        by_group = writers(stages)
+        for name in sorted(need):
+            for r in by_name[name].reads:
+                up = by_group.get(group_of(r))
+                if up is not None and up != name and up not in active:
+                    raise ConfigError(
+                        f"online: stage {name} reads {r}, but stage {up} is disabled or skipped"
+                    )
+        return [s for s in stages if s.name in need]
+
+    def _check_published(self) -> None:
+        """Every needed stage is in the store, built by this code version with these parameters."""
+        store = Store(self.store_path)
+        for s in self.stages:
+            group = SPECS[s.writes[0]].group
+            manifest = store.manifest(group)
+            if not manifest:
+                raise ConfigError(
+                    f"store {self.store_path}: stage {s.name} is not published; run `soft features`"
+                )
+            if manifest.get("version") != s.version:
+                raise ConfigError(
+                    f"store {self.store_path}: stage {s.name} was built by code version "
+                    f"{manifest.get('version')}, this code is {s.version}; rebuild the store"
+                )
+            built, now_code = manifest.get("code") or {}, code_identity(s.code_modules)
+            edited = sorted(m for m in now_code if built.get(m) != now_code[m])
+            if edited:
+                raise ConfigError(
+                    f"store {self.store_path}: stage {s.name} was built by other code ({', '.join(edited)} "
+                    "differ); run `soft features` on it first"
+                )
+            stored = manifest.get("params")
+            now = _jsonable(fingerprint_params(self.config.params(s.name)))
+            if stored is not None and stored != now:
+                raise ConfigError(
+                    f"store {self.store_path}: stage {s.name} parameters differ from the store's"
+                )
+
+    @property
+    def stage_names(self) -> list[str]:
+        return [s.name for s in self.stages]
+
+    def compute(self, source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """Every array of the needed stages for a batch of raw frames.
+
+        `source` holds ``image`` (B,H,W,3) u8 and optionally ``state`` (B,S), ``action`` (B,A),
+        ``episode_index``, ``frame_index`` (B,) and ``timestamp`` (B,): what a Source's
+        ``read`` returns.
+        """
+        image = np.asarray(source["image"])
+        if image.ndim == 3:
+            raise ValueError(f"online: image must be a batch (B,H,W,3), got {image.shape}; use vector()")
+        b = image.shape[0]
+        raw = {
+            "image": image.astype(np.uint8, copy=False),
+            "episode_index": np.zeros(b, np.int64),
+            "frame_index": np.arange(b, dtype=np.int64),
+            "timestamp": np.zeros(b, np.float64),
+            "action": np.zeros((b, 1), np.float32),
+            "state": np.zeros((b, 1), np.float32),
+        }
+        raw.update({k: np.asarray(v) for k, v in source.items() if k != "image"})
+        arrays: dict[str, np.ndarray] = {SOURCE_PREFIX + k: v for k, v in raw.items()}
+        for s in self.stages:
+            inputs = {r: arrays[r] for r in s.reads}
+            inputs.update({r: arrays[r] for r in s.optional_reads if r in arrays})
+            out = s.compute(self.config.params(s.name), inputs, self.state.get(s.name, {}))
+            for name, value in out.items():
+                value = np.asarray(value)
+                SPECS[name].check(value)
+                arrays[name] = value
+        return {k: v for k, v in arrays.items() if not k.startswith(SOURCE_PREFIX)}
+
+    def vectors(self, images: np.ndarray, **source: np.ndarray) -> np.ndarray:
+        """(B, D) feature vectors of a batch of frames."""
+        return self.compute({"image": images, **source})[self.output]
+
+    def vector(
+        self,
+        image: np.ndarray,
+        state: np.ndarray | None = None,
+        *,
+        episode_index: int = 0,
+        frame_index: int = 0,
+        timestamp: float = 0.0,
+    ) -> np.ndarray:
+        """(D,) feature vector of one frame (H,W,3) u8."""
+        src: dict[str, np.ndarray] = {
+            "episode_index": np.array([episode_index], np.int64),
+            "frame_index": np.array([frame_index], np.int64),
+            "timestamp": np.array([timestamp], np.float64),
+        }
+        if state is not None:
+            src["state"] = np.asarray(state, np.float32).reshape(1, -1)
+        return self.vectors(np.asarray(image)[None], **src)[0]
+
+
+def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
+    """Skip the attention rollout when no needed stage reads it (flat feature sets): it changes no
+    other attend array and costs about a quarter of attend's time per frame."""
+    reads = {r for s in stages for r in (*s.reads, *s.optional_reads)}
+    if "attend/rollout" in reads or "attend" not in config.stage_params:
+        return config
+    params = dict(config.stage_params)
+    params["attend"] = dataclasses.replace(params["attend"], rollout_dtype="none")
+    return dataclasses.replace(config, stage_params=params)
+
+
+def _jsonable(obj: Any) -> Any:
+    import json
+
+    return json.loads(json.dumps(obj, default=str))
+
+
+def store_frames(store_path: Path | str, rows: np.ndarray) -> dict[str, np.ndarray]:
+    """Raw ``source/*``-like inputs of stored frames (the ingested image, not the source's)."""
+    g = open_root(store_path)
+    rows = np.asarray(rows, dtype=np.int64)
+    names = ("image", "episode_index", "frame_index", "timestamp", "action", "state")
+    return {n: g[f"frames/{n}"].get_orthogonal_selection((rows,)) for n in names}

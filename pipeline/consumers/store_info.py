@@ -1,0 +1,170 @@
+"""What a store holds and what it costs: bytes on disk per group and array, per frame, and which
+stage groups were built by the code version this checkout has (`soft info STORE`).
+
+Sizes are the files on disk (zarr chunks after compression), so they are what a user pays in
+storage; the uncompressed size is beside them to show what each codec saves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.engine.tables import aligned
+from pipeline.store import Store, disk_bytes, open_root
+
+
+@dataclass
+class ArrayInfo:
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...]
+    codec: str
+    disk_bytes: int
+    raw_bytes: int
+
+
+@dataclass
+class GroupInfo:
+    name: str
+    stage: str | None
+    built_version: str | None
+    code_version: str | None
+    disk_bytes: int = 0  # everything under the group's folder, metadata included
+    arrays: list[ArrayInfo] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)  # by retention; recomputed when a run needs them
+    current: bool | None = None  # the last run's verdict (root attrs), None when unrecorded
+    run_status: str | None = None  # the last run's plan status of the stage (fresh, disabled, ...)
+
+    @property
+    def status(self) -> str:
+        if self.stage is None:
+            return "-"
+        if self.built_version is None:
+            return "not published"
+        if self.code_version is not None and self.built_version != self.code_version:
+            return f"stale (built by v{self.built_version}, code v{self.code_version})"
+        if self.run_status == "disabled":
+            return "disabled in the last run (left from an earlier one)"
+        if self.current is False:
+            return "not current (the last run did not finish it)"
+        return "current"
+
+
+def _codec(arr) -> str:
+    comps = getattr(arr, "compressors", ()) or ()
+    return (
+        ", ".join(
+            type(c).__name__
+            + (f"({c.cname}, {c.clevel}, {c.shuffle})" if hasattr(c, "cname") else "")
+            + (f"({c.level})" if hasattr(c, "level") else "")
+            for c in comps
+        )
+        or "-"
+    )
+
+
+def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
+    """(frames, groups) of a published store."""
+    from pipeline.engine.registry import all_stages
+    from schemas.specs import SPECS
+
+    store = Store(path)
+    if not store.exists():
+        raise FileNotFoundError(f"{path}: no store here (no zarr.json)")
+    versions = {s.name: s.version for s in all_stages()}
+    root = open_root(store.path)
+    attrs = store.attrs()
+    n_frames = int(attrs.get("n_frames") or 0)
+    runs = attrs.get("stages") or {}
+    current = store.current_stages()
+    groups = []
+    for gname, group in sorted(root.groups()):
+        stage = next((s.stage for s in SPECS.values() if s.group == gname), None)
+        manifest = store.manifest(gname) or {}
+        info = GroupInfo(
+            gname, stage, manifest.get("version"), versions.get(stage or ""), disk_bytes(store.path / gname)
+        )
+        info.dropped = store.missing_arrays(gname, manifest)
+        run_state = runs.get(stage or "")
+        if isinstance(run_state, dict) and current is not None:
+            info.current = stage in current
+            info.run_status = run_state.get("status")
+        for aname, arr in sorted(group.arrays()):
+            raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
+            info.arrays.append(
+                ArrayInfo(
+                    f"{gname}/{aname}",
+                    tuple(arr.shape),
+                    str(arr.dtype),
+                    tuple(arr.chunks),
+                    _codec(arr),
+                    disk_bytes(store.path / gname / aname),
+                    raw,
+                )
+            )
+        fit = store.path / gname / "fit"
+        if fit.exists():
+            info.arrays.append(ArrayInfo(f"{gname}/fit/*", (), "", (), "", disk_bytes(fit), 0))
+        groups.append(info)
+    return n_frames, groups
+
+
+def _size(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1024 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1024
+    return f"{n:.1f} TB"
+
+
+def format_info(
+    path: Path | str,
+    n_frames: int,
+    groups: list[GroupInfo],
+    arrays: bool = False,
+    retention: str | None = None,
+) -> str:
+    total = sum(g.disk_bytes for g in groups)
+    per = max(n_frames, 1)
+    lines = [f"{path}: {n_frames} frames, {_size(total)} on disk ({_size(total / per)} per frame)"]
+    dropped = [a for g in groups for a in g.dropped]
+    if dropped:
+        lines.append(
+            f"  retention {retention or '?'}: dropped {', '.join(dropped)} "
+            "(recomputed when a run needs them; --set run.retention=all keeps them)"
+        )
+    rows = [("group", "stage status", "on disk", "per frame", "share")]
+    for g in sorted(groups, key=lambda g: -g.disk_bytes):
+        rows.append(
+            (
+                g.name,
+                g.status,
+                _size(g.disk_bytes),
+                _size(g.disk_bytes / per),
+                f"{100 * g.disk_bytes / max(total, 1):.1f}%",
+            )
+        )
+    lines += ["  " + r for r in aligned(rows)]
+    if arrays:
+        rows = [("array", "shape", "dtype", "chunks", "codec", "on disk", "uncompressed", "ratio")]
+        for g in groups:
+            for a in sorted(g.arrays, key=lambda a: -a.disk_bytes):
+                ratio = f"{a.raw_bytes / a.disk_bytes:.1f}x" if a.disk_bytes and a.raw_bytes else "-"
+                rows.append(
+                    (
+                        a.name,
+                        str(a.shape),
+                        a.dtype,
+                        str(a.chunks),
+                        a.codec,
+                        _size(a.disk_bytes),
+                        _size(a.raw_bytes),
+                        ratio,
+                    )
+                )
+        lines += [""] + ["  " + r for r in aligned(rows)]
+    return "\n".join(lines)

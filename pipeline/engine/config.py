@@ -1,0 +1,268 @@
+"""Configuration: the dataset registry, stage parameters and `--set` overrides.
+
+The effective configuration is a plain JSON-able dict stored in the store, so
+a store always says how it was made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Stage
+
+__all__ = ["ConfigError"]  # re-exported: callers of the engine catch it from here too
+
+
+REGISTRY_DIR = Path(__file__).parents[1] / "datasets"
+SOURCE_KINDS = ("lerobot", "mcap", "builtin")
+# Short names users type, mapped onto the parameter they mean.
+ALIASES = {"backbone": "attend.backbone"}
+
+
+@dataclass(frozen=True)
+class DatasetEntry:
+    """One registry entry (a small TOML file): where the data is and how to read it."""
+
+    name: str
+    kind: str
+    settings: dict[str, Any]  # source options: root/path, repo_id, camera_key, topics, ...
+    options: dict[str, Any]  # dataset options (builtin generation: episodes, seed, ...)
+    file: Path
+
+    @property
+    def description(self) -> str:
+        return str(self.settings.get("description", ""))
+
+
+def registry_dirs() -> list[Path]:
+    """Built-in entries, plus any directories named in SOFT_DATASETS (os.pathsep-separated)."""
+    extra = [Path(p) for p in os.environ.get("SOFT_DATASETS", "").split(os.pathsep) if p]
+    return [REGISTRY_DIR, *extra]
+
+
+def known_datasets() -> dict[str, Path]:
+    found: dict[str, Path] = {}
+    for d in registry_dirs():
+        if d.is_dir():
+            for f in sorted(d.glob("*.toml")):
+                found[f.stem] = f
+    return found
+
+
+def load_dataset(name: str) -> DatasetEntry:
+    known = known_datasets()
+    if name not in known:
+        raise ConfigError(f"unknown dataset {name!r}; known datasets: {', '.join(sorted(known)) or '(none)'}")
+    file = known[name]
+    try:
+        raw = tomllib.loads(file.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{file}: invalid TOML: {e}") from None
+    kind = raw.get("kind")
+    if kind not in SOURCE_KINDS:
+        raise ConfigError(f"{file}: kind must be one of {', '.join(SOURCE_KINDS)}, got {kind!r}")
+    options = dict(raw.pop("options", {}))
+    settings = {k: _expand(v) for k, v in raw.items()}
+    return DatasetEntry(name=name, kind=kind, settings=settings, options=options, file=file)
+
+
+def _expand(value: Any) -> Any:
+    return os.path.expandvars(value) if isinstance(value, str) else value
+
+
+@dataclass(frozen=True)
+class RunParams:
+    """Settings of the run itself (section `run`)."""
+
+    chunk_frames: int = 16  # frames per zarr chunk and per Dask task; changing it rebuilds the store
+    workers: int = 2  # Dask workers (threads or processes)
+    # What the store keeps (schemas.specs.RETENTION): all | compact | outputs. None: what the store was
+    # last built with, "compact" for a new store. Dropped arrays are recomputed when a run needs them.
+    retention: Literal["all", "compact", "outputs"] | None = None
+
+
+@dataclass
+class Config:
+    """A resolved configuration: dataset entry, one Params instance per stage, run settings."""
+
+    dataset: DatasetEntry
+    stage_params: dict[str, Any]
+    run: RunParams = field(default_factory=RunParams)
+
+    def params(self, stage: str) -> Any:
+        try:
+            return self.stage_params[stage]
+        except KeyError:
+            raise ConfigError(f"no stage {stage!r}; stages: {', '.join(self.stage_params)}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "dataset": {
+                "name": self.dataset.name,
+                "kind": self.dataset.kind,
+                **self.dataset.settings,
+                "options": self.dataset.options,
+            },
+            "run": dataclasses.asdict(self.run),
+            "stages": {name: dataclasses.asdict(p) for name, p in self.stage_params.items()},
+        }
+
+
+def split_override(item: str, example: str = "cluster.k_max=6") -> tuple[str, str]:
+    """The one KEY=VALUE parser of `--set` and online overrides: (stripped key, value)."""
+    key, sep, value = item.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set expects KEY=VALUE, e.g. {example}; got {item!r}")
+    return key.strip(), value
+
+
+def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -> Config:
+    """Resolve a dataset name and `--set key=value` overrides into a Config."""
+    entry = load_dataset(dataset)
+    params = {s.name: s.params() for s in stages}
+    run = RunParams()
+    for item in overrides:
+        key, value = split_override(item)
+        head, _, rest = key.partition(".")
+        if head in ALIASES:
+            key = ALIASES[head] + ("." + rest if rest else "")
+            head, _, rest = key.partition(".")
+        if head == "dataset" or (not rest and head not in params and head != "run"):
+            # dataset options: `--set dataset.episodes=3` or the bare `--set episodes=3`
+            opt = rest if head == "dataset" else head
+            if not opt:
+                raise ConfigError(f"--set {item!r}: name a dataset option, e.g. dataset.episodes=3")
+            entry = _override_dataset(entry, opt, _parse_loose(value))
+        elif head == "run":
+            run = override(run, "run", rest, value)
+        elif head in params:
+            params[head] = override(params[head], head, rest, value)
+        else:
+            raise ConfigError(
+                f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
+            )
+    return Config(dataset=entry, stage_params=params, run=run)
+
+
+def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry:
+    """File sources take `dataset.KEY` as a source setting (root, camera_key, ...); built-in datasets
+    as a generation option (episodes, seed), except where the data goes (root)."""
+    if entry.kind != "builtin" or key == "root":
+        return dataclasses.replace(entry, settings={**entry.settings, key: _expand(value)})
+    return dataclasses.replace(entry, options={**entry.options, key: value})
+
+
+def override(obj: Any, section: str, path: str, value: str) -> Any:
+    """Return a copy of dataclass `obj` with dotted field `path` set from string `value`."""
+    name, _, rest = path.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    if name not in fields:
+        raise ConfigError(
+            f"unknown key {section}.{name}; valid keys of {section}: {', '.join(valid_keys(obj))}"
+        )
+    current = getattr(obj, name)
+    if rest:
+        if not dataclasses.is_dataclass(current):
+            raise ConfigError(f"{section}.{name} has no sub-keys")
+        new = override(current, f"{section}.{name}", rest, value)
+    else:
+        if dataclasses.is_dataclass(current):
+            raise ConfigError(
+                f"{section}.{name} is a group; set one of: {', '.join(f'{name}.{k}' for k in valid_keys(current))}"
+            )
+        hint = typing.get_type_hints(type(obj)).get(name, type(current))
+        new = parse_value(value, hint, f"{section}.{name}")
+    try:
+        return dataclasses.replace(obj, **{name: new})
+    except (ValueError, TypeError) as e:  # __post_init__ validation
+        raise ConfigError(f"{section}.{name}={value}: {e}") from None
+
+
+def valid_keys(obj: Any) -> list[str]:
+    keys = []
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            keys += [f"{f.name}.{k}" for k in valid_keys(v)]
+        else:
+            keys.append(f.name)
+    return keys
+
+
+def parse_value(text: str, hint: Any, key: str) -> Any:
+    """Parse a command-line string as the field's annotated type."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if text.lower() in ("none", "null", "") and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return parse_value(text, a, key)
+            except ConfigError:
+                pass
+        raise ConfigError(f"{key}: cannot parse {text!r} as {_type_name(hint)}")
+    if origin is typing.Literal:
+        for a in args:
+            if str(a) == text:
+                return a
+        raise ConfigError(f"{key}: {text!r} is not one of {', '.join(map(str, args))}")
+    if origin in (tuple, list):
+        items = [t.strip() for t in text.split(",") if t.strip()]
+        inner = args[0] if args else str
+        return origin(parse_value(t, inner, key) for t in items)
+    try:
+        if hint is bool:
+            low = text.lower()
+            if low in ("true", "1", "yes", "on"):
+                return True
+            if low in ("false", "0", "no", "off"):
+                return False
+            raise ValueError(text)
+        if hint in (int, float, str):
+            return hint(text)
+    except ValueError:
+        raise ConfigError(f"{key}: {text!r} is not a valid {_type_name(hint)}") from None
+    raise ConfigError(f"{key}: unsupported parameter type {_type_name(hint)}")
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
+
+
+def _parse_loose(text: str) -> Any:
+    """Dataset options have no declared types: take the most specific reading."""
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    return text
+
+
+def fingerprint_params(obj: Any) -> dict[str, Any]:
+    """The parameters that define a stage's result (fields marked fingerprint=False left out)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        if not f.metadata.get("fingerprint", True):
+            continue
+        v = getattr(obj, f.name)
+        if f.metadata.get("file") and v and Path(v).is_file():
+            from pipeline.engine.fingerprints import file_digests
+
+            v = {"path": str(v), "sha256": file_digests([Path(v)])[Path(v)][:20]}
+        out[f.name] = fingerprint_params(v) if dataclasses.is_dataclass(v) else v
+    return out

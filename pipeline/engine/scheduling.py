@@ -1,0 +1,134 @@
+"""Running a task graph on the chosen Dask scheduler, with one progress bar per stage."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import dask
+from dask.callbacks import Callback
+from threadpoolctl import threadpool_limits
+from tqdm.auto import tqdm
+
+from pipeline.engine.errors import ConfigError
+
+SCHEDULERS = ("threads", "processes", "distributed")
+
+
+def check_scheduler(scheduler: str) -> None:
+    if scheduler not in SCHEDULERS and "://" not in scheduler:
+        raise ConfigError(f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT")
+
+
+class _Progress:
+    """Per-stage tqdm bars counting frames, and per-stage wall seconds."""
+
+    def __init__(
+        self, frames_per_key: Mapping[Any, tuple[str, int]], totals: Mapping[str, int], enabled: bool
+    ):
+        self.frames_per_key = frames_per_key
+        self.bars = {
+            name: tqdm(
+                total=total, desc=f"{name:<11}", unit="frame", position=i, leave=True, disable=not enabled
+            )
+            for i, (name, total) in enumerate(totals.items())
+        }
+        self.first: dict[str, float] = {}
+        self.last: dict[str, float] = {}
+
+    def started(self, key: Any) -> None:
+        if key in self.frames_per_key:
+            self._begin(self.frames_per_key[key][0])
+
+    def _begin(self, stage: str) -> None:
+        """A stage's clock (seconds, frames/s, ETA) starts with its first task, not with the run."""
+        if stage not in self.first:
+            self.first[stage] = time.perf_counter()
+            self.bars[stage].reset(total=self.bars[stage].total)
+
+    def finished(self, key: Any) -> None:
+        if key not in self.frames_per_key:
+            return
+        stage, frames = self.frames_per_key[key]
+        self._begin(stage)
+        self.last[stage] = time.perf_counter()
+        if frames:
+            self.bars[stage].update(frames)
+
+    def close(self) -> dict[str, float]:
+        for bar in self.bars.values():
+            bar.close()
+        return {s: self.last[s] - self.first[s] for s in self.last}
+
+
+class _Callback(Callback):
+    def __init__(self, progress: _Progress):
+        super().__init__()
+        self.progress = progress
+
+    def _pretask(self, key, dsk, state):
+        self.progress.started(key)
+
+    def _posttask(self, key, result, dsk, state, worker_id):
+        self.progress.finished(key)
+
+
+def execute_graph(
+    graph: dict,
+    targets: list,
+    frames_per_key: Mapping[Any, tuple[str, int]],
+    totals: Mapping[str, int],
+    scheduler: str,
+    workers: int,
+    progress: bool,
+) -> dict[str, float]:
+    """Run `graph` to compute `targets`; return wall seconds per stage.
+
+    scheduler: "threads" (default), "processes", "distributed" (a LocalCluster
+    started and stopped here) or the address of an existing cluster
+    ("tcp://HOST:PORT").
+    """
+    bars = _Progress(frames_per_key, totals, progress)
+    try:
+        if scheduler == "threads":
+            # tasks limit the (process-wide) BLAS pool to one thread; give it back afterwards
+            with _Callback(bars), threadpool_limits(limits=None):
+                dask.threaded.get(graph, targets, num_workers=workers)
+        elif scheduler == "processes":
+            with _Callback(bars):
+                dask.multiprocessing.get(graph, targets, num_workers=workers)
+        elif scheduler == "distributed" or "://" in scheduler:
+            _run_distributed(graph, targets, bars, scheduler, workers)
+        else:
+            raise ValueError(
+                f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT"
+            )
+    finally:
+        seconds = bars.close()
+    return seconds
+
+
+def _run_distributed(graph, targets, bars: _Progress, scheduler: str, workers: int) -> None:
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if scheduler == "distributed":
+        cluster = LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+        )
+        client = Client(cluster)
+    else:
+        client = Client(scheduler, timeout="10s")
+    try:
+        futures = client.get(graph, targets, sync=False)
+        for fut in as_completed(futures):
+            if fut.status == "error":
+                for other in futures:
+                    other.cancel()
+                fut.result()  # re-raises the task's exception
+            bars.finished(fut.key)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()

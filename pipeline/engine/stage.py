@@ -1,0 +1,114 @@
+"""The stage contract every module in `stages/` follows.
+
+A stage is pure compute: the runner hands it numpy arrays for one chunk of
+frames (and, when it has one, the state its `fit` produced) and stores what it
+returns. Stages never open files, pick chunk sizes or talk to Dask; that is what
+keeps each one testable on small arrays and each run incremental.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+Arrays = Mapping[str, np.ndarray]
+"""Arrays keyed by their store name, e.g. ``"attend/keys"``; axis 0 is frames."""
+
+
+def param(default: Any, *, help: str = "", fingerprint: bool = True, file: bool = False) -> Any:
+    """A parameter field with a help text.
+
+    ``fingerprint=False`` marks settings that change how a result is computed but
+    not what it is (device, batch size, threads): changing them never triggers a
+    recompute. ``file=True`` marks a path whose file's content, not its name, is
+    what the fingerprint holds (weights): replacing the file recomputes.
+    """
+    kw: dict[str, Any] = {"metadata": {"help": help, "fingerprint": fingerprint, "file": file}}
+    if isinstance(default, (list, dict, set)) or dataclasses.is_dataclass(default):
+        kw["default_factory"] = (
+            (lambda d=default: d) if not dataclasses.is_dataclass(default) else type(default)
+        )
+    else:
+        kw["default"] = default
+    return field(**kw)
+
+
+@dataclass(frozen=True)
+class FitContext:
+    """What `select_fit_frames` may look at: the dataset's episode table."""
+
+    episode_index: np.ndarray  # (E,) episode ids, in store order
+    episode_from: np.ndarray  # (E,) first global frame of each episode
+    episode_to: np.ndarray  # (E,) one past the last global frame
+    n_frames: int
+
+
+@dataclass(frozen=True)
+class Stage:
+    """Declaration of one pipeline stage.
+
+    name:     the stage's name, also its config section and its store group.
+    params:   a frozen dataclass type; every field has a default.
+    reads:    store arrays the stage needs for each chunk ("attend/keys").
+    writes:   store arrays it produces; each must be declared in `schemas.specs`.
+    compute:  ``compute(params, inputs, state) -> {array name: array}``; arrays
+              with frames on axis 0, one row per input frame.
+    version:  a manual override: bump it to recompute a stage whose code did
+              not change (the code itself is fingerprinted, see `helpers`).
+    helpers:  modules besides the stage's own whose code defines its result
+              (``"stages.spectral"``); their syntax trees, with the stage
+              module's, are its code identity (pipeline/engine/fingerprints.py). A test
+              checks that every project module a stage imports is declared.
+    optional_reads: arrays passed when their producing stage is enabled (e.g.
+              CRF masks when refinement is on), absent from `inputs` otherwise.
+    optional_writes: arrays a stage may or may not produce (ground truth
+              exists only for some sources).
+    fit:      optional ``fit(params, inputs) -> state`` over the frames chosen
+              by ``select_fit_frames(params, ctx) -> global frame indices``;
+              `fit_reads` names the arrays it receives for those frames. The
+              state (a dict of arrays) is saved in the store and passed to every
+              `compute` call.
+    enabled:  optional ``enabled(config) -> bool`` over the whole resolved
+              configuration (a stage may depend on the backbone kind); a
+              disabled stage is skipped and its arrays are absent.
+    summary:  optional ``summary(arrays) -> str``: one line for the run summary
+              after the stage ran, from its published `summary_reads` (whole
+              arrays; fit state as "<stage>/fit/<key>").
+
+    `compute` and `fit` run with the BLAS and OpenMP pools of numpy, scipy and
+    scikit-learn limited to one thread: Dask already runs one task per worker in
+    parallel, and two contending threads made a 256x256 `eigh` ~700x slower here.
+    A stage that wants more threads sets them itself (attend sets torch's).
+    """
+
+    name: str
+    params: type
+    reads: tuple[str, ...]
+    writes: tuple[str, ...]
+    compute: Callable[[Any, Arrays, Arrays], dict[str, np.ndarray]]
+    version: str = "1"
+    optional_reads: tuple[str, ...] = ()
+    optional_writes: tuple[str, ...] = ()
+    fit: Callable[[Any, Arrays], dict[str, np.ndarray]] | None = None
+    fit_reads: tuple[str, ...] = ()
+    select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None
+    enabled: Callable[[Any], bool] | None = None
+    summary: Callable[[Arrays], str] | None = None
+    summary_reads: tuple[str, ...] = ()
+    helpers: tuple[str, ...] = ()
+    doc: str = ""
+
+    @property
+    def code_modules(self) -> tuple[str, ...]:
+        """The modules whose code defines this stage's result: its own, then its helpers."""
+        return (self.compute.__module__, *self.helpers)
+
+    @property
+    def upstream_groups(self) -> set[str]:
+        """Store groups (stage names) this stage depends on."""
+        names = self.reads + self.optional_reads + self.fit_reads
+        return {n.split("/", 1)[0] for n in names}

@@ -1,0 +1,145 @@
+"""What one Dask task does: read a chunk's inputs, call the stage, write its chunk, mark it done.
+
+Tasks run in threads, in other processes or on other machines, so a job is a
+small picklable description and the stage is looked up by name on the worker.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from pipeline.engine.stage import Stage
+from pipeline.store import create_frame_array, mark_chunk_done, open_root, write_small_array
+from schemas import SPECS
+
+SOURCE_PREFIX = "source/"
+FIT_GROUP = "fit"
+REFERENCE_FRAMES = "reference_frames"  # (m,) int64 global frame indices a fitted stage drew
+
+
+class StageError(RuntimeError):
+    """A stage failed on a chunk; the message names stage, frames and episodes."""
+
+
+@dataclass(frozen=True)
+class ChunkJob:
+    stage: str
+    params: Any
+    chunk: int
+    start: int
+    stop: int
+    n_frames: int
+    chunk_frames: int
+    out_root: str  # building folder (a zarr hierarchy)
+    inputs: tuple[tuple[str, str], ...]  # (array name, root it lives under)
+    fit_root: str | None  # where the fit state of this stage lives
+    source: Any = None  # the ingest stage reads from the source
+    create: bool = False  # the first chunk to run creates the arrays; the others depend on it
+
+
+@dataclass(frozen=True)
+class FitJob:
+    stage: str
+    params: Any
+    frames: tuple[int, ...]
+    out_root: str
+    inputs: tuple[tuple[str, str], ...]
+
+
+def one_thread_pools() -> None:
+    """Limit this worker's BLAS/OpenMP pools to one thread (see the stage contract). Left in place:
+    every task sets the same value, so concurrent tasks never race on a restore."""
+    threadpool_limits(limits=1)
+
+
+def lookup_stage(name: str) -> Stage:
+    from pipeline.engine.registry import stage_by_name
+
+    return stage_by_name(name)
+
+
+def read_inputs(
+    inputs: tuple[tuple[str, str], ...], rows: slice | np.ndarray, optional: tuple[str, ...] = ()
+) -> dict[str, np.ndarray]:
+    """Read `rows` of each input; an optional input its producer did not write is left out."""
+    out = {}
+    for name, root in inputs:
+        g = open_root(root)
+        if name in optional and name not in g:
+            continue
+        arr = g[name]
+        out[name] = arr[rows] if isinstance(rows, slice) else arr.get_orthogonal_selection((rows,))
+    return out
+
+
+def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
+    if fit_root is None:
+        return {}
+    g = open_root(Path(fit_root) / stage / FIT_GROUP)
+    return {name: arr[...] for name, arr in g.arrays()}
+
+
+def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
+    stage = lookup_stage(job.stage)
+    inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
+    one_thread_pools()
+    try:
+        state = stage.fit(job.params, inputs)
+    except Exception as e:
+        raise StageError(
+            f"stage {job.stage} failed fitting on {len(job.frames)} reference frames: {e}"
+        ) from e
+    # The frames a stage fitted on are recorded beside its state: evaluations must not score them.
+    state = {**state, REFERENCE_FRAMES: np.asarray(job.frames, dtype=np.int64)}
+    for key, value in state.items():
+        write_small_array(Path(job.out_root), f"{job.stage}/{FIT_GROUP}/{key}", np.asarray(value))
+    mark_chunk_done(Path(job.out_root), "fit")
+    return (job.stage, "fit", len(job.frames))
+
+
+def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
+    stage = lookup_stage(job.stage)
+    rows = slice(job.start, job.stop)
+    if job.source is not None:
+        raw = job.source.read(job.start, job.stop)
+        inputs = {SOURCE_PREFIX + k: v for k, v in raw.items()}
+    else:
+        inputs = read_inputs(job.inputs, rows, stage.optional_reads)
+    state = read_fit_state(job.fit_root, job.stage)
+    one_thread_pools()
+    try:
+        outputs = stage.compute(job.params, inputs, state)
+    except Exception as e:
+        raise StageError(f"stage {job.stage} failed on frames {job.start}..{job.stop - 1}: {e}") from e
+    n = job.stop - job.start
+    missing = set(stage.writes) - set(outputs)
+    if missing:
+        raise StageError(f"stage {job.stage} returned no {', '.join(sorted(missing))}")
+    for name, value in outputs.items():
+        value = np.asarray(value)
+        spec = SPECS[name]
+        try:
+            spec.check(value)
+        except ValueError as e:
+            raise StageError(f"stage {job.stage}, frames {job.start}..{job.stop - 1}: {e}") from None
+        if value.shape[0] != n:
+            raise StageError(f"stage {job.stage} returned {value.shape[0]} rows of {name} for {n} frames")
+        if job.create:
+            arr = create_frame_array(
+                Path(job.out_root), name, job.n_frames, value.shape[1:], job.chunk_frames, sample=value
+            )
+        else:
+            arr = open_root(job.out_root, "r+")[name]
+            if arr.shape[1:] != value.shape[1:]:
+                raise StageError(
+                    f"stage {job.stage}, frames {job.start}..{job.stop - 1}: {name} rows have shape "
+                    f"{value.shape[1:]}, earlier frames {arr.shape[1:]}"
+                )
+        arr[rows] = value
+    mark_chunk_done(Path(job.out_root), job.chunk)
+    return (job.stage, job.chunk, n)

@@ -1,0 +1,1 @@
+"""Evaluations: segmentation against ground truth, offline probes and behaviour cloning."""

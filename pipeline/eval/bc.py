@@ -1,0 +1,518 @@
+"""`soft eval-bc`: behaviour cloning per feature set, rolled out in the simulator (paper Table II).
+
+The protocol follows R3M's evaluation, which the paper follows, where it matters
+(docs/eval.md says what differs and why):
+
+- input: the feature vector plus the proprioceptive state (``--no-state``: the
+  feature alone, the paper's eq. 2);
+- policy: BatchNorm on the input, MLP 256-256, Adam lr 1e-3, batch 32, 20k
+  steps, checkpoints at evenly spaced steps (`pipeline.eval.bc_policy`);
+- per seed (demo draw, policy init, scenes): every checkpoint runs on the same
+  `screen` scenes; the best one (ties: the later) then runs on `fresh` scenes it
+  has never seen. The table reports both: best-of-checkpoints, comparable with
+  R3M and the paper, which report the best of their evaluations, and biased
+  upwards by the choice; and the fresh-scene rate, which is not;
+- 95% intervals: Wilson on the successes pooled over seeds; the per-seed rates
+  are listed beside them;
+- calibration rows: ``blind`` (state only) and ``oracle`` (state + the
+  simulator's object state). An oracle that fails means a broken harness, not
+  a weak representation; the table says so.
+
+Rollouts step `envs` environments in lockstep and batch the backbone across them
+(`pipeline.eval.bc_rollout`). Image feature sets go through `pipeline.consumers.online`, the
+runner's stage code with the store's fit state; soft sets skip the CRF, flat
+sets skip the rollout too. Outputs under data/eval/<dataset>/: bc.csv (one row
+per feature set and seed), bc_episodes.csv (every episode, with its steps),
+bc.png.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.tables import aligned
+from pipeline.eval.bc_policy import Checkpoint, TrainSettings, train_policy
+from pipeline.eval.bc_rollout import (
+    FRESH_BASE,
+    SCREEN_BASE,
+    Featurizer,
+    Job,
+    Outcome,
+    RolloutEnv,
+    Scene,
+    run_lockstep,
+    simulator_for,
+    supported_datasets,
+)
+from pipeline.eval.common import up_to_date_store
+from pipeline.eval.intervals import wilson
+
+__all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_datasets", "train_policy"]
+
+DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
+CALIBRATION_SETS = ("blind", "oracle")
+EVAL_DIR = Path("data/eval")
+# feature set -> stages the online computation leaves out (they do not change that feature set)
+ONLINE_SKIP = {"soft": ("refine",), "soft_geom": ("refine",), "soft_where": ("refine",)}
+DEFAULT_DEMOS = {"mw_hammer": 10, "sim_pickupcup": 100}  # the paper's Table II settings
+HORIZON_CAP = 500  # R3M's horizon
+HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped
+
+
+@dataclass(frozen=True)
+class Protocol:
+    demos: int | None = None  # None: DEFAULT_DEMOS of the simulator
+    seeds: int = 3
+    # Sized so the default (4 feature sets + 2 calibration rows, 3 seeds) fits in 2 hours on 2 CPU cores
+    # at the measured ~0.15 s (soft) / ~0.12 s (flat) per rollout step: docs/eval.md.
+    screen: int = 3  # scenes per checkpoint, shared by checkpoints and feature sets
+    fresh: int = 15  # scenes for the chosen checkpoint
+    horizon: int | None = None  # None: HORIZON_FACTOR x the longest demo, at most HORIZON_CAP
+    envs: int = 8  # environments stepped in lockstep
+    # Added to both scene bases: a confirmation run on scenes no earlier run (or choice) has seen.
+    scene_offset: int = 0
+    with_state: bool = True
+    train: TrainSettings = field(default_factory=TrainSettings)
+
+    @classmethod
+    def quick(cls, **kw: Any) -> Protocol:
+        """One seed, two checkpoints of 5k steps, 2 + 8 scenes: a check in under 20 minutes."""
+        base = cls(seeds=1, screen=2, fresh=8, train=TrainSettings(steps=5000, checkpoints=2))
+        return dataclasses.replace(base, **kw)
+
+    def check(self) -> None:
+        if min(self.seeds, self.screen, self.fresh, self.envs) < 1 or (
+            self.demos is not None and self.demos < 1
+        ):
+            raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
+        if self.train.steps < 1 or self.train.checkpoints < 1:
+            raise ConfigError("eval-bc: --train-steps and --checkpoints must be >= 1")
+        if not 0 <= self.scene_offset <= FRESH_BASE - SCREEN_BASE - self.seeds:
+            raise ConfigError(
+                f"eval-bc: --scene-offset must be in 0..{FRESH_BASE - SCREEN_BASE - self.seeds} with "
+                f"{self.seeds} seeds, so screening and fresh scenes never overlap; got {self.scene_offset}"
+            )
+        if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
+            raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
+
+
+@dataclass
+class SeedResult:
+    feature_set: str
+    seed: int
+    checkpoint_steps: list[int]
+    screen_successes: list[int]  # per checkpoint, on the same `screen` scenes
+    screen_episodes: int
+    chosen_step: int
+    fresh_successes: int
+    fresh_episodes: int
+    success_steps: list[int]  # steps to success of the fresh successes
+    train_loss: float  # of the chosen checkpoint
+    seconds_per_step: float
+
+    @property
+    def best_screen(self) -> int:
+        return max(self.screen_successes)
+
+    @property
+    def fresh_rate(self) -> float:
+        return self.fresh_successes / self.fresh_episodes
+
+
+@dataclass
+class BCReport:
+    dataset: str
+    store: Path
+    protocol: Protocol
+    demos: int
+    horizon: int
+    results: list[SeedResult] = field(default_factory=list)
+    seconds: float = 0.0
+    seconds_pipeline: float = 0.0
+    seconds_train: float = 0.0
+
+    def feature_sets(self) -> list[str]:
+        return list(dict.fromkeys(r.feature_set for r in self.results))
+
+    def of(self, feature_set: str) -> list[SeedResult]:
+        return [r for r in self.results if r.feature_set == feature_set]
+
+    def fresh(self, feature_set: str) -> tuple[float, float, float]:
+        """(rate, low, high) in percent: pooled fresh successes with the Wilson 95% interval."""
+        rs = self.of(feature_set)
+        k, n = sum(r.fresh_successes for r in rs), sum(r.fresh_episodes for r in rs)
+        lo, hi = wilson(k, n)
+        return 100 * k / max(1, n), 100 * lo, 100 * hi
+
+    def best_of_checkpoints(self, feature_set: str) -> tuple[float, float, float]:
+        rs = self.of(feature_set)
+        k, n = sum(r.best_screen for r in rs), sum(r.screen_episodes for r in rs)
+        lo, hi = wilson(k, n)
+        return 100 * k / max(1, n), 100 * lo, 100 * hi
+
+    def table(self) -> str:
+        p = self.protocol
+        rows = [
+            (
+                "feature set",
+                "fresh scenes %",
+                "95% CI",
+                "per seed",
+                "best-of-ckpt %",
+                "chosen step",
+                "steps to success (median, max)",
+                "s/step",
+            )
+        ]
+        sets = self.feature_sets()
+        for fs in sets:
+            if fs in CALIBRATION_SETS and fs == next(s for s in sets if s in CALIBRATION_SETS):
+                rows.append(("calibration:", "", "", "", "", "", "", ""))
+            rs = self.of(fs)
+            rate, lo, hi = self.fresh(fs)
+            best, _, _ = self.best_of_checkpoints(fs)
+            steps = [s for r in rs for s in r.success_steps]
+            rows.append(
+                (
+                    fs,
+                    f"{rate:.1f}",
+                    f"[{lo:.1f}, {hi:.1f}]",
+                    "/".join(f"{100 * r.fresh_rate:.0f}" for r in rs),
+                    f"{best:.1f}",
+                    "/".join(str(r.chosen_step) for r in rs),
+                    f"{np.median(steps):.0f}, {max(steps)}" if steps else "-",
+                    f"{np.mean([r.seconds_per_step for r in rs]):.3f}",
+                )
+            )
+        seeds = len({r.seed for r in self.results})
+        lines = [
+            f"Behaviour cloning, {self.dataset}: {self.demos} demos, {seeds} seed(s); per seed "
+            f"{len(p.train.checkpoint_steps())} checkpoints x {p.screen} shared scenes, then the best on "
+            f"{p.fresh} fresh scenes; horizon {self.horizon} steps; input: feature"
+            f"{' + state' if p.with_state else ''}",
+            *aligned(rows),
+            "fresh scenes % = successes of the chosen checkpoint on scenes it was not chosen on (unbiased); "
+            "95% CI = Wilson, pooled over seeds;",
+            "best-of-ckpt % = the best checkpoint's rate on the screening scenes (as R3M/the paper report; "
+            "biased upwards by the choice).",
+        ]
+        oracle = self.of("oracle")
+        if oracle and self.fresh("oracle")[0] < 80:
+            lines.append(
+                f"WARNING: the oracle-state policy succeeds only {self.fresh('oracle')[0]:.0f}% of the time: "
+                "the harness (horizon, training, simulator) is broken, these rates say little about the features"
+            )
+        lines.append(
+            f"wall time: pipeline {self.seconds_pipeline:.0f} s, training {self.seconds_train:.0f} s, "
+            f"total {self.seconds:.0f} s"
+        )
+        return "\n".join(lines)
+
+
+# --- training data ------------------------------------------------------------------------------
+
+
+def object_states(config: Any, n_frames: int, episode_index: np.ndarray) -> np.ndarray:
+    """Per store frame, the simulator's object state from the dataset's GT sidecar (oracle input)."""
+    import zarr
+
+    from pipeline.builtin.writer import GT_STORE
+
+    root = config.dataset.settings.get("root")
+    path = Path(str(root)).expanduser() / GT_STORE
+    try:
+        g = zarr.open_group(str(path), mode="r")
+        arr, eps = g["object_state"][...], g["episode_index"][...]
+    except (FileNotFoundError, KeyError) as e:
+        raise ConfigError(
+            f"eval-bc: {path} has no object_state (the oracle's input; {type(e).__name__}); the dataset was "
+            f"generated by an older version: `soft data --dataset {config.dataset.name} --force`"
+        ) from None
+    if len(arr) != n_frames or not np.array_equal(eps, episode_index):
+        raise ConfigError(
+            f"eval-bc: {path} holds {len(arr)} frames, the store {n_frames}, or their episodes differ; "
+            "the oracle needs the store to hold the whole dataset in order"
+        )
+    return np.asarray(arr, np.float32)
+
+
+@dataclass
+class TrainingData:
+    """Per frame, everything a policy may read, and the action."""
+
+    action: np.ndarray
+    state: np.ndarray
+    objects: np.ndarray
+    features: dict[str, np.ndarray]
+
+    def select(self, rows: np.ndarray) -> TrainingData:
+        return TrainingData(
+            self.action[rows],
+            self.state[rows],
+            self.objects[rows],
+            {n: f[rows] for n, f in self.features.items()},
+        )
+
+    def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
+        if feature_set == "blind":
+            return self.state
+        if feature_set == "oracle":
+            return np.concatenate([self.state, self.objects], 1)
+        f = self.features[feature_set]
+        return np.concatenate([f, self.state], 1) if with_state else f
+
+
+def store_data(fs: Any, config: Any, feature_sets: Sequence[str]) -> TrainingData:
+    """Every frame's policy inputs and actions, read from the store once per evaluation."""
+    objects = np.zeros((fs.n_frames, 0), np.float32)
+    if "oracle" in feature_sets:
+        objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))
+    feats = {
+        n: np.asarray(fs.array(n), np.float32).reshape(fs.n_frames, -1)
+        for n in feature_sets
+        if n not in CALIBRATION_SETS
+    }
+    return TrainingData(
+        action=np.asarray(fs.array("frames/action"), np.float32),
+        state=np.asarray(fs.array("frames/state"), np.float32),
+        objects=objects,
+        features=feats,
+    )
+
+
+def episode_rows(fs: Any, episodes: Sequence[int]) -> np.ndarray:
+    """Store rows of the given episodes, in that order."""
+    pos = {int(e): i for i, e in enumerate(fs.episode_ids)}
+    return np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
+
+
+def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]) -> Featurizer:
+    """The rollout input of a feature set for a batch of observations."""
+    if feature_set == "blind":
+        return lambda images, states, objects: states
+    if feature_set == "oracle":
+        return lambda images, states, objects: np.concatenate([states, objects], 1)
+    from pipeline.consumers.online import OnlineFeatures
+
+    online = OnlineFeatures(store, feature_set, skip=ONLINE_SKIP.get(feature_set, ()), overrides=overrides)
+
+    def features(images: np.ndarray, states: np.ndarray, objects: np.ndarray) -> np.ndarray:
+        v = online.vectors(images, state=states).reshape(len(images), -1).astype(np.float32)
+        return np.concatenate([v, states], 1) if with_state else v
+
+    return features
+
+
+# --- evaluation ---------------------------------------------------------------------------------
+
+
+def default_horizon(lengths: np.ndarray) -> int:
+    return int(min(HORIZON_CAP, HORIZON_FACTOR * int(lengths.max())))
+
+
+def evaluate_feature_set(
+    feature_set: str,
+    seed: int,
+    checkpoints: list[Checkpoint],
+    envs: Sequence[RolloutEnv],
+    featurize: Featurizer,
+    protocol: Protocol,
+    log: Callable[[str, Outcome], None],
+) -> SeedResult:
+    """Screen every checkpoint on the shared scenes, then the best on fresh ones."""
+    t0 = time.perf_counter()
+    screen_base, fresh_base = (b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE))
+    screen = [Scene(screen_base, e) for e in range(protocol.screen)]
+    jobs = [Job(("screen", c.step), c.policy, s) for s in screen for c in checkpoints]
+    done = run_lockstep(envs, jobs, featurize, lambda o: log(feature_set, o))
+    wins = {c.step: sum(o.success for o in done if o.job.key == ("screen", c.step)) for c in checkpoints}
+    chosen = max(checkpoints, key=lambda c: (wins[c.step], c.step))
+    fresh = [Job(("fresh", chosen.step), chosen.policy, Scene(fresh_base, e)) for e in range(protocol.fresh)]
+    fresh_done = run_lockstep(envs, fresh, featurize, lambda o: log(feature_set, o))
+    steps = sum(o.steps for o in done + fresh_done)
+    return SeedResult(
+        feature_set=feature_set,
+        seed=seed,
+        checkpoint_steps=[c.step for c in checkpoints],
+        screen_successes=[wins[c.step] for c in checkpoints],
+        screen_episodes=protocol.screen,
+        chosen_step=chosen.step,
+        fresh_successes=sum(o.success for o in fresh_done),
+        fresh_episodes=protocol.fresh,
+        success_steps=sorted(o.steps for o in fresh_done if o.success),
+        train_loss=chosen.loss,
+        seconds_per_step=(time.perf_counter() - t0) / max(1, steps),
+    )
+
+
+def eval_bc(
+    dataset: str,
+    *,
+    store: Path | None = None,
+    protocol: Protocol | None = None,
+    feature_sets: Sequence[str] = DEFAULT_SETS,
+    calibration: bool = True,
+    overrides: Sequence[str] = (),
+    out_dir: Path | None = None,
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+) -> BCReport:
+    """Train and roll out BC policies per feature set and seed; print, save CSVs and a plot."""
+    from tqdm.auto import tqdm
+
+    from pipeline.consumers.loader import FeatureStore
+    from pipeline.engine.config import build_config
+    from pipeline.engine.registry import all_stages
+
+    t0 = time.perf_counter()
+    protocol = protocol or Protocol()
+    protocol.check()
+    config = build_config(dataset, list(all_stages()), list(overrides))
+    simulator = simulator_for(config.dataset)  # before any work: a dataset without a simulator fails here
+    sets = list(dict.fromkeys([*feature_sets, *(CALIBRATION_SETS if calibration else ())]))
+    if not sets:
+        raise ConfigError("eval-bc: no feature sets to evaluate")
+    store = up_to_date_store(config, store, progress=progress, echo=echo)
+    t_pipe = time.perf_counter() - t0
+    fs = FeatureStore(store)
+    for name in sets:
+        if name not in CALIBRATION_SETS:
+            fs.array_name(name)  # LoaderError listing what is present
+    demos = protocol.demos or DEFAULT_DEMOS[simulator]
+    if demos > len(fs.episode_ids):
+        raise ConfigError(
+            f"eval-bc: {demos} demos asked for but store {store} has {len(fs.episode_ids)} episodes; "
+            "generate more (--set episodes=N) or lower --demos"
+        )
+    horizon = protocol.horizon or default_horizon(fs.episode_to - fs.episode_from)
+    report = BCReport(dataset, store, protocol, demos, horizon, seconds_pipeline=t_pipe)
+    # stage overrides reach the online features too: execution-only ones (attend.backbone.device=cuda)
+    # change how they run, result-defining ones must equal the store's (OnlineFeatures checks)
+    online_overrides = [o for o in overrides if o.split(".", 1)[0].strip() in config.stage_params]
+    featurizers = {n: featurizer(store, n, protocol.with_state, online_overrides) for n in sets}
+    out_dir = out_dir or EVAL_DIR / dataset
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n_ckpt = len(protocol.train.checkpoint_steps())
+    per_set = n_ckpt * protocol.screen + protocol.fresh
+    echo(
+        f"eval-bc {dataset}: {len(sets)} feature sets x {protocol.seeds} seeds x {per_set} episodes "
+        f"(horizon {horizon}, {protocol.envs} environments in lockstep"
+        + (f", scene bases shifted by {protocol.scene_offset})" if protocol.scene_offset else ")")
+    )
+    envs = [RolloutEnv(simulator, horizon) for _ in range(min(protocol.envs, per_set))]
+    all_frames = store_data(fs, config, sets)
+    bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
+    with (out_dir / "bc_episodes.csv").open("w", newline="") as log_file:
+        log_w = csv.writer(log_file)
+        log_w.writerow(
+            [
+                "feature_set",
+                "seed",
+                "phase",
+                "checkpoint_step",
+                "scene_base",
+                "scene",
+                "success",
+                "steps",
+                "seconds",
+            ]
+        )
+        seed_now = [0]
+
+        def log(name: str, o: Outcome) -> None:
+            phase, step = o.job.key
+            scene = o.job.scene
+            row = [name, seed_now[0], phase, step, scene.base, scene.index, int(o.success), o.steps]
+            log_w.writerow([*row, f"{o.seconds:.2f}"])
+            log_file.flush()
+            bar.update(1)
+            bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
+
+        try:
+            for seed in range(protocol.seeds):
+                seed_now[0] = seed
+                chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
+                data = all_frames.select(episode_rows(fs, chosen))
+                for name in sets:
+                    t1 = time.perf_counter()
+                    ckpts = train_policy(
+                        data.inputs(name, protocol.with_state), data.action, seed, protocol.train
+                    )
+                    report.seconds_train += time.perf_counter() - t1
+                    bar.write(
+                        f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
+                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in ckpts)
+                    )
+                    r = evaluate_feature_set(name, seed, ckpts, envs, featurizers[name], protocol, log)
+                    report.results.append(r)
+                    bar.write(
+                        f"{name} seed {seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "
+                        f"{r.checkpoint_steps}; step {r.chosen_step} on fresh scenes "
+                        f"{r.fresh_successes}/{r.fresh_episodes}"
+                    )
+        finally:
+            bar.close()
+            for env in envs:
+                env.close()
+    report.seconds = time.perf_counter() - t0
+    csv_path, png_path = write_outputs(report, out_dir)
+    echo(report.table())
+    echo(f"wrote {csv_path}, {out_dir / 'bc_episodes.csv'} and {png_path}")
+    return report
+
+
+def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path, png_path = out_dir / "bc.csv", out_dir / "bc.png"
+    with csv_path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                *("dataset", "feature_set", "seed", "demos", "horizon", "with_state", "checkpoint_steps"),
+                *("screen_successes", "screen_episodes", "chosen_step", "fresh_successes", "fresh_episodes"),
+                *("fresh_rate", "median_steps_to_success", "train_loss", "seconds_per_step"),
+            ]
+        )
+        for r in report.results:
+            w.writerow(
+                [
+                    *(report.dataset, r.feature_set, r.seed, report.demos, report.horizon),
+                    *(report.protocol.with_state, " ".join(map(str, r.checkpoint_steps))),
+                    *(" ".join(map(str, r.screen_successes)), r.screen_episodes, r.chosen_step),
+                    *(r.fresh_successes, r.fresh_episodes, f"{r.fresh_rate:.4f}"),
+                    f"{np.median(r.success_steps):.0f}" if r.success_steps else "",
+                    *(f"{r.train_loss:.5f}", f"{r.seconds_per_step:.4f}"),
+                ]
+            )
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sets = report.feature_sets()
+    fig, ax = plt.subplots(figsize=(1.2 * len(sets) + 2, 3.5))
+    for i, fs in enumerate(sets):
+        rate, lo, hi = report.fresh(fs)
+        best, _, _ = report.best_of_checkpoints(fs)
+        ax.bar(i, rate, color="tab:gray" if fs in CALIBRATION_SETS else "tab:blue")
+        ax.errorbar(i, rate, yerr=[[max(0.0, rate - lo)], [max(0.0, hi - rate)]], color="k", capsize=4)
+        ax.plot(i, best, "r_", markersize=18, label="best of checkpoints" if i == 0 else None)
+    ax.set_xticks(range(len(sets)), sets)
+    ax.set_ylabel("success on fresh scenes (%)")
+    ax.set_ylim(0, 102)
+    seeds = len({r.seed for r in report.results})
+    ax.set_title(f"{report.dataset}: {report.demos} demos, {seeds} seed(s), 95% Wilson CI", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=120)
+    plt.close(fig)
+    return csv_path, png_path

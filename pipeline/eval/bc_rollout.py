@@ -1,0 +1,177 @@
+"""Rolling BC policies out in the simulators of the built-in datasets, several environments in lockstep.
+
+A scene is (base, index): mw_hammer draws the hammer with ``rng((base, index))``,
+sim_pickupcup resets with ``SeedSequence((base, index))``. The datasets were
+generated with base 0 (their seed), so evaluation bases never repeat a
+demonstration's scene:
+
+- ``SCREEN_BASE + seed``: scenes shared by every checkpoint and feature set of a seed;
+- ``FRESH_BASE + seed``: scenes only the chosen checkpoint sees, for the unbiased rate;
+- ``TUNE_BASE``: scenes for developing the harness; never used by eval-bc.
+
+`run_lockstep` steps N environments together: each step renders N frames,
+computes their features in one batch (the backbone is the cost, and a batch
+is 1.5-3x cheaper per frame than single frames on CPU) and asks each job's
+policy for its action. An environment whose episode ends takes the next job.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.engine.config import ConfigError, DatasetEntry
+
+SCREEN_BASE, FRESH_BASE, TUNE_BASE = 1000, 2000, 5000
+# generator of a built-in dataset -> the simulator its demonstrations came from
+ROLLOUT_GENERATORS = {
+    "mw_hammer": "mw_hammer",
+    "mw_hammer_mcap": "mw_hammer",
+    "sim_pickupcup": "sim_pickupcup",
+}
+
+
+def supported_datasets() -> list[str]:
+    """Registry names whose simulator eval-bc can roll out."""
+    from pipeline.engine.config import known_datasets, load_dataset
+
+    out = []
+    for name in known_datasets():
+        try:
+            entry = load_dataset(name)
+        except ConfigError:
+            continue
+        if entry.kind == "builtin" and entry.settings.get("generator") in ROLLOUT_GENERATORS:
+            out.append(name)
+    return sorted(out)
+
+
+def simulator_for(entry: DatasetEntry) -> str:
+    """The simulator of a dataset entry; ConfigError naming the datasets that have one."""
+    gen = entry.settings.get("generator") if entry.kind == "builtin" else None
+    if gen not in ROLLOUT_GENERATORS:
+        raise ConfigError(
+            f"eval-bc: dataset {entry.name!r} ({entry.kind}) has no simulator to roll a policy out in; "
+            f"datasets that support it: {', '.join(supported_datasets())}"
+        )
+    return ROLLOUT_GENERATORS[gen]
+
+
+@dataclass(frozen=True)
+class Scene:
+    base: int
+    index: int
+
+
+class RolloutEnv:
+    """One simulator with the dataset's observations; `reset(scene)` draws that scene."""
+
+    def __init__(self, simulator: str, horizon: int):
+        self.simulator, self.horizon = simulator, horizon
+        if simulator == "mw_hammer":
+            from pipeline.builtin.mw_hammer import HammerImageEnv
+
+            self.env: Any = HammerImageEnv(max_steps=horizon)
+        elif simulator == "sim_pickupcup":
+            from pipeline.builtin.sim_pickupcup import PickupCupEnv
+
+            self.env = PickupCupEnv(max_steps=horizon)
+        else:
+            raise ConfigError(
+                f"no simulator {simulator!r}; known: {', '.join(set(ROLLOUT_GENERATORS.values()))}"
+            )
+
+    def reset(self, scene: Scene) -> dict[str, np.ndarray]:
+        if self.simulator == "mw_hammer":
+            from pipeline.builtin.mw_hammer import episode_rng
+
+            raw = self.env.sim.reset(episode_rng(scene.base, scene.index))
+            self.env._t, self.env._raw = 0, raw
+            return self.env._obs(raw)
+        s = int(np.random.SeedSequence((scene.base, scene.index)).generate_state(1)[0])
+        obs, _ = self.env.reset(seed=s)
+        return obs
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
+        """(observation, success, episode over)."""
+        obs, _, terminated, truncated, info = self.env.step(np.clip(action, -1, 1).astype(np.float32))
+        ok = bool(info.get("is_success", terminated))
+        return obs, ok, bool(ok or terminated or truncated)
+
+    def object_state(self) -> np.ndarray:
+        return self.env.object_state()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# Features of a batch of observations: (images (B,H,W,3) u8, states (B,S), object states (B,O)) -> (B,D)
+Featurizer = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Job:
+    key: Any  # the caller's label, e.g. (checkpoint, phase)
+    policy: Any  # has act((B, D)) -> (B, A)
+    scene: Scene
+
+
+@dataclass(frozen=True)
+class Outcome:
+    job: Job
+    success: bool
+    steps: int
+    seconds: float  # wall time of the episode's steps, shared batches split evenly
+
+
+def run_lockstep(
+    envs: Sequence[RolloutEnv], jobs: Sequence[Job], featurize: Featurizer, on_done: Callable[[Outcome], None]
+) -> list[Outcome]:
+    """Every job's episode, `len(envs)` at a time; outcomes in completion order."""
+    queue: Iterator[Job] = iter(jobs)
+    active: dict[int, tuple[Job, dict[str, np.ndarray], int, float]] = {}
+    outcomes: list[Outcome] = []
+
+    def start(i: int) -> None:
+        job = next(queue, None)
+        if job is None:
+            active.pop(i, None)
+            return
+        active[i] = (job, envs[i].reset(job.scene), 0, 0.0)
+
+    for i in range(len(envs)):
+        start(i)
+    while active:
+        t0 = time.perf_counter()
+        idx = sorted(active)
+        images = np.stack([active[i][1]["observation.image"] for i in idx])
+        states = np.stack([np.asarray(active[i][1]["observation.state"], np.float32) for i in idx])
+        objects = np.stack([envs[i].object_state() for i in idx])
+        x = np.asarray(featurize(images, states, objects), np.float32)
+        actions = np.zeros((len(idx), 0), np.float32)
+        by_policy: dict[int, list[int]] = {}
+        for j, i in enumerate(idx):
+            by_policy.setdefault(id(active[i][0].policy), []).append(j)
+        for rows in by_policy.values():
+            a = active[idx[rows[0]]][0].policy.act(x[rows])
+            if actions.shape[1] == 0:
+                actions = np.zeros((len(idx), a.shape[1]), np.float32)
+            actions[rows] = a
+        share = (time.perf_counter() - t0) / len(idx)
+        for j, i in enumerate(idx):
+            job, _, t, secs = active[i]
+            t1 = time.perf_counter()
+            obs, ok, over = envs[i].step(actions[j])
+            t, secs = t + 1, secs + share + time.perf_counter() - t1
+            if over:
+                outcome = Outcome(job, ok, t, secs)
+                outcomes.append(outcome)
+                on_done(outcome)
+                start(i)
+            else:
+                active[i] = (job, obs, t, secs)
+    return outcomes

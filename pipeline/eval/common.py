@@ -1,0 +1,61 @@
+"""What the evaluations (eval-seg, eval-probe, eval-bc) share: bringing a store up to date
+and naming ground-truth objects."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def up_to_date_store(
+    config: Any,
+    store: Path | None,
+    *,
+    scheduler: str = "threads",
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+    retention: str | None = None,
+) -> Path:
+    """Run the pipeline (as `soft features` does) on `store` (default data/stores/<dataset>.zarr).
+
+    `retention`: the most compact retention this evaluation can read ("all": it reads the backbone's
+    tensors). Unless the user set `run.retention`, a store kept more compact is restored to it first;
+    one that keeps more stays as it is.
+    """
+    import dataclasses
+
+    from pipeline.engine.dataset_source import open_source
+    from pipeline.engine.runner import effective_retention, run
+    from pipeline.store import Store, default_store
+    from schemas.specs import RETENTION
+
+    path = Path(store) if store else default_store(config.dataset.name)
+    if retention and config.run.retention is None:
+        now = effective_retention(None, Store(path))
+        if not RETENTION[now] <= RETENTION[retention]:
+            echo(f"{path}: retention {now} -> {retention}; this evaluation reads arrays {now} drops")
+            config = dataclasses.replace(config, run=dataclasses.replace(config.run, retention=retention))
+    run(
+        config,
+        path,
+        open_source(config.dataset, progress=progress),
+        scheduler=scheduler,
+        progress=progress,
+        echo=echo,
+    )
+    return path
+
+
+def dataset_gt_names(config: Any) -> dict[int, str]:
+    """GT id -> object name from a built-in dataset's GT sidecar, when there is one."""
+    import zarr
+
+    from pipeline.builtin.writer import GT_STORE
+
+    root = config.dataset.settings.get("root")
+    path = Path(str(root)) / GT_STORE if root else None
+    if path is None or not path.exists():
+        return {}
+    names = dict(zarr.open_group(str(path), mode="r").attrs).get("names", {})
+    return {int(k): str(v) for k, v in names.items()}

@@ -1,0 +1,336 @@
+"""`soft eval-seg`: segmentation against ground truth, like the paper's Table I.
+
+The pipeline is brought up to date on the dataset's store first (the same
+`pipeline.engine.runner.run` as `soft features`, so an up-to-date store costs
+nothing). The evaluation split is then `frames` (default 320, as in the paper)
+frames evenly spaced over the store's frames that background did not fit on (its
+reference frames, recorded in ``background/fit/reference_frames``, are never scored;
+every remaining frame when fewer). Each method's labels on those
+frames are scored against ``ground_truth/masks`` with `pipeline.eval.metrics` at the
+ground truth's resolution (patch labels upsampled by nearest patch centre):
+
+    SOFT            refine/masks   (patch clusters refined by the dense CRF)
+    SOFT-patch      cluster/labels (the spectral clusters before the CRF)
+    ODIN            odin/labels    (k-means of last-layer keys)
+    ODIN + CRF      the same labels through SOFT's CRF (refine's parameters)
+    MaskCut         maskcut/labels (iterative normalised cuts)
+    MaskCut + CRF   likewise
+
+and, unless ``calibration=False``, the rows of `pipeline.eval.seg_calibration` (oracle k,
+oracle foreground, the patch-resolution ceiling).
+
+Ground truth: built-in datasets label scene furniture (table, walls, floor) 0;
+`background_ids` maps further ids to 0 for datasets with other conventions.
+
+Metrics: ARI over all pixels, FG-ARI over ground-truth foreground pixels, MSC
+(unweighted mean segmentation covering, background a segment too) and FG-MSC
+(Genesis: objects only, each against the whole predicted segment); mean over frames
+with its standard error. The paper's Table I "ARI" is FG-ARI and its "MSC" is FG-MSC.
+Writes ``seg.csv`` and ``seg.png`` under ``data/eval/<dataset>/``.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.tables import aligned
+from pipeline.eval.common import dataset_gt_names, up_to_date_store
+from pipeline.eval.metrics import frame_scores, object_ious, upsample_labels
+from schemas.specs import GROUND_TRUTH, SEGMENTATIONS
+
+METHODS: tuple[tuple[str, str], ...] = tuple(SEGMENTATIONS.items())
+# Baselines also scored after SOFT's CRF: (row name, patch-label array).
+CRF_BASELINES: tuple[tuple[str, str], ...] = (
+    ("ODIN + CRF", "odin/labels"),
+    ("MaskCut + CRF", "maskcut/labels"),
+)
+SEGMENTATION_FITS = ("background",)  # fitted stages whose reference frames are never scored
+PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
+METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc")
+METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC"}
+GT = GROUND_TRUTH
+DEFAULT_FRAMES = 320
+EVAL_DIR = Path("data/eval")
+
+
+@dataclass
+class MethodScore:
+    method: str
+    array: str
+    mean: dict[str, float]
+    sem: dict[str, float]
+    n_frames: int
+    calibration: bool = False
+    objects: dict[int, tuple[float, int]] = field(default_factory=dict)  # GT id -> (mean best IoU, frames)
+
+
+@dataclass
+class SegReport:
+    dataset: str
+    store: Path
+    frames: np.ndarray
+    scores: list[MethodScore]
+    missing: list[str] = field(default_factory=list)  # methods whose arrays the store lacks, and why
+    seconds_pipeline: float = 0.0
+    seconds_scoring: float = 0.0
+    gt_names: dict[int, str] = field(default_factory=dict)
+
+    def object_table(self) -> str:
+        """Per ground-truth object, each method's mean best IoU: which objects a method finds."""
+        ids = sorted({i for s in self.scores for i in s.objects})
+        shown = [s for s in self.scores if not s.calibration and s.objects]
+        if not ids or not shown:
+            return ""
+        head = ["object IoU (FG-MSC terms)", *(self.gt_names.get(i, f"id {i}") for i in ids)]
+        rows = [head] + [
+            [s.method, *(f"{s.objects[i][0]:.2f}" if i in s.objects else "-" for i in ids)] for s in shown
+        ]
+        return "\n".join(aligned(rows))
+
+    def table(self) -> str:
+        head = ["method", *(METRIC_TITLES[m] for m in METRICS)]
+        rows = [head]
+        for i, s in enumerate(self.scores):
+            if s.calibration and (i == 0 or not self.scores[i - 1].calibration):
+                rows.append(["calibration (oracles):", *([""] * len(METRICS))])
+            rows.append([s.method, *(f"{s.mean[m]:.3f} ± {s.sem[m]:.3f}" for m in METRICS)])
+        lines = [
+            f"Segmentation, {self.dataset}: {len(self.frames)} frames evenly spaced over the store, "
+            "reference frames excluded (mean ± standard error)",
+            *aligned(rows),
+            PAPER_COLUMNS,
+        ]
+        objects = self.object_table()
+        if objects:
+            lines += ["", objects]
+        lines += [f"not scored: {m}" for m in self.missing]
+        lines.append(
+            f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
+            f"total {self.seconds_pipeline + self.seconds_scoring:.1f} s"
+        )
+        return "\n".join(lines)
+
+
+def eval_frames(n_frames: int, n: int = DEFAULT_FRAMES, exclude: Sequence[int] = ()) -> np.ndarray:
+    """`n` global frame indices evenly spaced over the frames not in `exclude` (all of them when fewer)."""
+    if n < 1:
+        raise ConfigError(f"--frames must be >= 1, got {n}")
+    if n_frames == 0:
+        raise ConfigError("the store has no frames")
+    pool = np.setdiff1d(np.arange(n_frames), np.asarray(exclude, dtype=np.int64))
+    if pool.size == 0:
+        raise ConfigError(f"all {n_frames} frames of the store are reference frames; none is left to score")
+    pick = np.linspace(0, pool.size - 1, min(n, pool.size)).round().astype(np.int64)
+    return np.unique(pool[pick])
+
+
+def _read_rows(store_path: Path, name: str, rows: np.ndarray) -> np.ndarray:
+    import zarr
+
+    return zarr.open_group(str(store_path), mode="r")[name].get_orthogonal_selection((rows,))
+
+
+def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS) -> np.ndarray:
+    """The frames the segmentation stages fitted on (`<stage>/fit/reference_frames`).
+
+    Only stages that shape the scored labels count: background's reference frames
+    are the demonstrations it learnt the background from. bind's reference episode
+    orders slots and changes no label, so its frames are scored.
+    """
+    import zarr
+
+    from pipeline.engine.tasks import FIT_GROUP, REFERENCE_FRAMES
+
+    root = zarr.open_group(str(store_path), mode="r")
+    found = []
+    for stage in stages:
+        path = f"{stage}/{FIT_GROUP}/{REFERENCE_FRAMES}"
+        if path in root:
+            found.append(np.asarray(root[path][...], dtype=np.int64))
+    return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
+
+
+def map_background(gt: np.ndarray, background_ids: Sequence[int]) -> np.ndarray:
+    """Ground truth with the ids in `background_ids` set to 0 (background)."""
+    if not len(background_ids):
+        return gt
+    return np.where(np.isin(gt, np.asarray(background_ids)), 0, gt).astype(gt.dtype)
+
+
+def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibration: bool) -> MethodScore:
+    per, found = [], {}
+    for g, p in zip(gt, pred):
+        p = p if p.shape == g.shape else upsample_labels(p, g.shape)  # once, for both scorings
+        per.append(frame_scores(g, p))
+        for i, iou in object_ious(g, p).items():
+            found.setdefault(i, []).append(iou)
+    mean, sem = {}, {}
+    for m in METRICS:
+        v = np.array([r[m] for r in per], dtype=np.float64)
+        v = v[np.isfinite(v)]
+        mean[m] = float(v.mean()) if v.size else float("nan")
+        sem[m] = float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
+    objects = {i: (float(np.mean(v)), len(v)) for i, v in sorted(found.items())}
+    return MethodScore(method, array, mean, sem, len(gt), calibration, objects)
+
+
+def score_store(
+    store_path: Path | str,
+    n: int = DEFAULT_FRAMES,
+    methods: Sequence[tuple[str, str]] = METHODS,
+    *,
+    background_ids: Sequence[int] = (),
+    params: Callable[[str], object] | None = None,
+    calibration: bool = False,
+) -> tuple[np.ndarray, list[MethodScore], list[str]]:
+    """Score every method's labels on the evaluation frames of a finished store.
+
+    `params(stage)` gives the run's stage parameters; with it the baselines are also
+    scored through SOFT's CRF, and with `calibration` the oracle rows are added.
+    """
+    from pipeline.consumers.loader import FeatureStore, LoaderError
+
+    fs = FeatureStore(store_path)
+    present = set(fs.present_arrays())
+    if GT not in present:
+        raise ConfigError(
+            f"{fs.path}: no ground-truth masks ({GT}); segmentation needs a dataset with GT, e.g. "
+            "mw_hammer, sim_pickupcup, shapestacks_sim, mw_hammer_mcap"
+        )
+    rows = eval_frames(fs.n_frames, n, reference_frames(fs.path))
+    gt = map_background(_read_rows(fs.path, GT, rows), background_ids)
+    scores, missing, stored = [], [], {}
+    for method, name in methods:
+        try:
+            fs.array_name(name)
+        except LoaderError as e:
+            missing.append(f"{method} ({name}): {str(e).split(': ', 1)[-1]}")
+            continue
+        stored[name] = _read_rows(fs.path, name, rows)
+        scores.append(_score(method, name, gt, stored[name], False))
+    if params is None:
+        return rows, scores, missing
+    from pipeline.eval import seg_calibration as cal
+
+    images = _read_rows(fs.path, "frames/image", rows)
+    for method, name in CRF_BASELINES:
+        if name in stored:
+            masks = cal.crf_masks(images, stored[name].astype(np.int64), params("refine"))
+            scores.append(_score(method, name, gt, masks, False))
+    if calibration:
+        grid = tuple(int(v) for v in _read_rows(fs.path, "attend/grid_shape", rows[:1])[0])
+        n_patches = grid[0] * grid[1]
+        keep = (
+            _read_rows(fs.path, "background/keep", rows)
+            if "background/keep" in present
+            else np.ones((rows.size, n_patches), dtype=bool)
+        )
+        inputs = cal.Inputs(
+            images=images,
+            rollout=_read_rows(fs.path, "attend/rollout", rows) if "attend/rollout" in present else None,
+            feats=_read_rows(fs.path, "attend/feats", rows),
+            keys=_read_rows(fs.path, "attend/keys", rows),
+            keep=np.asarray(keep, dtype=bool),
+            grid=grid,
+        )
+        truth = cal.patch_truth(gt, grid)
+        for method, labels in cal.calibration_rows(inputs, truth, params):
+            scores.append(_score(method, "(oracle)", gt, labels, True))
+    return rows, scores, missing
+
+
+def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
+    """seg.csv (one row per method) and seg.png (grouped bars with standard errors)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    csv_path, png_path = out_dir / "seg.csv", out_dir / "seg.png"
+    with csv_path.open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            ["dataset", "method", "array", "frames", "calibration", *METRICS, *(f"{m}_sem" for m in METRICS)]
+        )
+        for s in report.scores:
+            w.writerow(
+                [report.dataset, s.method, s.array, s.n_frames, int(s.calibration)]
+                + [f"{s.mean[m]:.4f}" for m in METRICS]
+                + [f"{s.sem[m]:.4f}" for m in METRICS]
+            )
+    with (out_dir / "seg_objects.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["dataset", "method", "object_id", "object", "frames", "mean_best_iou"])
+        for s in report.scores:
+            for i, (iou, n) in s.objects.items():
+                w.writerow([report.dataset, s.method, i, report.gt_names.get(i, ""), n, f"{iou:.4f}"])
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [s for s in report.scores if not s.calibration]
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    width = 0.8 / max(1, len(shown))
+    x = np.arange(len(METRICS))
+    for i, s in enumerate(shown):
+        ax.bar(
+            x + i * width,
+            [s.mean[m] for m in METRICS],
+            width,
+            yerr=[0 if np.isnan(s.sem[m]) else s.sem[m] for m in METRICS],
+            label=s.method,
+            capsize=2,
+        )
+    ax.set_xticks(x + width * (len(shown) - 1) / 2, [METRIC_TITLES[m] for m in METRICS])
+    ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.0)
+    ax.set_title(f"{report.dataset}: segmentation ({len(report.frames)} frames)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=120)
+    plt.close(fig)
+    return csv_path, png_path
+
+
+def eval_seg(
+    dataset: str,
+    *,
+    store: Path | None = None,
+    frames: int = DEFAULT_FRAMES,
+    overrides: Sequence[str] = (),
+    out_dir: Path | None = None,
+    scheduler: str = "threads",
+    progress: bool = True,
+    echo: Callable[[str], None] = print,
+    background_ids: Sequence[int] = (),
+    calibration: bool = True,
+) -> SegReport:
+    """Run the pipeline on `dataset`'s store, score its segmentations, write CSV and plot."""
+    from pipeline.engine.config import build_config
+    from pipeline.engine.registry import all_stages
+
+    t0 = time.perf_counter()
+    config = build_config(dataset, list(all_stages()), list(overrides))
+    # the CRF baselines read frames/image, the calibration rows the backbone's tensors
+    store = up_to_date_store(
+        config,
+        store,
+        scheduler=scheduler,
+        progress=progress,
+        echo=echo,
+        retention="all" if calibration else "compact",
+    )
+    t1 = time.perf_counter()
+    rows, scores, missing = score_store(
+        store, frames, background_ids=background_ids, params=config.params, calibration=calibration
+    )
+    report = SegReport(
+        dataset, store, rows, scores, missing, t1 - t0, time.perf_counter() - t1, dataset_gt_names(config)
+    )
+    csv_path, png_path = write_outputs(report, out_dir or EVAL_DIR / dataset)
+    echo(report.table())
+    echo(f"wrote {csv_path} and {png_path}")
+    return report

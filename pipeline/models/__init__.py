@@ -1,0 +1,1 @@
+"""Backbones, their weights and attention hooks: what the attend and background stages run."""

@@ -1,0 +1,1 @@
+"""Figures from a store: attention maps and mask panels."""

@@ -1,0 +1,122 @@
+"""Online (one frame at a time) features equal the store's, from raw source frames, fit state reused."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import zarr
+from fixtures_data import register_builtin
+
+from pipeline.consumers.online import OnlineFeatures, config_from_store, feature_array
+from pipeline.engine.config import ConfigError, build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import run
+
+pytestmark = pytest.mark.integration
+
+# The store's backbone runs its 6 frames as one batch (attend.batch_size 16, chunks of 6); online
+# runs them one at a time or in other batches, and the values must still be bit-identical. At the
+# default 224 px the CPU kernels give every frame the same result in any batch; at 112 px some
+# float16 roundings differ between batch sizes (docs/eval.md).
+SETS = ["run.chunk_frames=6"]
+
+
+@pytest.fixture(scope="module")
+def shapes_store(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("online")
+    register_builtin(tmp / "reg", "tiny_shapes", "shapestacks_sim", tmp / "ds", images=6, seed=3)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+        config = build_config("tiny_shapes", list(all_stages()), SETS)
+        source = open_source(config.dataset, progress=False)
+        store = tmp / "s.zarr"
+        run(config, store, source, progress=False, echo=lambda s: None)
+        yield store, source
+
+
+@pytest.mark.parametrize(
+    ("feature_set", "skip"),
+    [
+        ("soft", ()),
+        ("soft", ("refine",)),
+        ("soft_geom", ("refine",)),
+        ("flat_cls", ()),
+        ("flat_pool", ()),
+    ],
+)
+def test_online_equals_store(shapes_store, feature_set, skip):
+    store, source = shapes_store
+    raw = source.read(0, 6)
+    online = OnlineFeatures(store, feature_set, skip=skip)
+    got = np.stack(
+        [
+            online.vector(
+                raw["image"][i],
+                raw["state"][i],
+                episode_index=int(raw["episode_index"][i]),
+                frame_index=int(raw["frame_index"][i]),
+            )
+            for i in range(6)
+        ]
+    )
+    stored = zarr.open_group(str(store), mode="r")[feature_array(feature_set)][...]
+    assert got.shape == stored.shape and got.dtype == stored.dtype
+    np.testing.assert_array_equal(got, stored)
+    if feature_set == "soft":
+        assert np.abs(got).sum() > 0  # slots were found, not all zero-filled
+
+
+@pytest.mark.parametrize("batch", [2, 4, 6])
+@pytest.mark.parametrize("feature_set", ["soft_geom", "flat_pool"])
+def test_online_equals_store_whatever_the_batch_size(shapes_store, feature_set, batch):
+    """eval-bc batches frames of several environments; the vectors must not depend on the batch."""
+    store, source = shapes_store
+    raw = source.read(0, 6)
+    online = OnlineFeatures(store, feature_set, skip=("refine",) if feature_set == "soft_geom" else ())
+    got = np.concatenate(
+        [
+            online.vectors(raw["image"][i : i + batch], state=raw["state"][i : i + batch])
+            for i in range(0, 6, batch)
+        ]
+    )
+    stored = zarr.open_group(str(store), mode="r")[feature_array(feature_set)][...]
+    np.testing.assert_array_equal(got, stored)
+
+
+def test_flat_sets_skip_the_rollout(shapes_store):
+    store, _ = shapes_store
+    assert OnlineFeatures(store, "flat_cls").config.params("attend").rollout_dtype == "none"
+    assert OnlineFeatures(store, "soft").config.params("attend").rollout_dtype != "none"
+
+
+def test_only_needed_stages_run_and_fit_state_is_the_stores(shapes_store):
+    store, _ = shapes_store
+    online = OnlineFeatures(store, "soft", skip=("refine",))
+    assert online.stage_names == ["ingest", "attend", "background", "cluster", "describe", "bind"]
+    g = zarr.open_group(str(store), mode="r")
+    np.testing.assert_array_equal(online.state["bind"]["reference"], g["bind/fit/reference"][...])
+    np.testing.assert_array_equal(online.state["background"]["bg_keys"], g["background/fit/bg_keys"][...])
+    assert OnlineFeatures(store, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+
+
+def test_config_rebuilt_from_store(shapes_store):
+    store, _ = shapes_store
+    config = config_from_store(store)
+    assert config.params("ingest").size == 224
+    assert config.run.chunk_frames == 6
+    assert isinstance(config.params("background").heads, tuple)
+    assert config.dataset.name == "tiny_shapes"
+
+
+def test_bad_requests(shapes_store, tmp_path):
+    store, _ = shapes_store
+    with pytest.raises(ConfigError, match="unknown feature set"):
+        OnlineFeatures(store, "nope")
+    with pytest.raises(ConfigError, match="result-defining"):
+        OnlineFeatures(store, "soft", overrides=["cluster.k_max=3"])
+    OnlineFeatures(store, "flat_cls", overrides=["attend.threads=1"])  # execution setting: fine
+    with pytest.raises(ConfigError, match="disabled or skipped"):
+        OnlineFeatures(store, "soft", skip=("cluster",))
+    with pytest.raises(ConfigError, match="no feature store"):
+        OnlineFeatures(tmp_path / "missing.zarr")

@@ -1,0 +1,245 @@
+"""The runner on a real LeRobot dataset: fresh re-runs, incremental recompute, resume, schedulers."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import zarr
+from fixtures_data import FAST_STORE, build_store
+
+from pipeline.engine.config import ConfigError, build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.registry import all_stages, downstream_of
+from pipeline.engine.runner import run
+from pipeline.store import Store
+from pipeline.store.lock import LockError
+from schemas import SchemaError
+
+pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
+
+FAST = list(FAST_STORE)
+features = build_store
+
+
+def arrays(store) -> dict[str, np.ndarray]:
+    g = zarr.open_group(str(store), mode="r")
+    return {f"{gn}/{an}": a[...] for gn, grp in g.groups() for an, a in grp.arrays()}
+
+
+def test_first_run_writes_every_stage_and_rerun_is_fresh(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    first = features("tiny", store)
+    ran = [r for r in first.stages if r.status != "disabled"]
+    assert ran and all(r.status == "new" for r in ran)
+    assert first.chunks_run("ingest") == 5
+    g = zarr.open_group(str(store), mode="r")
+    assert g["frames/image"].shape == (20, 56, 56, 3)
+    np.testing.assert_array_equal(g["frames/episode_index"][:], np.repeat([0, 1], 10))
+    np.testing.assert_array_equal(g["episodes/from"][:], [0, 10])
+    assert g.attrs["dataset"] == "tiny"
+    assert g.attrs["config"]["stages"]["ingest"]["size"] == 56
+    second = features("tiny", store)
+    assert all(r.status in ("fresh", "disabled") for r in second.stages)
+    assert sum(r.chunks_run for r in second.stages) == 0
+
+
+def test_parameter_change_recomputes_that_stage_and_downstream_only(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    report = features("tiny", store, ["ingest.size=16"])
+    affected = downstream_of("ingest")
+    for r in report.stages:
+        if r.status == "disabled":
+            continue
+        if r.stage in affected:
+            assert r.status == "recomputed" and r.chunks_run == 5, r
+        else:
+            assert r.status == "fresh" and r.chunks_run == 0, r
+    assert zarr.open_group(str(store), mode="r")["frames/image"].shape == (20, 16, 16, 3)
+
+
+def test_execution_settings_do_not_recompute(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    assert features("tiny", store, ["run.workers=1"]).chunks_run("ingest") == 0
+
+
+def test_dry_run_touches_nothing(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    report = features("tiny", store, dry_run=True)
+    assert report.dry_run and report.chunks_run("ingest") == 5
+    assert not store.exists() and not Store(store).work.exists()
+
+
+def test_force_and_from(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    assert features("tiny", store, force=True).chunks_run("ingest") == 5
+    assert features("tiny", store, from_stage="ingest").status("ingest") == "recomputed"
+    with pytest.raises(ConfigError, match="no such stage"):
+        features("tiny", store, from_stage="nosuch")
+
+
+def test_sigkill_mid_stage_then_rerun_runs_only_missing_chunks(registry, tmp_path, tiny_lerobot_long):
+    """Kill `soft features` with SIGKILL while it writes chunks; the re-run finishes the rest."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    registry("long", f'kind = "lerobot"\nroot = "{tiny_lerobot_long}"\nrepo_id = "test/soft_long"\n')
+    store = tmp_path / "s.zarr"
+    sets = ["run.chunk_frames=2", "run.workers=1", "ingest.size=224"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "pipeline.cli",
+        "features",
+        "--dataset",
+        "long",
+        "--store",
+        str(store),
+        "--no-progress",
+    ]
+    for s_ in sets:
+        cmd += ["--set", s_]
+    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    markers = Store(store).work / "building"
+    n_chunks = 100
+    done_at_kill = 0
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        done_at_kill = sum(1 for _ in markers.glob("ingest-*/chunks/[0-9]*")) if markers.exists() else 0
+        if done_at_kill >= 5:
+            proc.send_signal(signal.SIGKILL)
+            break
+        time.sleep(0.001)
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
+    assert 5 <= done_at_kill < n_chunks
+    assert not (store / "frames").exists()  # nothing half-built was published
+
+    config = build_config("long", list(all_stages()), sets)
+    source = open_source(config.dataset, progress=False)
+    report = run(config, store, source, only="ingest", progress=False, echo=lambda s: None)
+    assert report.status("ingest") == "resumed"
+    assert done_at_kill <= n_chunks - report.chunks_run("ingest") <= done_at_kill + 2
+
+    reference = tmp_path / "ref.zarr"
+    run(config, reference, source, only="ingest", progress=False, echo=lambda s: None)
+    xa, xb = arrays(store), arrays(reference)
+    assert xa.keys() == xb.keys()
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+def test_schema_version_mismatch_refused(registry, tmp_path):
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    g = zarr.open_group(str(store), mode="a")
+    g.attrs["schema_version"] = 0
+    with pytest.raises(SchemaError, match="rebuild"):
+        features("tiny", store)
+
+
+def test_held_lock_refuses_and_keeps_store(registry, tmp_path):
+    import os
+    import socket
+    import time
+
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    before = arrays(store)
+    lock = Store(store).work / "lock"
+    lock.write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}))
+    with pytest.raises(LockError, match=f"pid {os.getpid()}"):
+        features("tiny", store, ["ingest.size=16"])
+    after = arrays(store)
+    assert before.keys() == after.keys()
+    for k in before:
+        np.testing.assert_array_equal(before[k], after[k])
+
+
+def test_missing_source_path_named(registry, tmp_path):
+    registry("gone", f'kind = "lerobot"\nroot = "{tmp_path}/nowhere"\n')
+    with pytest.raises(ConfigError, match="nowhere"):
+        features("gone", tmp_path / "s.zarr")
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_threads_and_distributed_give_identical_arrays(registry, tmp_path):
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    features("tiny", a, scheduler="threads")
+    features("tiny", b, scheduler="distributed")
+    xa, xb = arrays(a), arrays(b)
+    assert xa.keys() == xb.keys()
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+def test_existing_cluster_address(registry, tmp_path):
+    from distributed import LocalCluster
+
+    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
+    features("tiny", a, scheduler="processes")
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
+        features("tiny", b, scheduler=cluster.scheduler_address)
+    xa, xb = arrays(a), arrays(b)
+    for k in xa:
+        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+
+
+def test_unknown_scheduler(registry, tmp_path):
+    with pytest.raises(ConfigError, match="unknown scheduler"):
+        features("tiny", tmp_path / "s.zarr", scheduler="gpu-farm")
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_bad_episode_stops_or_is_skipped_and_listed(registry, tmp_path):
+    from fixtures_data import make_lerobot_dataset
+
+    from pipeline.sources.base import SourceError
+
+    root = make_lerobot_dataset(
+        tmp_path / "nan_ds",
+        episodes=3,
+        frames=6,
+        size=(32, 32),
+        actions_override={(1, 3): np.full(4, np.nan, dtype=np.float32)},
+    )
+    registry("nan", f'kind = "lerobot"\nroot = "{root}"\nrepo_id = "test/soft_fixture"\n')
+    store = tmp_path / "s.zarr"
+    with pytest.raises(SourceError) as e:
+        features("nan", store)
+    assert "episode 1" in str(e.value) and "frame 3" in str(e.value)
+    assert not store.exists()
+
+    config = build_config("nan", list(all_stages()), FAST)
+    source = open_source(config.dataset, on_error="skip", progress=False)
+    lines = []
+    report = run(config, store, source, only="ingest", progress=False, echo=lines.append)
+    assert any("episode 1" in s for s in report.skipped)
+    assert "skipped:" in lines[-1]
+    g = zarr.open_group(str(store), mode="r")
+    np.testing.assert_array_equal(g["episodes/index"][:], [0, 2])
+    assert g["frames/image"].shape[0] == 12
+    assert any("episode 1" in s for s in g.attrs["skipped"])
+
+
+def test_failing_stage_keeps_finished_stages_and_the_earlier_store(registry, tmp_path):
+    """background's fit fails on these 16 px gradient images (no background patches): the stages that
+    finished are published, the failing one and its downstream are not, and a re-run reuses them."""
+    from pipeline.engine.tasks import StageError
+
+    store = tmp_path / "s.zarr"
+    with pytest.raises(StageError, match="background failed fitting"):
+        features("tiny", store, ["background.enabled=true", "ingest.size=16"])
+    g = zarr.open_group(str(store), mode="r")
+    assert {"frames", "attend"} <= set(g.group_keys())  # the fit waited for every attend chunk
+    assert not {"background", "cluster", "bind"} & set(g.group_keys())
+    report = features("tiny", store, ["ingest.size=16"])
+    assert report.status("ingest") == "fresh" and report.status("attend") == "fresh"
+    assert report.status("cluster") == "new"

@@ -1,0 +1,183 @@
+"""eval-bc: R3M-style training with checkpoints, lockstep rollouts in MuJoCo, calibration, outputs."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+import zarr
+from fixtures_data import register_builtin
+
+from pipeline.engine.errors import ConfigError
+from pipeline.eval.bc import Protocol, eval_bc, simulator_for, supported_datasets
+from pipeline.eval.bc_policy import TrainSettings, train_policy
+from pipeline.eval.bc_rollout import Job, RolloutEnv, Scene, run_lockstep
+
+pytestmark = pytest.mark.integration
+
+SETS = ["ingest.size=112", "run.chunk_frames=16"]
+
+
+@pytest.fixture(scope="module")
+def hammer_registry(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bc")
+    register_builtin(tmp / "reg", "bc_hammer", "mw_hammer", tmp / "ds", episodes=1, seed=0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+        mp.setenv("MUJOCO_GL", "egl")
+        yield tmp
+
+
+def test_train_screen_fresh_and_outputs(hammer_registry):
+    tmp = hammer_registry
+    lines: list[str] = []
+    protocol = Protocol(
+        demos=1,
+        seeds=1,
+        screen=2,
+        fresh=3,
+        horizon=3,
+        envs=2,
+        scene_offset=7,
+        train=TrainSettings(steps=20, checkpoints=2),
+    )
+    report = eval_bc(
+        "bc_hammer",
+        store=tmp / "s.zarr",
+        protocol=protocol,
+        feature_sets=["soft_geom", "flat_cls"],
+        overrides=SETS,
+        out_dir=tmp / "out",
+        progress=False,
+        echo=lines.append,
+    )
+    assert report.feature_sets() == ["soft_geom", "flat_cls", "blind", "oracle"]
+    for r in report.results:
+        assert r.checkpoint_steps == [10, 20] and r.chosen_step in (10, 20)
+        assert r.screen_episodes == 2 and len(r.screen_successes) == 2 and r.fresh_episodes == 3
+        assert r.seconds_per_step > 0 and all(s <= 3 for s in r.success_steps)
+    episodes = list(csv.DictReader((tmp / "out" / "bc_episodes.csv").open()))
+    assert len(episodes) == 4 * (2 * 2 + 3)  # sets x (checkpoints x screen + fresh)
+    soft = [e for e in episodes if e["feature_set"] == "soft_geom"]
+    screen = {(e["checkpoint_step"], e["scene"]) for e in soft if e["phase"] == "screen"}
+    assert screen == {(c, s) for c in ("10", "20") for s in ("0", "1")}  # every checkpoint, same scenes
+    fresh = [e for e in soft if e["phase"] == "fresh"]
+    assert {e["scene_base"] for e in fresh} == {"2007"} and {e["scene_base"] for e in soft} == {
+        "1007",
+        "2007",
+    }
+    assert all(int(e["steps"]) <= 3 for e in episodes)
+    summary = list(csv.DictReader((tmp / "out" / "bc.csv").open()))
+    assert {s["feature_set"] for s in summary} == {"soft_geom", "flat_cls", "blind", "oracle"}
+    assert (tmp / "out" / "bc.png").stat().st_size > 1000
+    text = "\n".join(lines)
+    assert "calibration:" in text and "95% CI" in text and "wall time" in text
+    assert "WARNING: the oracle-state policy" in text  # 3 steps cannot drive a nail
+
+    with pytest.raises(ConfigError, match="has 1 episodes"):
+        eval_bc("bc_hammer", store=tmp / "s.zarr", protocol=Protocol(demos=2), overrides=SETS, progress=False)
+
+
+def _demo_xy(root):
+    from pipeline.sources import make_source
+
+    src = make_source("lerobot", {"root": str(root)})
+    raw = src.read(0, src.scan().n_frames)
+    objects = zarr.open_group(str(root / "soft_ground_truth.zarr"), mode="r")["object_state"][...]
+    return np.concatenate([raw["state"], objects], 1), raw["action"]
+
+
+def test_oracle_policy_drives_the_nail(hammer_ds):
+    """The harness works: a policy on the true object state succeeds on its demonstrations' scenes."""
+    x, y = _demo_xy(hammer_ds)
+    policy = train_policy(x, y, seed=0, settings=TrainSettings(steps=3000, checkpoints=1))[-1].policy
+    envs = [RolloutEnv("mw_hammer", horizon=200) for _ in range(2)]
+    try:
+        jobs = [Job("oracle", policy, Scene(0, i)) for i in range(2)]  # dataset seed 0: attempts 0, 1
+        out = run_lockstep(envs, jobs, lambda images, s, o: np.concatenate([s, o], 1), lambda o: None)
+    finally:
+        for env in envs:
+            env.close()
+    assert [o.success for o in out] == [True, True], [(o.success, o.steps) for o in out]
+    assert all(o.steps < 200 for o in out)
+
+
+def test_lockstep_gives_the_episodes_one_environment_gives(hammer_ds):
+    x, y = _demo_xy(hammer_ds)
+    policy = train_policy(x[:, :4], y, seed=0, settings=TrainSettings(steps=300, checkpoints=1))[-1].policy
+    jobs = [Job(i, policy, Scene(7, i)) for i in range(3)]
+
+    def run(n_envs: int):
+        envs = [RolloutEnv("mw_hammer", horizon=25) for _ in range(n_envs)]
+        try:
+            out = run_lockstep(envs, jobs, lambda images, s, o: s, lambda o: None)
+        finally:
+            for env in envs:
+                env.close()
+        return sorted((o.job.key, o.success, o.steps) for o in out)
+
+    assert run(1) == run(2)
+
+
+def test_unsupported_dataset_names_the_supported_ones(hammer_registry):
+    with pytest.raises(ConfigError, match="datasets that support it: .*mw_hammer.*sim_pickupcup"):
+        eval_bc("shapestacks_sim", progress=False)
+    assert "bc_hammer" in supported_datasets()
+
+
+def test_simulator_for_lerobot_entry_refused(registry):
+    from pipeline.engine.config import load_dataset
+
+    with pytest.raises(ConfigError, match="no simulator"):
+        simulator_for(load_dataset("tiny"))
+
+
+def test_policy_fits_a_mapping_and_keeps_checkpoints():
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(256, 12)).astype(np.float32) * 5 + 3  # BatchNorm standardises inside
+    w = rng.normal(size=(12, 4)).astype(np.float32)
+    y = np.tanh(((x - 3) / 5) @ w / 3)
+    ckpts = train_policy(x, y, seed=0, settings=TrainSettings(steps=900, checkpoints=3))
+    assert [c.step for c in ckpts] == [300, 600, 900]
+    assert ckpts[-1].loss < 0.1 * float(np.var(y)) and ckpts[-1].loss < ckpts[0].loss
+    assert ckpts[-1].policy.act(x[0]).shape == (4,) and ckpts[-1].policy.act(x[:5]).shape == (5, 4)
+
+
+def test_near_constant_input_does_not_blow_up_the_policy():
+    """A dimension that barely varies in training (a slot that is always present) stays harmless."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(200, 3)).astype(np.float32)
+    x[:, 2] = 1.0 + rng.normal(scale=1e-7, size=200)
+    y = np.tanh(x[:, :2])
+    policy = train_policy(x, y, seed=0, settings=TrainSettings(steps=500, checkpoints=1))[-1].policy
+    moved = x[:10].copy()
+    moved[:, 2] = 0.99  # a change 10^5 x its training std
+    assert np.abs(policy.act(moved) - policy.act(x[:10])).max() < 50
+
+
+def test_command_line_protocol():
+    from pipeline.cli import parser
+    from pipeline.cli.eval import bc_protocol
+
+    default = bc_protocol(parser().parse_args(["eval-bc"]))
+    assert default == Protocol()
+    assert default.with_state and default.train.steps == 20_000 and default.train.batch_size == 32
+    quick = bc_protocol(parser().parse_args(["eval-bc", "--quick", "--fresh", "5", "--no-state"]))
+    assert quick.seeds == 1 and quick.fresh == 5 and quick.train.steps == Protocol.quick().train.steps
+    assert not quick.with_state
+    steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
+    assert steps.train.checkpoint_steps() == [100, 200, 300]
+    assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
+
+
+def test_protocol_refuses_what_cannot_run():
+    with pytest.raises(ConfigError, match="train-steps and --checkpoints"):
+        Protocol(train=TrainSettings(steps=0)).check()
+    with pytest.raises(ConfigError, match="horizon must be in 1..500"):
+        Protocol(horizon=501).check()
+    with pytest.raises(ConfigError, match="must be >= 1"):
+        Protocol(fresh=0).check()
+    Protocol(scene_offset=997).check()  # 3 seeds: screening bases up to 1999, fresh from 2997
+    with pytest.raises(ConfigError, match="scene-offset must be in 0..997"):
+        Protocol(scene_offset=998).check()

@@ -1,0 +1,59 @@
+"""Calibration rows of eval-seg: ground truth on the patch grid, oracle k, oracle foreground."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pipeline.eval.seg_calibration import maskcut_labels, odin_labels, patch_truth, soft_labels
+from stages import cluster, maskcut, odin
+
+
+def _gt() -> np.ndarray:
+    """One 8x8-pixel frame on a 2x2 patch grid (4x4 px patches)."""
+    gt = np.zeros((1, 8, 8), np.uint8)
+    gt[0, :4, :4] = 1  # object 1 fills patch (0, 0)
+    gt[0, :4, 4:7] = 2  # object 2 covers 12/16 of patch (0, 1)
+    gt[0, 4, 4] = 3  # object 3: one pixel, less than half a patch
+    return gt
+
+
+def test_patch_truth_by_hand():
+    t = patch_truth(_gt(), (2, 2))
+    np.testing.assert_allclose(t.fg_fraction[0], [[1.0, 0.75], [0.0, 1 / 16]])
+    np.testing.assert_array_equal(t.ids[0], [[1, 2], [0, 0]])
+    assert t.n_objects[0] == 2  # object 3 covers 1 px < half a patch (8 px): not countable
+
+
+def _blocks(gt_patch: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Rollout-like matrix, strong within each id."""
+    g = gt_patch.ravel()
+    rng = np.random.default_rng(seed)
+    r = (g[:, None] == g[None, :]) * rng.uniform(0.5, 1.0, (g.size, g.size)) + 0.05 * rng.random(
+        (g.size,) * 2
+    )
+    return (r / r.sum(1, keepdims=True) + np.eye(g.size)).astype(np.float32)
+
+
+def test_oracle_k_forces_the_cluster_count():
+    gh = gw = 8
+    ids = np.zeros((gh, gw), np.int64)
+    ids[1:4, 1:4], ids[5:7, 1:7], ids[1:4, 5:7] = 1, 2, 3
+    rollout = _blocks(ids)[None]
+    keep = (ids > 0).reshape(1, -1)
+    p = cluster.Params(min_area=0.0)
+    for k in (2, 3, 4):
+        labels = soft_labels(rollout, keep, (gh, gw), p, np.array([k]))
+        assert labels.max() == k
+    free = soft_labels(rollout, keep, (gh, gw), p, None)
+    assert (free[0][ids == 0] == 0).all()
+
+
+def test_baseline_oracle_k():
+    rng = np.random.default_rng(0)
+    protos = rng.normal(size=(4, 16))
+    ids = np.repeat(np.arange(4), 16)
+    keys = (protos[ids] + 0.05 * rng.normal(size=(64, 16)))[None].astype(np.float32)
+    lab = odin_labels(keys, (8, 8), odin.OdinParams(), np.array([3]))
+    assert lab.max() == 4  # objects + 1: ODIN's background is a segment too
+    cuts = maskcut_labels(keys, (8, 8), maskcut.MaskCutParams(), np.array([2]))
+    assert 1 <= cuts.max() <= 2
