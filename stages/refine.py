@@ -16,7 +16,8 @@ labels are added (e/(e+L-1)), so we hold that probability fixed instead. The una
 tuning scenes, by 0.01-0.02, and 15-20 lowered it on mw_hammer; sxy in pixels, srgb in
 0..255 intensity units). Amir et al.'s
 co-segmentation itself refines with GrabCut, which has no multi-label form.
-Label 0 (background) takes part like any other label. Frames with no object stay 0.
+`scale` < 1 runs the CRF on a coarser grid (3x cheaper at 0.5, about -0.015 FG-MSC on the tuning
+scenes; docs/discovery.md). Label 0 (background) takes part like any other label. Frames with no object stay 0.
 `enabled=false` skips the stage (downstream stages then use the patch labels).
 """
 
@@ -44,12 +45,17 @@ class Params:
     bilat_sxy: float = param(50.0, help="bilateral kernel spatial std, pixels")
     bilat_srgb: float = param(10.0, help="bilateral kernel colour std, 0..255 units (MaskCut: 5)")
     bilat_compat: float = param(10.0, help="bilateral kernel weight")
+    scale: float = param(
+        1.0, help="CRF grid size as a fraction of the frame (sxy scale with it); 1 = every pixel"
+    )
 
     def __post_init__(self) -> None:
         if self.n_iter < 1:
             raise ConfigError(f"refine.n_iter must be >= 1, got {self.n_iter}")
         if min(self.gauss_sxy, self.bilat_sxy, self.bilat_srgb) <= 0:
             raise ConfigError("refine: gauss_sxy, bilat_sxy and bilat_srgb must be > 0")
+        if not 0.1 <= self.scale <= 1:
+            raise ConfigError(f"refine.scale must be in [0.1, 1], got {self.scale}")
         if not 0.5 < self.confidence < 1:
             raise ConfigError(f"refine.confidence must be in (0.5, 1), got {self.confidence}")
 
@@ -68,20 +74,39 @@ def soft_assignments(
 
 
 def crf_frame(image: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
-    """(H, W) uint8 refined labels of one frame: image (H, W, 3) uint8, labels (gh, gw) int."""
+    """(H, W) uint8 refined labels of one frame: image (H, W, 3) uint8, labels (gh, gw) int.
+
+    With `scale` < 1 the CRF runs on an area-downsampled grid (its cost is about linear in
+    pixels) and its label probabilities are upsampled bilinearly before the argmax, so edges
+    stay sub-cell smooth at the frame's resolution.
+    """
     height, width = image.shape[:2]
     n_labels = int(labels.max()) + 1
     if n_labels <= 1:
         return np.zeros((height, width), dtype=np.uint8)
-    probs = soft_assignments(labels, n_labels, height, width, p.confidence)
-    crf = dcrf.DenseCRF2D(width, height, n_labels)
+    h, w = max(1, round(height * p.scale)), max(1, round(width * p.scale))
+    grid = image if (h, w) == (height, width) else resize_image(image, h, w)
+    probs = soft_assignments(labels, n_labels, h, w, p.confidence)
+    crf = dcrf.DenseCRF2D(w, h, n_labels)
     crf.setUnaryEnergy(np.ascontiguousarray(unary_from_softmax(probs)))
-    crf.addPairwiseGaussian(sxy=p.gauss_sxy, compat=p.gauss_compat)
+    crf.addPairwiseGaussian(sxy=p.gauss_sxy * h / height, compat=p.gauss_compat)
     crf.addPairwiseBilateral(
-        sxy=p.bilat_sxy, srgb=p.bilat_srgb, rgbim=np.ascontiguousarray(image), compat=p.bilat_compat
+        sxy=p.bilat_sxy * h / height,
+        srgb=p.bilat_srgb,
+        rgbim=np.ascontiguousarray(grid),
+        compat=p.bilat_compat,
     )
-    q = np.asarray(crf.inference(p.n_iter)).reshape(n_labels, height, width)
-    return q.argmax(axis=0).astype(np.uint8)
+    q = torch.from_numpy(np.asarray(crf.inference(p.n_iter)).reshape(n_labels, h, w))
+    if (h, w) != (height, width):
+        q = F.interpolate(q[None], size=(height, width), mode="bilinear", align_corners=False)[0]
+    return q.argmax(dim=0).numpy().astype(np.uint8)
+
+
+def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(height, width, 3) uint8 area average of an (H, W, 3) uint8 image."""
+    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
+    small = F.interpolate(x, size=(height, width), mode="area")[0].permute(1, 2, 0)
+    return small.round().clamp(0, 255).to(torch.uint8).numpy()
 
 
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:

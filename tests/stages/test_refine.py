@@ -45,6 +45,18 @@ def test_crf_sharpens_blocky_mask_onto_true_edges():
     assert (masks[0][wrong] == truth[wrong]).mean() > 0.8
 
 
+@pytest.mark.parametrize("scale", [0.75, 0.5])
+def test_a_coarser_crf_grid_still_finds_the_true_edges(scale):
+    """The CRF on a downsampled grid, probabilities upsampled back: full-size masks, edges kept."""
+    image, truth, labels = _scene()
+    full = compute(Params(scale=1.0), {"frames/image": image[None], "cluster/labels": labels[None]}, {})
+    coarse = compute(Params(scale=scale), {"frames/image": image[None], "cluster/labels": labels[None]}, {})
+    masks = coarse["refine/masks"]
+    assert masks.shape == (1, H, W) and masks.dtype == np.uint8
+    assert _mean_iou(masks[0], truth) > 0.93
+    assert (masks[0] == full["refine/masks"][0]).mean() > 0.97
+
+
 def test_frame_without_objects_stays_background():
     image, _, labels = _scene()
     empty = np.zeros_like(labels)
@@ -74,6 +86,9 @@ def test_bad_inputs():
         compute(Params(), {"frames/image": image[None, ..., :1], "cluster/labels": labels[None]}, {})
     with pytest.raises(ConfigError, match="confidence"):
         Params(confidence=0.4)
+    for scale in (0.0, 1.5):
+        with pytest.raises(ConfigError, match="refine.scale"):
+            Params(scale=scale)
 
 
 def test_stage_declaration():
