@@ -289,6 +289,25 @@ def item_lengths(paths: list[Path]) -> list[int]:
     return out
 
 
+def read_gt_names(root: Path) -> dict[int, str]:
+    """GT id -> object name from a generated dataset's sidecar; {} when it has none."""
+    import zarr
+
+    path = Path(root).expanduser() / GT_STORE
+    if not path.exists():
+        return {}
+    names = dict(zarr.open_group(str(path), mode="r").attrs).get("names", {})
+    return {int(k): str(v) for k, v in names.items()}
+
+
+def read_object_states(root: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(object_state, episode_index) per frame from the sidecar; KeyError/FileNotFoundError when absent."""
+    import zarr
+
+    g = zarr.open_group(str(Path(root).expanduser() / GT_STORE), mode="r")
+    return np.asarray(g["object_state"][...]), np.asarray(g["episode_index"][...])
+
+
 class GroundTruthWriter:
     """Writes the sidecar GT store episode by episode (single writer, so partial chunks are safe)."""
 

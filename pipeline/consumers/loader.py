@@ -350,6 +350,11 @@ class FeatureStore:
             )
         return out
 
+    def rows(self, name: str, rows: np.ndarray) -> np.ndarray:
+        """Rows `rows` of any published per-frame array (e.g. "ground_truth/masks"), pinned like
+        every other read."""
+        return self._reader([name]).gather(name, np.asarray(rows, dtype=np.int64))
+
     def array(self, feature: str) -> np.ndarray:
         """A whole feature array (all frames) in the store's dtype."""
         name = self.array_name(feature)

@@ -223,15 +223,12 @@ class BCReport:
 
 def object_states(config: Any, n_frames: int, episode_index: np.ndarray) -> np.ndarray:
     """Per store frame, the simulator's object state from the dataset's GT sidecar (oracle input)."""
-    import zarr
-
-    from pipeline.builtin.writer import GT_STORE
+    from pipeline.builtin.writer import GT_STORE, read_object_states
 
     root = config.dataset.settings.get("root")
     path = Path(str(root)).expanduser() / GT_STORE
     try:
-        g = zarr.open_group(str(path), mode="r")
-        arr, eps = g["object_state"][...], g["episode_index"][...]
+        arr, eps = read_object_states(Path(str(root)))
     except (FileNotFoundError, KeyError) as e:
         raise ConfigError(
             f"eval-bc: {path} has no object_state (the oracle's input; {type(e).__name__}); the dataset was "

@@ -49,13 +49,7 @@ def up_to_date_store(
 
 def dataset_gt_names(config: Any) -> dict[int, str]:
     """GT id -> object name from a built-in dataset's GT sidecar, when there is one."""
-    import zarr
-
-    from pipeline.builtin.writer import GT_STORE
+    from pipeline.builtin.writer import read_gt_names
 
     root = config.dataset.settings.get("root")
-    path = Path(str(root)) / GT_STORE if root else None
-    if path is None or not path.exists():
-        return {}
-    names = dict(zarr.open_group(str(path), mode="r").attrs).get("names", {})
-    return {int(k): str(v) for k, v in names.items()}
+    return read_gt_names(Path(str(root))) if root else {}

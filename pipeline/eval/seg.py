@@ -131,12 +131,6 @@ def eval_frames(n_frames: int, n: int = DEFAULT_FRAMES, exclude: Sequence[int] =
     return np.unique(pool[pick])
 
 
-def _read_rows(store_path: Path, name: str, rows: np.ndarray) -> np.ndarray:
-    import zarr
-
-    return zarr.open_group(str(store_path), mode="r")[name].get_orthogonal_selection((rows,))
-
-
 def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS) -> np.ndarray:
     """The frames the segmentation stages fitted on (`<stage>/fit/reference_frames`).
 
@@ -144,16 +138,16 @@ def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS
     are the demonstrations it learnt the background from. bind's reference episode
     orders slots and changes no label, so its frames are scored.
     """
-    import zarr
-
     from pipeline.engine.tasks import FIT_GROUP, REFERENCE_FRAMES
+    from pipeline.store import Store
 
-    root = zarr.open_group(str(store_path), mode="r")
-    found = []
+    store, found = Store(store_path), []
     for stage in stages:
         path = f"{stage}/{FIT_GROUP}/{REFERENCE_FRAMES}"
-        if path in root:
-            found.append(np.asarray(root[path][...], dtype=np.int64))
+        try:
+            found.append(store.read_arrays([path])[path].astype(np.int64))
+        except KeyError:
+            continue
     return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
 
 
@@ -205,7 +199,7 @@ def score_store(
             "mw_hammer, sim_pickupcup, shapestacks_sim, mw_hammer_mcap"
         )
     rows = eval_frames(fs.n_frames, n, reference_frames(fs.path))
-    gt = map_background(_read_rows(fs.path, GT, rows), background_ids)
+    gt = map_background(fs.rows(GT, rows), background_ids)
     scores, missing, stored = [], [], {}
     for method, name in methods:
         try:
@@ -213,30 +207,30 @@ def score_store(
         except LoaderError as e:
             missing.append(f"{method} ({name}): {str(e).split(': ', 1)[-1]}")
             continue
-        stored[name] = _read_rows(fs.path, name, rows)
+        stored[name] = fs.rows(name, rows)
         scores.append(_score(method, name, gt, stored[name], False))
     if params is None:
         return rows, scores, missing
     from pipeline.eval import seg_calibration as cal
 
-    images = _read_rows(fs.path, "frames/image", rows)
+    images = fs.rows("frames/image", rows)
     for method, name in CRF_BASELINES:
         if name in stored:
             masks = cal.crf_masks(images, stored[name].astype(np.int64), params("refine"))
             scores.append(_score(method, name, gt, masks, False))
     if calibration:
-        grid = tuple(int(v) for v in _read_rows(fs.path, "attend/grid_shape", rows[:1])[0])
+        grid = tuple(int(v) for v in fs.rows("attend/grid_shape", rows[:1])[0])
         n_patches = grid[0] * grid[1]
         keep = (
-            _read_rows(fs.path, "background/keep", rows)
+            fs.rows("background/keep", rows)
             if "background/keep" in present
             else np.ones((rows.size, n_patches), dtype=bool)
         )
         inputs = cal.Inputs(
             images=images,
-            rollout=_read_rows(fs.path, "attend/rollout", rows) if "attend/rollout" in present else None,
-            feats=_read_rows(fs.path, "attend/feats", rows),
-            keys=_read_rows(fs.path, "attend/keys", rows),
+            rollout=fs.rows("attend/rollout", rows) if "attend/rollout" in present else None,
+            feats=fs.rows("attend/feats", rows),
+            keys=fs.rows("attend/keys", rows),
             keep=np.asarray(keep, dtype=bool),
             grid=grid,
         )
