@@ -5,8 +5,9 @@ feature vector it was trained on. `OnlineFeatures` opens a finished store,
 rebuilds the effective configuration the store was made with (root attribute
 ``config``), loads every fitted stage's state (``<stage>/fit/`` arrays: the
 background reference keys, the bind reference slots) and then, for each new
-frame, calls ``compute(params, inputs, state)`` of every stage the requested
-feature set depends on, in registry order, starting from ``ingest`` on the raw
+frame, calls every stage the requested feature set depends on (the planner's
+walk; freshness checked by the planner too) through the runner's own
+``call_stage``, in registry order, starting from ``ingest`` on the raw
 ``source/*`` arrays. Nothing is refitted, so a frame of the store gives the
 store's own values (up to the float rounding of a different batch size in
 ``attend``; see docs/eval.md).
@@ -42,11 +43,11 @@ from pipeline.engine.config import (
     override,
     split_override,
 )
-from pipeline.engine.fingerprints import code_identity
-from pipeline.engine.planner import group_of, is_enabled, upstream, writers
+from pipeline.engine.planner import INGEST, Status, group_of, is_enabled, plan, upstream, writers
 from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import published_state
 from pipeline.engine.stage import Stage
-from pipeline.engine.tasks import SOURCE_PREFIX, read_fit_state
+from pipeline.engine.tasks import SOURCE_PREFIX, call_stage, read_fit_state
 from pipeline.store import Store, open_root
 from schemas import SPECS
 
@@ -191,32 +192,30 @@ class OnlineFeatures:
         return [s for s in stages if s.name in need]
 
     def _check_published(self) -> None:
-        """Every needed stage is in the store, built by this code version with these parameters."""
-        store = Store(self.store_path)
+        """Every needed stage is current: the planner, on the store's published state, finds it fresh.
+
+        The planner is the runner's, so code, parameters and upstream fingerprints all count. Rollout
+        frames do not come from the dataset, so ingest's source part is the one the store recorded.
+        """
+        store, stages = Store(self.store_path), all_stages()
+        published = published_state(store, stages)
+        ingest = next(s for s in stages if s.name == INGEST)
+        built = published.manifests.get(group_of(ingest.writes[0]))
+        if not built:
+            raise ConfigError(f"store {self.store_path}: stage ingest is not published; run `soft features`")
+        own = set(ingest.code_modules)
+        source = {
+            "source": built.get("source"),
+            "code": {m: d for m, d in (built.get("code") or {}).items() if m not in own},
+        }
+        n_frames = int(built.get("n_frames") or store.attrs().get("n_frames") or 0)
+        plans = {p.stage.name: p for p in plan(stages, self.config, published, source, n_frames)}
         for s in self.stages:
-            group = SPECS[s.writes[0]].group
-            manifest = store.manifest(group)
-            if not manifest:
+            p = plans[s.name]
+            if p.status not in (Status.FRESH, Status.RESTORE):  # restore: same fingerprint, arrays dropped
                 raise ConfigError(
-                    f"store {self.store_path}: stage {s.name} is not published; run `soft features`"
-                )
-            if manifest.get("version") != s.version:
-                raise ConfigError(
-                    f"store {self.store_path}: stage {s.name} was built by code version "
-                    f"{manifest.get('version')}, this code is {s.version}; rebuild the store"
-                )
-            built, now_code = manifest.get("code") or {}, code_identity(s.code_modules)
-            edited = sorted(m for m in now_code if built.get(m) != now_code[m])
-            if edited:
-                raise ConfigError(
-                    f"store {self.store_path}: stage {s.name} was built by other code ({', '.join(edited)} "
-                    "differ); run `soft features` on it first"
-                )
-            stored = manifest.get("params")
-            now = _jsonable(fingerprint_params(self.config.params(s.name)))
-            if stored is not None and stored != now:
-                raise ConfigError(
-                    f"store {self.store_path}: stage {s.name} parameters differ from the store's"
+                    f"store {self.store_path}: stage {s.name} is not current ({p.status}: {p.reason}); "
+                    "run `soft features` on it first"
                 )
 
     @property
@@ -247,11 +246,8 @@ class OnlineFeatures:
         for s in self.stages:
             inputs = {r: arrays[r] for r in s.reads}
             inputs.update({r: arrays[r] for r in s.optional_reads if r in arrays})
-            out = s.compute(self.config.params(s.name), inputs, self.state.get(s.name, {}))
-            for name, value in out.items():
-                value = np.asarray(value)
-                SPECS[name].check(value)
-                arrays[name] = value
+            params, state = self.config.params(s.name), self.state.get(s.name, {})
+            arrays.update(call_stage(s, params, inputs, state, b, f"an online batch of {b} frames"))
         return {k: v for k, v in arrays.items() if not k.startswith(SOURCE_PREFIX)}
 
     def vectors(self, images: np.ndarray, **source: np.ndarray) -> np.ndarray:
@@ -287,12 +283,6 @@ def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
     params = dict(config.stage_params)
     params["attend"] = dataclasses.replace(params["attend"], rollout_dtype="none")
     return dataclasses.replace(config, stage_params=params)
-
-
-def _jsonable(obj: Any) -> Any:
-    import json
-
-    return json.loads(json.dumps(obj, default=str))
 
 
 def store_frames(store_path: Path | str, rows: np.ndarray) -> dict[str, np.ndarray]:

@@ -102,6 +102,31 @@ def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
     return (job.stage, "fit", len(job.frames))
 
 
+def call_stage(
+    stage: Stage, params: Any, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray], n: int, where: str
+) -> dict[str, np.ndarray]:
+    """One call of a stage under its contract, the same for a Dask chunk and an online batch: every
+    declared write returned, each to its spec, one row per frame. `where` names the frames in errors."""
+    try:
+        outputs = stage.compute(params, inputs, state)
+    except Exception as e:
+        raise StageError(f"stage {stage.name} failed on {where}: {e}") from e
+    missing = set(stage.writes) - set(outputs)
+    if missing:
+        raise StageError(f"stage {stage.name} returned no {', '.join(sorted(missing))}")
+    checked = {}
+    for name, value in outputs.items():
+        value = np.asarray(value)
+        try:
+            SPECS[name].check(value)
+        except ValueError as e:
+            raise StageError(f"stage {stage.name}, {where}: {e}") from None
+        if value.shape[0] != n:
+            raise StageError(f"stage {stage.name} returned {value.shape[0]} rows of {name} for {n} frames")
+        checked[name] = value
+    return checked
+
+
 def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
     stage = lookup_stage(job.stage)
     rows = slice(job.start, job.stop)
@@ -112,23 +137,9 @@ def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
         inputs = read_inputs(job.inputs, rows, stage.optional_reads)
     state = read_fit_state(job.fit_root, job.stage)
     one_thread_pools()
-    try:
-        outputs = stage.compute(job.params, inputs, state)
-    except Exception as e:
-        raise StageError(f"stage {job.stage} failed on frames {job.start}..{job.stop - 1}: {e}") from e
     n = job.stop - job.start
-    missing = set(stage.writes) - set(outputs)
-    if missing:
-        raise StageError(f"stage {job.stage} returned no {', '.join(sorted(missing))}")
+    outputs = call_stage(stage, job.params, inputs, state, n, f"frames {job.start}..{job.stop - 1}")
     for name, value in outputs.items():
-        value = np.asarray(value)
-        spec = SPECS[name]
-        try:
-            spec.check(value)
-        except ValueError as e:
-            raise StageError(f"stage {job.stage}, frames {job.start}..{job.stop - 1}: {e}") from None
-        if value.shape[0] != n:
-            raise StageError(f"stage {job.stage} returned {value.shape[0]} rows of {name} for {n} frames")
         if job.create:
             arr = create_frame_array(
                 Path(job.out_root), name, job.n_frames, value.shape[1:], job.chunk_frames, sample=value

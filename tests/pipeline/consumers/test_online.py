@@ -120,3 +120,24 @@ def test_bad_requests(shapes_store, tmp_path):
         OnlineFeatures(store, "soft", skip=("cluster",))
     with pytest.raises(ConfigError, match="no feature store"):
         OnlineFeatures(tmp_path / "missing.zarr")
+
+
+def test_a_stage_whose_upstream_was_rebuilt_is_refused(shapes_store, tmp_path, monkeypatch):
+    """The runner's planner decides freshness online too: attend rebuilt alone (`--only attend`
+    with another top_fraction) leaves background, cluster, describe, bind and flat_cls built on the old
+    attend, so their store values no longer match what online would compute."""
+    import shutil
+
+    store, source = shapes_store
+    copy = tmp_path / "s.zarr"
+    shutil.copytree(store, copy)
+    shutil.copytree(store.with_name(store.name + ".soft"), copy.with_name(copy.name + ".soft"))
+    monkeypatch.setenv("SOFT_DATASETS", str(store.parent / "reg"))
+    config = build_config("tiny_shapes", list(all_stages()), [*SETS, "attend.top_fraction=0.2"])
+    run(config, copy, source, only="attend", progress=False, echo=lambda s: None)
+    for feature_set, stale in (("soft", "background"), ("flat_cls", "flat_cls")):
+        with pytest.raises(
+            ConfigError, match=rf"stage {stale} is not current \(stale: upstream changed: attend\)"
+        ):
+            OnlineFeatures(copy, feature_set)
+    OnlineFeatures(store, "soft")  # the original store is untouched and current
