@@ -15,7 +15,6 @@ export is right whatever order lerobot's parquet files hold the frames in.
 
 from __future__ import annotations
 
-import os
 import shutil
 from collections.abc import Sequence
 from pathlib import Path
@@ -23,8 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.consumers.loader import FEATURE_SETS, FeatureStore, LoaderError, resolve
-
-os.environ.setdefault("HF_HUB_OFFLINE", "1")  # the source is local; never ask the hub
+from pipeline.sources.lerobot import offline_hub
 
 
 def feature_key(feature: str) -> str:
@@ -58,6 +56,7 @@ def source_dataset(fs: FeatureStore) -> tuple[Path, str]:
 
 
 def _open_lerobot(root: Path, repo_id: str):
+    offline_hub()
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     try:
@@ -109,6 +108,7 @@ def export_lerobot(
     overwrite: bool = False,
 ) -> Path:
     """Write the source dataset plus `features` to `out`; return `out`."""
+    offline_hub()
     from lerobot.datasets.compute_stats import get_feature_stats
     from lerobot.datasets.dataset_tools import add_features, delete_episodes
     from lerobot.datasets.io_utils import load_stats, write_stats

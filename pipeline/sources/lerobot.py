@@ -34,6 +34,13 @@ GT_SIDECAR = "soft_ground_truth.zarr"
 _MAX_OPEN_VIDEOS = 4  # per thread
 
 
+def offline_hub() -> None:
+    """Keep lerobot off the hub: the datasets here are local. huggingface_hub reads HF_HUB_OFFLINE
+    when first imported, so this runs before each lerobot import rather than when a module is
+    imported; a value the user set wins."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
 @dataclass(frozen=True)
 class _Episode:
     """Where one episode lives on disk (relative paths) and what scan found."""
@@ -238,7 +245,7 @@ class LeRobotSource(OpenFilesPerThread):
         return key, features[key]["dtype"]
 
     def _meta_v3(self, root: Path) -> tuple[dict, list[_Episode], float]:
-        os.environ.setdefault("HF_HUB_OFFLINE", "1")
+        offline_hub()
         from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
 
         try:
