@@ -291,9 +291,30 @@ class LeRobotSource(OpenFilesPerThread):
             "state_key": self.state_key,
             "episodes": list(self.episodes) if self.episodes is not None else None,
             "on_error": self.on_error,
-            # bytes of every file (meta, parquet, videos, GT sidecar), cached by size and mtime
-            "content": tree_digest(folder_files(root), root),
+            # bytes of every file the chosen episodes read (meta, their parquet and videos, the GT
+            # sidecar), cached by size and mtime
+            "content": tree_digest(self._content_files(root), root),
         }
+
+    def _content_files(self, root: Path) -> list[Path]:
+        """Every file, except the data/ and videos/ files no chosen episode reads: a few episodes of a
+        large dataset hash their own files, not the whole dataset."""
+        files = folder_files(root)
+        if self.episodes is None:
+            return files
+        chosen = set(self.episodes)
+        used = {
+            f
+            for ep in self._load_meta(root)[2]
+            if ep.index in chosen
+            for f in (ep.data_file, ep.video_file)
+            if f is not None
+        }
+        return [
+            f
+            for f in files
+            if f.relative_to(root).parts[0] not in ("data", "videos") or f.relative_to(root).as_posix() in used
+        ]
 
     def scan(self) -> SourceIndex:
         if self._scanned is not None:

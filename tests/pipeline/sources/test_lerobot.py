@@ -217,3 +217,19 @@ def test_v21_layout_per_episode_files(tmp_path):
     (root / "meta/episodes.jsonl").unlink()
     with pytest.raises(SourceError, match=r"episodes\.jsonl: not found"):
         LeRobotSource(root).scan()
+
+
+def test_an_episode_subset_hashes_only_the_files_it_reads(tmp_path, monkeypatch):
+    """With `episodes=`, data/ and videos/ files no chosen episode reads stay out of the content
+    digest: a few episodes of a large dataset do not hash the whole dataset."""
+    monkeypatch.setenv("SOFT_CACHE_DIR", str(tmp_path / "cache"))
+    root = make_lerobot_dataset(tmp_path / "ds", episodes=2, frames=4, size=(16, 16))
+    used = root / LeRobotSource(root, episodes=[0])._load_meta(root)[2][0].data_file
+    unused = used.with_name("file-999.parquet")  # a file of episodes outside the subset
+    subset, whole = LeRobotSource(root, episodes=[0]), LeRobotSource(root)
+    before = subset.describe()["content"], whole.describe()["content"]
+    unused.write_bytes(b"not read by episode 0")
+    assert subset.describe()["content"] == before[0]
+    assert whole.describe()["content"] != before[1]
+    used.write_bytes(used.read_bytes() + b"\0")  # a file episode 0 reads
+    assert subset.describe()["content"] != before[0]
