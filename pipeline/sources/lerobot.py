@@ -313,7 +313,8 @@ class LeRobotSource(OpenFilesPerThread):
         return [
             f
             for f in files
-            if f.relative_to(root).parts[0] not in ("data", "videos") or f.relative_to(root).as_posix() in used
+            if f.relative_to(root).parts[0] not in ("data", "videos")
+            or f.relative_to(root).as_posix() in used
         ]
 
     def scan(self) -> SourceIndex:
