@@ -36,7 +36,7 @@ from pipeline.engine.stage import FitContext, Stage
 from pipeline.engine.tables import aligned
 from pipeline.engine.tasks import SOURCE_PREFIX, ChunkJob, FitJob, run_chunk, run_fit
 from pipeline.sources.base import Source, SourceIndex
-from pipeline.store import Store, write_small_array
+from pipeline.store import Store, StoreWriter, write_small_array
 from pipeline.store.lock import StoreLock
 from schemas import SCHEMA_VERSION, SPECS
 from schemas.specs import RETENTION
@@ -155,7 +155,7 @@ def plan(
     )
 
 
-def apply_retention(store: Store, plans: list[StagePlan], retention: str) -> list[tuple[str, int]]:
+def apply_retention(store: StoreWriter, plans: list[StagePlan], retention: str) -> list[tuple[str, int]]:
     """Drop the arrays `retention` does not keep once every enabled stage reading them is current.
 
     Returns (array, bytes freed) for each array dropped.
@@ -205,7 +205,7 @@ def run(
     """Bring the store at `store_path` up to date with `config`."""
     t0 = time.perf_counter()
     check_scheduler(scheduler)
-    store = Store(store_path)
+    store = StoreWriter(store_path)
     index = source.scan()
     if index.n_frames == 0:
         raise ConfigError(f"dataset {config.dataset.name}: no frames to process")
@@ -388,7 +388,7 @@ def _published_state(store: Store, p: StagePlan) -> dict[str, Any]:
 
 
 def _publish(
-    config: Config, store: Store, index: SourceIndex, plans: list[StagePlan], retention: str
+    config: Config, store: StoreWriter, index: SourceIndex, plans: list[StagePlan], retention: str
 ) -> None:
     """Swap in every stage whose build is complete; record the effective configuration."""
     for p in plans:

@@ -120,7 +120,9 @@ def write_small_array(root: Path, name: str, values: np.ndarray) -> None:
 
 
 class Store:
-    """Paths and bookkeeping of one store; array data is read and written with zarr directly."""
+    """Read-only view of one store: published state, manifests, building folders, arrays.
+
+    Writing is `StoreWriter`'s; the chunk writers below serve the runner's tasks."""
 
     def __init__(self, path: Path | str):
         self.path = Path(path)
@@ -171,10 +173,6 @@ class Store:
             json.loads(json.dumps(dict(open_root(self.path / group).attrs).get(MANIFEST_ATTR) or {})) or None
         )
 
-    def set_root_attrs(self, **attrs: Any) -> None:
-        root = open_root(self.path, "a")
-        root.attrs.update(json.loads(json.dumps(attrs, default=str)))
-
     # ---- building ----------------------------------------------------------
     def building(self, stage: str, fingerprint: str) -> Path:
         return self.work / "building" / f"{stage}-{fingerprint[:16]}"
@@ -218,6 +216,36 @@ class Store:
 
     def fit_done(self, stage: str, fingerprint: str) -> bool:
         return (self.building(stage, fingerprint) / "chunks" / "fit").exists()
+
+    def dropped_note(self, name: str) -> str:
+        """Why a published array is absent, when retention dropped it ("" otherwise)."""
+        manifest = self.manifest(name.split("/", 1)[0]) or {}
+        if name not in manifest.get("dropped", ()):
+            return ""
+        keep = "all" if name in RETENTION["compact"] else "compact"
+        return (
+            f"{name} was dropped under run.retention={manifest.get('retention')}; "
+            f"`soft features --set run.retention={keep}` recomputes it and keeps it"
+        )
+
+    def missing_arrays(self, group: str, manifest: dict[str, Any] | None = None) -> list[str]:
+        """Arrays the group's stage published that are not on disk now (dropped by retention);
+        `manifest`: the group's, when the caller has read it already."""
+        manifest = (manifest if manifest is not None else self.manifest(group)) or {}
+        return [
+            n
+            for n in manifest.get("arrays", [])
+            if n.split("/", 1)[0] == group and not (self.path / n).is_dir()
+        ]
+
+
+class StoreWriter(Store):
+    """The one writer of a store (the runner, under the store lock): root attributes, building
+    folders, publishing and retention. Everything else reads through `Store` or the loader."""
+
+    def set_root_attrs(self, **attrs: Any) -> None:
+        root = open_root(self.path, "a")
+        root.attrs.update(json.loads(json.dumps(attrs, default=str)))
 
     def discard_building(self, stage: str, keep: str | None = None) -> None:
         """Remove a stage's unfinished builds (all but fingerprint `keep`)."""
@@ -294,27 +322,6 @@ class Store:
                     os.replace(src, trash / n)
         shutil.rmtree(trash, ignore_errors=True)
         return freed
-
-    def dropped_note(self, name: str) -> str:
-        """Why a published array is absent, when retention dropped it ("" otherwise)."""
-        manifest = self.manifest(name.split("/", 1)[0]) or {}
-        if name not in manifest.get("dropped", ()):
-            return ""
-        keep = "all" if name in RETENTION["compact"] else "compact"
-        return (
-            f"{name} was dropped under run.retention={manifest.get('retention')}; "
-            f"`soft features --set run.retention={keep}` recomputes it and keeps it"
-        )
-
-    def missing_arrays(self, group: str, manifest: dict[str, Any] | None = None) -> list[str]:
-        """Arrays the group's stage published that are not on disk now (dropped by retention);
-        `manifest`: the group's, when the caller has read it already."""
-        manifest = (manifest if manifest is not None else self.manifest(group)) or {}
-        return [
-            n
-            for n in manifest.get("arrays", [])
-            if n.split("/", 1)[0] == group and not (self.path / n).is_dir()
-        ]
 
 
 def disk_bytes(path: Path) -> int:
