@@ -61,7 +61,9 @@ def test_a_publish_cut_at_any_rename_is_finished_by_the_next_run(registry, tmp_p
     assert before["frames/image"].shape[1] == 56
 
     report = build_store("tiny", store, ["ingest.size=48"])
-    assert report.status("ingest") in ("resumed", "recomputed", "fresh"), report.table()
+    ingest = next(r for r in report.stages if r.stage == "ingest")
+    # the build was complete when the kill came: the next run only finishes its publish
+    assert (ingest.status, ingest.chunks_run) == ("resumed", 0), report.table()
     one_version_per_stage(store)
     want, got = arrays(reference), arrays(store)
     assert set(got) == set(want)
