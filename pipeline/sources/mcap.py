@@ -107,13 +107,40 @@ def _bag_topics(bag: Path) -> dict[str, tuple[str, str]]:
         raise SourceError(f"{bag}: unreadable ROS 2 bag ({type(e).__name__}: {e})") from e
 
 
-def _bag_records(bag: Path, topics: list[str], start: int | None = None, end: int | None = None):
-    """Decoded messages of a bag directory on `topics` with start <= log time <= end (rosbags)."""
-    with _bag_reader(bag) as reader:
+class _Bag:
+    """One open ROS 2 bag directory (rosbags' AnyReader), kept open between reads like `_File`:
+    opening parses its metadata and indexes, which costs more than reading one chunk's frames."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        try:
+            self.reader = _bag_reader(path)
+            self.reader.open()
+        except Exception as e:
+            raise SourceError(f"{path}: unreadable ROS 2 bag ({type(e).__name__}: {e})") from e
+
+    def close(self) -> None:
+        self.reader.close()
+
+    def __enter__(self) -> _Bag:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def records(self, topics: list[str], start: int | None = None, end: int | None = None):
+        """Decoded messages on `topics` with start <= log time <= end."""
+        reader = self.reader
         conns = [c for c in reader.connections if c.topic in topics]
         stop = None if end is None else end + 1
         for conn, t, raw in reader.messages(connections=conns, start=start, stop=stop):
             yield Record(conn.msgtype, int(t), lambda raw=raw, typ=conn.msgtype: reader.deserialize(raw, typ))
+
+
+def _bag_records(bag: Path, topics: list[str]):
+    """Every decoded message of a bag directory on `topics` (a one-off pass: scan)."""
+    with _Bag(bag) as b:
+        yield from b.records(topics)
 
 
 def _mcap_records(triples, decoder: MessageDecoder):
@@ -621,7 +648,7 @@ class McapSource(OpenFilesPerThread):
             path = Path(p)
             try:
                 if path.is_dir():
-                    records = _bag_records(path, [topic], t_lo, t_hi)
+                    records = self._open_cached(path, _Bag, _MAX_OPEN_FILES).records([topic], t_lo, t_hi)
                 else:
                     records = _mcap_records(self._open(path).messages([topic], t_lo, t_hi), decoder)
                 for rec in records:

@@ -112,6 +112,22 @@ def test_compressed_png_frames_from_sqlite3(tmp_path):
         np.testing.assert_array_equal(d["image"][k], expected_frame(0, k, (24, 32)))
 
 
+def test_a_bag_stays_open_between_reads(tmp_path, monkeypatch):
+    """Chunk after chunk, a thread reads a bag through one open reader, and the frames are the same."""
+    import pipeline.sources.mcap as mcap_module
+
+    bag = make_rosbags_bag(tmp_path / "bag", frames=FRAMES, storage="sqlite3")
+    whole = McapSource(bag, **TOPICS).read(0, FRAMES)["image"]
+    src = McapSource(bag, **TOPICS)
+    src.scan()
+    opened = []
+    real = mcap_module._bag_reader
+    monkeypatch.setattr(mcap_module, "_bag_reader", lambda path: opened.append(path) or real(path))
+    chunks = [src.read(a, min(a + 3, FRAMES))["image"] for a in range(0, FRAMES, 3)]
+    np.testing.assert_array_equal(np.concatenate(chunks), whole)
+    assert len(opened) == 1
+
+
 def test_directory_of_bags_in_both_storages(tmp_path):
     make_rosbags_bag(tmp_path / "eps" / "a", frames=6, storage="sqlite3", episode=0)
     make_rosbags_bag(tmp_path / "eps" / "b", frames=4, storage="mcap", compression="file", episode=1)
