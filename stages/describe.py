@@ -144,6 +144,7 @@ STAGE = Stage(
     params=DescribeParams,
     reads=("attend/feats", "attend/grid_shape", "cluster/labels", "frames/image"),
     optional_reads=("refine/masks",),
+    optional_changes=("describe/centroid", "describe/area", "describe/bbox"),  # pixel geometry only
     writes=(
         "describe/slots",
         "describe/valid",

@@ -14,13 +14,14 @@ store's own values (up to the float rounding of a different batch size in
 
 Stages the feature set does not depend on are not run (odin, maskcut for
 ``soft``), and neither is the attention rollout when nothing needed reads it
-(``flat_cls``, ``flat_pool``). ``skip`` leaves further stages out as if disabled: their arrays are
-absent and downstream ``optional_reads`` are missing, exactly as the runner
-does. ``skip=("refine",)`` is how eval-bc runs ``soft`` and ``soft_geom``: describe
-uses the CRF masks only for its own slot geometry, which neither vector reads
-(``soft_geom``'s geometry is on the patch grid), so the vectors do not change
-(the tests check this), and the dense CRF is the costliest per-frame step after
-the backbone.
+(``flat_cls``, ``flat_pool``). The walk is over arrays
+(`pipeline.engine.planner.arrays_needed`): an optional read counts only for the
+writes it changes (`Stage.optional_changes`). describe uses the CRF masks only
+for its pixel geometry, which no BC vector reads, so ``soft``, ``soft_geom`` and
+``soft_where`` run without ``refine``, the costliest per-frame step after the
+backbone. The tests check the vectors are the store's. ``skip`` leaves further
+stages out as if disabled: their arrays are absent and downstream
+``optional_reads`` are missing, exactly as the runner does.
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from pipeline.engine.config import (
     override,
     split_override,
 )
-from pipeline.engine.planner import INGEST, Status, group_of, is_enabled, plan, upstream, writers
+from pipeline.engine.planner import INGEST, Status, arrays_needed, group_of, is_enabled, plan, writers
 from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import published_state
 from pipeline.engine.stage import Stage
@@ -177,10 +178,12 @@ class OnlineFeatures:
         self.state = {s.name: read_fit_state(str(self.store_path), s.name) for s in self.stages if s.fit}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
-        """`target` and the active stages it reads, directly or not, in registry order (the planner's
-        graph walk); a required read of an inactive stage is an error."""
+        """The active stages that make an array the output is computed from (the planner's array
+        walk), in registry order; a required read of an inactive stage is an error. A stage whose
+        optional reads change nothing the output needs is left out (refine, for the BC vectors)."""
         stages = all_stages()
-        need = upstream(target, [s for s in stages if s.name in active])
+        self.arrays = arrays_needed(self.output, [s for s in stages if s.name in active])
+        need = {s.name for s in stages for w in s.writes + s.optional_writes if w in self.arrays}
         by_group = writers(stages)
         for name in sorted(need):
             for r in by_name[name].reads:
@@ -223,7 +226,7 @@ class OnlineFeatures:
         return [s.name for s in self.stages]
 
     def compute(self, source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        """Every array of the needed stages for a batch of raw frames.
+        """The output and every array it is computed from, for a batch of raw frames.
 
         `source` holds ``image`` (B,H,W,3) u8 and optionally ``state`` (B,S), ``action`` (B,A),
         ``episode_index``, ``frame_index`` (B,) and ``timestamp`` (B,): what a Source's
@@ -248,7 +251,9 @@ class OnlineFeatures:
             inputs.update({r: arrays[r] for r in s.optional_reads if r in arrays})
             params, state = self.config.params(s.name), self.state.get(s.name, {})
             arrays.update(call_stage(s, params, inputs, state, b, f"an online batch of {b} frames"))
-        return {k: v for k, v in arrays.items() if not k.startswith(SOURCE_PREFIX)}
+        # a needed stage's other writes may lack a skipped optional read (describe's pixel geometry
+        # without the CRF): only the arrays the output is computed from are returned
+        return {k: v for k, v in arrays.items() if k in self.arrays}
 
     def vectors(self, images: np.ndarray, **source: np.ndarray) -> np.ndarray:
         """(B, D) feature vectors of a batch of frames."""

@@ -151,6 +151,27 @@ def upstream(name: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
     return out
 
 
+def arrays_needed(array: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
+    """`array` and every array among `stages`' writes it is computed from, directly or not.
+
+    A stage's required reads are always needed; its optional reads only for the writes they change
+    (`Stage.optional_changes`). Online features use this to leave out stages that change nothing
+    they return (the CRF, for the BC vectors).
+    """
+    by_array = {w: s for s in stages for w in s.writes + s.optional_writes}
+    out, todo = set(), [array]
+    while todo:
+        a = todo.pop()
+        if a in out or a not in by_array:
+            continue
+        out.add(a)
+        s = by_array[a]
+        todo += s.reads
+        if s.optional_changes is None or a in s.optional_changes:
+            todo += s.optional_reads
+    return out
+
+
 # --- planning ------------------------------------------------------------------------------------------
 
 

@@ -65,6 +65,9 @@ class Stage:
               checks that every project module a stage imports is declared.
     optional_reads: arrays passed when their producing stage is enabled (e.g.
               CRF masks when refinement is on), absent from `inputs` otherwise.
+    optional_changes: the writes that `optional_reads` change (None: all of them). Online
+              features skip a producer of an optional read when no array they need
+              is among these (describe's CRF masks change only its pixel geometry).
     optional_writes: arrays a stage may or may not produce (ground truth
               exists only for some sources).
     fit:      optional ``fit(params, inputs) -> state`` over the frames chosen
@@ -93,6 +96,7 @@ class Stage:
     version: str = "1"
     optional_reads: tuple[str, ...] = ()
     optional_writes: tuple[str, ...] = ()
+    optional_changes: tuple[str, ...] | None = None
     fit: Callable[[Any, Arrays], dict[str, np.ndarray]] | None = None
     fit_reads: tuple[str, ...] = ()
     select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None

@@ -61,8 +61,6 @@ __all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_d
 DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
 CALIBRATION_SETS = ("blind", "oracle")
 EVAL_DIR = Path("data/eval")
-# feature set -> stages the online computation leaves out (they do not change that feature set)
-ONLINE_SKIP = {"soft": ("refine",), "soft_geom": ("refine",), "soft_where": ("refine",)}
 DEFAULT_DEMOS = {"mw_hammer": 10, "sim_pickupcup": 100}  # the paper's Table II settings
 HORIZON_CAP = 500  # R3M's horizon
 HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped
@@ -300,7 +298,7 @@ def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Seque
         return lambda images, states, objects: np.concatenate([states, objects], 1)
     from pipeline.consumers.online import OnlineFeatures
 
-    online = OnlineFeatures(store, feature_set, skip=ONLINE_SKIP.get(feature_set, ()), overrides=overrides)
+    online = OnlineFeatures(store, feature_set, overrides=overrides)  # leaves out what changes nothing
 
     def features(images: np.ndarray, states: np.ndarray, objects: np.ndarray) -> np.ndarray:
         v = online.vectors(images, state=states).reshape(len(images), -1).astype(np.float32)

@@ -73,7 +73,7 @@ def test_online_equals_store_whatever_the_batch_size(shapes_store, feature_set, 
     """eval-bc batches frames of several environments; the vectors must not depend on the batch."""
     store, source = shapes_store
     raw = source.read(0, 6)
-    online = OnlineFeatures(store, feature_set, skip=("refine",) if feature_set == "soft_geom" else ())
+    online = OnlineFeatures(store, feature_set)
     got = np.concatenate(
         [
             online.vectors(raw["image"][i : i + batch], state=raw["state"][i : i + batch])
@@ -92,8 +92,9 @@ def test_flat_sets_skip_the_rollout(shapes_store):
 
 def test_only_needed_stages_run_and_fit_state_is_the_stores(shapes_store):
     store, _ = shapes_store
-    online = OnlineFeatures(store, "soft", skip=("refine",))
+    online = OnlineFeatures(store, "soft")  # refine changes no array bind/vector is made from
     assert online.stage_names == ["ingest", "attend", "background", "cluster", "describe", "bind"]
+    assert "describe/slots" in online.arrays and "describe/centroid" not in online.arrays
     g = zarr.open_group(str(store), mode="r")
     np.testing.assert_array_equal(online.state["bind"]["reference"], g["bind/fit/reference"][...])
     np.testing.assert_array_equal(online.state["background"]["bg_keys"], g["background/fit/bg_keys"][...])
@@ -141,3 +142,22 @@ def test_a_stage_whose_upstream_was_rebuilt_is_refused(shapes_store, tmp_path, m
         ):
             OnlineFeatures(copy, feature_set)
     OnlineFeatures(store, "soft")  # the original store is untouched and current
+
+
+def test_optional_reads_change_only_the_writes_declared(shapes_store):
+    """`Stage.optional_changes` is what lets online features leave a stage out: with and without
+    its optional reads, every other write of the stage is identical."""
+    store, source = shapes_store
+    g = zarr.open_group(str(store), mode="r")
+    online = OnlineFeatures(store, "soft")
+    arrays = {**online.compute(source.read(0, 6)), "refine/masks": g["refine/masks"][:6]}
+    declared = [s for s in all_stages() if s.optional_changes is not None]
+    assert declared
+    for s in declared:
+        params, state = online.config.params(s.name), online.state.get(s.name, {})
+        inputs = {r: arrays[r] for r in s.reads}
+        full = s.compute(params, {**inputs, **{r: arrays[r] for r in s.optional_reads}}, state)
+        bare = s.compute(params, inputs, state)
+        for name in set(s.writes) - set(s.optional_changes):
+            np.testing.assert_array_equal(full[name], bare[name], err_msg=f"{s.name}: {name}")
+        assert any(not np.array_equal(full[n], bare[n]) for n in s.optional_changes), s.name
