@@ -182,3 +182,27 @@ def test_upstream_walks_reads_to_the_source():
     assert upstream("d", stages) == {"d", "a", "ingest"}
     assert upstream("d", [s for s in stages if s.name != "a"]) == {"d"}  # stops at a missing stage
     assert downstream("a", stages) == {"a", "b", "c", "d"}
+
+
+def test_arrays_needed_follows_optional_reads_only_into_the_writes_they_change():
+    from pipeline.engine.planner import arrays_needed
+
+    stages = [
+        Stage("ingest", Toy, ("source/x",), ("frames/x",), _copy),
+        Stage("crf", Toy, ("frames/x",), ("crf/masks",), _copy),
+        Stage(
+            "desc",
+            Toy,
+            ("frames/x",),
+            ("desc/slots", "desc/geometry"),
+            _copy,
+            optional_reads=("crf/masks",),
+            optional_changes=("desc/geometry",),
+        ),
+        Stage("vec", Toy, ("desc/slots",), ("vec/out",), _copy),
+        Stage("geo", Toy, ("desc/geometry",), ("geo/out",), _copy),
+    ]
+    assert arrays_needed("vec/out", stages) == {"vec/out", "desc/slots", "frames/x"}
+    assert arrays_needed("geo/out", stages) == {"geo/out", "desc/geometry", "crf/masks", "frames/x"}
+    undeclared = [dataclasses.replace(s, optional_changes=None) for s in stages]
+    assert "crf/masks" in arrays_needed("vec/out", undeclared)  # by default an optional read changes all
