@@ -49,7 +49,7 @@ from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import published_state
 from pipeline.engine.stage import Stage
 from pipeline.engine.tasks import SOURCE_PREFIX, call_stage, read_fit_state
-from pipeline.store import Store, open_root
+from pipeline.store import Store
 from schemas import SPECS
 
 
@@ -288,11 +288,3 @@ def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
     params = dict(config.stage_params)
     params["attend"] = dataclasses.replace(params["attend"], rollout_dtype="none")
     return dataclasses.replace(config, stage_params=params)
-
-
-def store_frames(store_path: Path | str, rows: np.ndarray) -> dict[str, np.ndarray]:
-    """Raw ``source/*``-like inputs of stored frames (the ingested image, not the source's)."""
-    g = open_root(store_path)
-    rows = np.asarray(rows, dtype=np.int64)
-    names = ("image", "episode_index", "frame_index", "timestamp", "action", "state")
-    return {n: g[f"frames/{n}"].get_orthogonal_selection((rows,)) for n in names}

@@ -109,25 +109,25 @@ def render_attention_png(
 
 
 def read_frame(store: str | Path, frame: int) -> dict[str, np.ndarray | None]:
-    """The arrays of one frame from a feature store (attention arrays None when absent)."""
-    from pipeline.store import Store, open_root
+    """The arrays of one frame from a feature store (attention arrays None when absent), through
+    the loader's pinned view."""
+    from pipeline.consumers.loader import FeatureStore, LoaderError
 
-    path = Path(store)
-    if not (path / "zarr.json").exists():
-        raise FileNotFoundError(f"no feature store at {path}")
-    root = open_root(path)
+    try:
+        fs = FeatureStore(store)
+    except LoaderError as e:
+        raise FileNotFoundError(str(e)) from None
+    present = set(fs.present_arrays())
+    if not 0 <= frame < fs.n_frames:
+        raise IndexError(f"frame {frame} outside store {fs.path} (0..{fs.n_frames - 1})")
 
     def get(name: str, required: bool = True) -> np.ndarray | None:
-        group, arr = name.split("/")
-        if group not in root or arr not in root[group]:
+        if name not in present:
             if required:
-                why = Store(path).dropped_note(name) or "run `soft features` with the attend stage first"
-                raise KeyError(f"store {path} has no {name}: {why}")
+                why = fs.store.dropped_note(name) or "run `soft features` with the attend stage first"
+                raise KeyError(f"store {fs.path} has no {name}: {why}")
             return None
-        a = root[group][arr]
-        if not 0 <= frame < a.shape[0]:
-            raise IndexError(f"frame {frame} outside store {path} (0..{a.shape[0] - 1})")
-        return np.asarray(a[frame])
+        return fs.rows(name, np.array([frame]))[0]
 
     return {
         "image": get("frames/image"),

@@ -110,31 +110,25 @@ def write_png(rgb: np.ndarray, path: Path) -> Path:
 
 
 class StoreFrames:
-    """Reads the arrays the panels need, for chosen global frames, from a published store."""
+    """Reads the arrays the panels need, for chosen global frames, through the loader's pinned,
+    current-only view of a published store (stale or disabled stages' leftovers are not shown)."""
 
     def __init__(self, store: str | Path):
+        from pipeline.consumers.loader import FeatureStore
         from pipeline.engine.errors import ConfigError
-        from pipeline.store import Store, open_root
 
-        self.path = Path(store)
-        if not (self.path / "zarr.json").exists():
-            raise ConfigError(f"no feature store at {self.path}")
-        self.root = open_root(self.path)
-        if "frames" not in self.root or "image" not in self.root["frames"]:
-            why = Store(self.path).dropped_note("frames/image") or "run `soft features` first"
+        self.fs = FeatureStore(store)
+        self.path = self.fs.path
+        self.present = set(self.fs.present_arrays())
+        if "frames/image" not in self.present:
+            why = self.fs.store.dropped_note("frames/image") or "run `soft features` first"
             raise ConfigError(f"store {self.path} has no frames/image: {why}")
-        self.n_frames = int(self.root["frames/image"].shape[0])
-        self.attrs = dict(self.root.attrs)
-        self.current = Store(self.path).current_stages()  # None: a store without a run record
+        self.n_frames = self.fs.n_frames
+        self.attrs = self.fs.attrs
 
     def has(self, name: str) -> bool:
-        """Present, and written by a stage the last run left current (not a stale or disabled one's)."""
-        from schemas import SPECS
-
-        group, arr = name.split("/")
-        if group not in self.root or arr not in self.root[group]:
-            return False
-        return self.current is None or name not in SPECS or SPECS[name].stage in self.current
+        """Present, and written by a stage the last run left current."""
+        return name in self.present
 
     def check_frames(self, frames: list[int]) -> None:
         from pipeline.engine.errors import ConfigError
@@ -149,15 +143,15 @@ class StoreFrames:
         rows = np.asarray(frames, dtype=np.int64)
         names = ["frames/image", "frames/episode_index", "frames/frame_index"]
         names += [n for n, _ in LABEL_PANELS]
-        return {n: self.root[n].get_orthogonal_selection((rows,)) for n in names if self.has(n)}
+        return {n: self.fs.rows(n, rows) for n in names if self.has(n)}
 
     def episodes(self) -> list[tuple[int, int, int, str]]:
         """(episode id, first frame, one past the last, task) per episode."""
-        if not self.has("episodes/from"):
-            return [(0, 0, self.n_frames, "")]
-        idx, lo, hi = (self.root[f"episodes/{k}"][...] for k in ("index", "from", "to"))
-        task = self.root["episodes/task"][...] if self.has("episodes/task") else [""] * len(idx)
-        return [(int(e), int(a), int(b), str(t)) for e, a, b, t in zip(idx, lo, hi, task)]
+        fs = self.fs
+        return [
+            (int(e), int(a), int(b), str(t))
+            for e, a, b, t in zip(fs.episode_ids, fs.episode_from, fs.episode_to, fs.tasks)
+        ]
 
 
 def render_frames(store: StoreFrames, frames: list[int], out_dir: Path) -> list[Path]:

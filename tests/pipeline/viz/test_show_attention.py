@@ -1,4 +1,4 @@
-"""`soft show attention`: the PNG from arrays, and the CLI over a small zarr store."""
+"""`soft show attention`: the PNG from arrays, and the CLI over a real store."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import pytest
 from PIL import Image
 
 from pipeline.cli import main
-from pipeline.store import create_frame_array
 from pipeline.viz.attention import pca_rgb, render_attention_png
 
 pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
@@ -70,10 +69,11 @@ def test_pca_rgb_is_in_unit_range() -> None:
     assert rgb.shape == (4, 5, 3) and rgb.min() >= 0 and rgb.max() <= 1
 
 
-def test_cli_writes_the_png_and_names_bad_frames(tmp_path, capsys) -> None:
+def test_cli_writes_the_png_and_names_bad_frames(registry, tmp_path, capsys) -> None:
+    from fixtures_data import build_store
+
     store = tmp_path / "s.zarr"
-    for name, value in arrays().items():
-        create_frame_array(store, name, 2, value.shape[1:], 2)[:] = value
+    build_store("tiny", store, ["run.retention=all"])  # keeps the backbone tensors the figure shows
     out = tmp_path / "a.png"
     assert (
         main(
@@ -82,5 +82,8 @@ def test_cli_writes_the_png_and_names_bad_frames(tmp_path, capsys) -> None:
         == 0
     )
     assert out.is_file()
-    assert main(["show", "attention", "--store", str(store), "--frame", "7"]) == 2
-    assert "frame 7 outside store" in capsys.readouterr().err
+    assert main(["show", "attention", "--store", str(store), "--frame", "700"]) == 2
+    assert "frame 700 outside store" in capsys.readouterr().err
+    build_store("tiny", store, ["run.retention=compact"])  # drops attend/feats: the error names the fix
+    assert main(["show", "attention", "--store", str(store), "--frame", "1"]) == 2
+    assert "run.retention=all" in capsys.readouterr().err
