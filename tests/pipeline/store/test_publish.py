@@ -12,6 +12,7 @@ import zarr
 from fixtures_data import build_store
 
 import pipeline.store as store_module
+from pipeline.consumers.loader import FeatureStore, LoaderError
 from pipeline.store import Store
 
 pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
@@ -59,6 +60,13 @@ def test_a_publish_cut_at_any_rename_is_finished_by_the_next_run(registry, tmp_p
     assert renames["n"] == cut_at
     # cut there, a group may hold the old build, the new one, or (between its two renames) be absent
     assert before["frames/image"].shape[1] == 56
+    # a reader meanwhile gets one version of ingest (the old one) or a clear refusal, never a mix
+    try:
+        fs = FeatureStore(store)
+    except LoaderError as e:
+        assert "ingest stage is not current" in str(e)
+    else:
+        assert fs.frames().size and fs.rows("frames/image", np.array([0])).shape[1] == 56
 
     report = build_store("tiny", store, ["ingest.size=48"])
     ingest = next(r for r in report.stages if r.stage == "ingest")
