@@ -352,8 +352,9 @@ class FeatureStore:
 
     def rows(self, name: str, rows: np.ndarray) -> np.ndarray:
         """Rows `rows` of any published per-frame array (e.g. "ground_truth/masks"), pinned like
-        every other read."""
-        return self._reader([name]).gather(name, np.asarray(rows, dtype=np.int64))
+        every other read. Nothing is cached: a few rows never load a whole array."""
+        reader = _Reader(self.path, [name], self._pins_for([name]))
+        return reader.gather(name, np.asarray(rows, dtype=np.int64))
 
     def array(self, feature: str) -> np.ndarray:
         """A whole feature array (all frames) in the store's dtype."""

@@ -52,6 +52,9 @@ from pipeline.sources.mcap_decode import (
 )
 
 _MAX_OPEN_FILES = 8  # per thread
+# rosbags decompresses a file-compressed bag into a temporary folder it keeps while open: one per
+# thread (opening a bag evicts the thread's other open files)
+_MAX_OPEN_BAGS = 1
 TIME_BASES = ("header", "log")
 MAX_STAMP_LAG_S = 1.0  # header stamp vs log time beyond this: another clock
 
@@ -132,6 +135,8 @@ class _Bag:
         """Decoded messages on `topics` with start <= log time <= end."""
         reader = self.reader
         conns = [c for c in reader.connections if c.topic in topics]
+        if not conns:  # rosbags reads every topic when given no connections
+            return
         stop = None if end is None else end + 1
         for conn, t, raw in reader.messages(connections=conns, start=start, stop=stop):
             yield Record(conn.msgtype, int(t), lambda raw=raw, typ=conn.msgtype: reader.deserialize(raw, typ))
@@ -648,7 +653,7 @@ class McapSource(OpenFilesPerThread):
             path = Path(p)
             try:
                 if path.is_dir():
-                    records = self._open_cached(path, _Bag, _MAX_OPEN_FILES).records([topic], t_lo, t_hi)
+                    records = self._open_cached(path, _Bag, _MAX_OPEN_BAGS).records([topic], t_lo, t_hi)
                 else:
                     records = _mcap_records(self._open(path).messages([topic], t_lo, t_hi), decoder)
                 for rec in records:
@@ -657,8 +662,10 @@ class McapSource(OpenFilesPerThread):
                     out.append(decode_image(rec.decode(), rec.schema))
                     j += 1
             except SourceError as e:
+                self._close_cached(path)  # a reader that failed is not reused
                 raise SourceError(f"{p}: topic {topic!r} episode {ep.index} frame {a + j}: {e}") from e
             except Exception as e:
+                self._close_cached(path)
                 raise SourceError(
                     f"{p}: topic {topic!r} episode {ep.index} frame {a + j}: cannot read ({type(e).__name__}: {e})"
                 ) from e

@@ -124,8 +124,10 @@ def read_frame(store: str | Path, frame: int) -> dict[str, np.ndarray | None]:
     def get(name: str, required: bool = True) -> np.ndarray | None:
         if name not in present:
             if required:
-                why = fs.store.dropped_note(name) or "run `soft features` with the attend stage first"
-                raise KeyError(f"store {fs.path} has no {name}: {why}")
+                try:
+                    fs.array_name(name)  # its LoaderError says why: dropped, stale, disabled, never made
+                except LoaderError as e:
+                    raise KeyError(str(e)) from None
             return None
         return fs.rows(name, np.array([frame]))[0]
 
