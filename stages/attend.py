@@ -24,7 +24,13 @@ import torch.nn.functional as F
 
 from pipeline.engine.stage import Stage, param
 from pipeline.models.attention import capture, fill_from_neighbours, high_norm_tokens, patch_rollout, rollout
-from pipeline.models.backbones import DEFAULT_BACKBONE, BackboneInfo, backbone_info, load_backbone
+from pipeline.models.backbones import (
+    DEFAULT_BACKBONE,
+    BackboneInfo,
+    backbone_info,
+    load_backbone,
+    resolve_device,
+)
 
 FACETS = ("token", "key", "query", "value")
 QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
@@ -88,12 +94,6 @@ class _Loaded:
     info: BackboneInfo
     device: torch.device
     lock: threading.Lock  # hooks live on the shared model: one forward at a time
-
-
-def resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
 
 
 @functools.lru_cache(maxsize=4)

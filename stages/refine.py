@@ -19,11 +19,19 @@ co-segmentation itself refines with GrabCut, which has no multi-label form.
 `scale` < 1 runs the CRF on a coarser grid (3x cheaper at 0.5, about -0.015 FG-MSC on the tuning
 scenes; docs/discovery.md). Label 0 (background) takes part like any other label. Frames with no object stay 0.
 `enabled=false` skips the stage (downstream stages then use the patch labels).
+
+Two implementations of the same mean field (`backend`): pydensecrf's C++ per frame, and
+`stages.permutohedral`, the same lattice algorithm as batched torch that runs on the
+backbone's device. They agree to ~4e-6 in the label probabilities (tested). `auto` takes
+torch on an accelerator and pydensecrf on the CPU, where the C++ costs about half the CPU
+time (docs/architecture.md); but pydensecrf holds Python's interpreter lock throughout,
+so its frames never overlap other stages' threads.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import pydensecrf.densecrf as dcrf
@@ -33,6 +41,10 @@ from pydensecrf.utils import unary_from_softmax
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
+from pipeline.models.backbones import resolve_device
+from stages.permutohedral import Kernel, mean_field, pixel_features
+
+UNARY_CLIP = 1e-5  # pydensecrf.utils.unary_from_softmax's floor on a probability
 
 
 @dataclass(frozen=True)
@@ -48,6 +60,17 @@ class Params:
     scale: float = param(
         1.0, help="CRF grid size as a fraction of the frame (sxy scale with it); 1 = every pixel"
     )
+    backend: Literal["auto", "pydensecrf", "torch"] = param(
+        "auto",
+        help="auto: torch on a GPU device, pydensecrf on the CPU; both compute the same mean field",
+        fingerprint=False,
+    )
+    device: str = param(
+        "backbone",
+        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
+        fingerprint=False,
+    )
+    batch_frames: int = param(16, help="frames per torch mean-field batch", fingerprint=False)
 
     def __post_init__(self) -> None:
         if self.n_iter < 1:
@@ -58,6 +81,17 @@ class Params:
             raise ConfigError(f"refine.scale must be in [0.1, 1], got {self.scale}")
         if not 0.5 < self.confidence < 1:
             raise ConfigError(f"refine.confidence must be in (0.5, 1), got {self.confidence}")
+        if self.backend not in ("auto", "pydensecrf", "torch"):
+            raise ConfigError(f"refine.backend must be auto, pydensecrf or torch, got {self.backend!r}")
+        if self.batch_frames < 1:
+            raise ConfigError(f"refine.batch_frames must be >= 1, got {self.batch_frames}")
+
+    def torch_device(self) -> torch.device | None:
+        """The device the torch backend runs on, or None when this configuration uses pydensecrf."""
+        device = resolve_device("auto" if self.device == "backbone" else self.device)
+        if self.backend == "pydensecrf" or (self.backend == "auto" and device.type == "cpu"):
+            return None
+        return device
 
 
 def soft_assignments(
@@ -67,10 +101,19 @@ def soft_assignments(
 
     Inside a patch its own label gets `confidence`, the others share the rest equally.
     """
+    return soft_assignments_torch(
+        torch.from_numpy(np.asarray(labels)[None]), n_labels, height, width, confidence
+    )[0].numpy()
+
+
+def soft_assignments_torch(
+    labels: torch.Tensor, n_labels: int, height: int, width: int, confidence: float
+) -> torch.Tensor:
+    """(F, L, H, W) float32 from (F, gh, gw) patch labels, on the labels' device."""
     scale = float(np.log(confidence * (n_labels - 1) / (1.0 - confidence)))
-    onehot = torch.from_numpy(np.eye(n_labels, dtype=np.float32)[labels.astype(np.int64)]).permute(2, 0, 1)
-    up = F.interpolate(onehot[None], size=(height, width), mode="bilinear", align_corners=False)[0]
-    return torch.softmax(up * scale, dim=0).numpy()
+    onehot = F.one_hot(labels.long(), n_labels).permute(0, 3, 1, 2).float()
+    up = F.interpolate(onehot, size=(height, width), mode="bilinear", align_corners=False)
+    return torch.softmax(up * scale, dim=1)
 
 
 def crf_frame(image: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
@@ -104,9 +147,43 @@ def crf_frame(image: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
 
 def resize_image(image: np.ndarray, height: int, width: int) -> np.ndarray:
     """(height, width, 3) uint8 area average of an (H, W, 3) uint8 image."""
-    x = torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1)[None].float()
-    small = F.interpolate(x, size=(height, width), mode="area")[0].permute(1, 2, 0)
-    return small.round().clamp(0, 255).to(torch.uint8).numpy()
+    return resize_images(torch.from_numpy(np.ascontiguousarray(image))[None], height, width)[0].numpy()
+
+
+def resize_images(images: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """(F, height, width, 3) uint8 area average of (F, H, W, 3) uint8 frames."""
+    x = images.permute(0, 3, 1, 2).float()
+    small = F.interpolate(x, size=(height, width), mode="area").permute(0, 2, 3, 1)
+    return small.round().clamp(0, 255).to(torch.uint8)
+
+
+def crf_frames_torch(images: np.ndarray, labels: np.ndarray, p: Params, device: torch.device) -> np.ndarray:
+    """(F, H, W) uint8 refined labels by the batched torch mean field (stages.permutohedral).
+
+    Frames are batched by their label count, so each gets exactly the unary `crf_frame` gives it.
+    """
+    n_frames, height, width = images.shape[:3]
+    masks = np.zeros((n_frames, height, width), dtype=np.uint8)
+    h, w = max(1, round(height * p.scale)), max(1, round(width * p.scale))
+    counts = labels.reshape(n_frames, -1).max(axis=1).astype(np.int64) + 1
+    for n_labels in np.unique(counts[counts > 1]):
+        same = np.flatnonzero(counts == n_labels)
+        for start in range(0, same.size, p.batch_frames):
+            idx = same[start : start + p.batch_frames]
+            frames = torch.from_numpy(np.ascontiguousarray(images[idx])).to(device)
+            grid = frames if (h, w) == (height, width) else resize_images(frames, h, w)
+            lab = torch.from_numpy(np.ascontiguousarray(labels[idx])).to(device)
+            probs = soft_assignments_torch(lab, int(n_labels), h, w, p.confidence)  # (B, L, h, w)
+            unary = -torch.log(probs.clamp(UNARY_CLIP, 1.0)).permute(0, 2, 3, 1).reshape(-1, int(n_labels))
+            kernels = [
+                Kernel.build(*pixel_features(grid, p.gauss_sxy * h / height), p.gauss_compat),
+                Kernel.build(*pixel_features(grid, p.bilat_sxy * h / height, p.bilat_srgb), p.bilat_compat),
+            ]
+            q = mean_field(unary, kernels, p.n_iter).reshape(idx.size, h, w, -1).permute(0, 3, 1, 2)
+            if (h, w) != (height, width):
+                q = F.interpolate(q, size=(height, width), mode="bilinear", align_corners=False)
+            masks[idx] = q.argmax(dim=1).to(torch.uint8).cpu().numpy()
+    return masks
 
 
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
@@ -120,6 +197,12 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
         raise ValueError(f"refine: frames/image must be (F, H, W, 3) RGB, got {images.shape}")
     if (labels < 0).any():
         raise ValueError("refine: cluster/labels has negative labels")
+    device = p.torch_device()
+    if device is not None:
+        with torch.inference_mode():
+            return {
+                "refine/masks": crf_frames_torch(np.asarray(images, np.uint8), np.asarray(labels), p, device)
+            }
     masks = np.zeros(images.shape[:3], dtype=np.uint8)
     for i in range(images.shape[0]):
         masks[i] = crf_frame(np.asarray(images[i], dtype=np.uint8), np.asarray(labels[i]), p)
@@ -133,5 +216,6 @@ STAGE = Stage(
     writes=("refine/masks",),
     compute=compute,
     version="2",
+    helpers=("stages.permutohedral", "pipeline.models.backbones"),
     doc="Multi-label dense CRF from upsampled patch labels to pixel masks.",
 )

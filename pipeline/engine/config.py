@@ -149,7 +149,21 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
             raise ConfigError(
                 f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
             )
-    return Config(dataset=entry, stage_params=params, run=run)
+    return Config(dataset=entry, stage_params=follow_backbone_device(params), run=run)
+
+
+FOLLOW_BACKBONE = "backbone"  # a stage's `device` setting that means "wherever attend runs the backbone"
+
+
+def follow_backbone_device(params: dict[str, Any]) -> dict[str, Any]:
+    """Stages with tensor code run it where the backbone runs unless told otherwise: a `device`
+    parameter set to "backbone" takes attend.backbone.device."""
+    attend = params.get("attend")
+    backbone = getattr(getattr(attend, "backbone", None), "device", "auto")
+    return {
+        name: dataclasses.replace(p, device=backbone) if getattr(p, "device", None) == FOLLOW_BACKBONE else p
+        for name, p in params.items()
+    }
 
 
 def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry:

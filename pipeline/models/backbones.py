@@ -109,6 +109,13 @@ _ENTRIES = [
 BACKBONES: dict[str, BackboneInfo] = {e.name: e for e in _ENTRIES}
 
 
+def resolve_device(device: str) -> torch.device:
+    """A torch device from a `device` setting: "auto" is CUDA when available, else the CPU."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
 def backbone_info(name: str) -> BackboneInfo:
     try:
         return BACKBONES[name]
