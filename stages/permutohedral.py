@@ -43,6 +43,8 @@ def build_lattice(features: torch.Tensor, group: torch.Tensor) -> Lattice:
     inv_std = math.sqrt(2.0 / 3.0) * (d + 1)
     i = torch.arange(d, device=device, dtype=torch.float32)
     cf = features.float() * (inv_std / torch.sqrt((i + 2) * (i + 1)))
+    if n_points and not float(cf.abs().max()) < 2**22:  # float32 must resolve lattice units
+        raise ValueError("permutohedral lattice: features are non-finite or too large (a kernel std near 0?)")
     # Elevate onto the hyperplane x . 1 = 0 of R^(d+1) (Adams et al. 2010, p. 5).
     suffix = torch.cat([cf.flip(1).cumsum(1).flip(1), cf.new_zeros(n_points, 1)], dim=1)  # (P, d+1)
     elevated = suffix.clone()

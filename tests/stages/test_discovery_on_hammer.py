@@ -48,3 +48,19 @@ def test_every_frame_gets_objects_and_a_bound_vector(hammer_store):
     vec = g["bind/vector"][:]
     assert vec.shape[0] == g["frames/image"].shape[0] and np.isfinite(vec).all()
     assert g["bind/present"][:].any(axis=1).all()
+
+
+def test_torch_crf_gives_pydensecrfs_masks_on_rendered_frames(hammer_store):
+    """The tensor mean field (refine.backend=torch, as on a GPU) against pydensecrf on real renders."""
+    from stages.refine import Params, compute
+
+    g = hammer_store
+    idx = np.linspace(0, g["frames/image"].shape[0] - 1, 4).astype(int)
+    inputs = {
+        "frames/image": g["frames/image"].get_orthogonal_selection((idx,)),
+        "cluster/labels": g["cluster/labels"].get_orthogonal_selection((idx,)),
+    }
+    ref = compute(Params(backend="pydensecrf"), inputs, {})["refine/masks"]
+    ours = compute(Params(backend="torch", device="cpu"), inputs, {})["refine/masks"]
+    assert ref.max() > 0
+    assert (ours == ref).mean() > 0.9999

@@ -67,6 +67,34 @@ def test_frame_without_objects_stays_background():
     assert set(np.unique(out["refine/masks"][1])) == {0, 1, 2}
 
 
+@pytest.mark.parametrize("scale", [1.0, 0.5])
+def test_torch_backend_gives_pydensecrfs_masks(scale):
+    """The batched torch mean field, frames of different label counts and an empty one in one
+    chunk, against pydensecrf frame by frame."""
+    scenes = [_scene(seed) for seed in range(3)]
+    images = np.stack([s[0] for s in scenes] + [scenes[0][0]])
+    two = scenes[1][2].copy()
+    two[two == 2] = 1  # a frame with labels {0, 1}
+    labels = np.stack([scenes[0][2], two, scenes[2][2], np.zeros_like(two)])
+    inputs = {"frames/image": images, "cluster/labels": labels}
+    ref = compute(Params(scale=scale, backend="pydensecrf"), inputs, {})["refine/masks"]
+    ours = compute(Params(scale=scale, backend="torch", device="cpu", batch_frames=2), inputs, {})[
+        "refine/masks"
+    ]
+    assert ours.dtype == np.uint8 and ours.shape == ref.shape
+    assert (ours == ref).mean() > 0.9999
+    assert not ours[3].any()
+
+
+def test_auto_backend_is_pydensecrf_on_the_cpu_and_torch_on_an_accelerator():
+    assert Params(device="cpu").torch_device() is None
+    assert Params(backend="torch", device="cpu").torch_device().type == "cpu"
+    assert Params(backend="pydensecrf", device="cuda").torch_device() is None
+    assert Params(device="cuda").torch_device().type == "cuda"  # resolved lazily, no GPU needed
+    with pytest.raises(ConfigError, match="backend"):
+        Params(backend="opencv")
+
+
 def test_soft_assignments_hold_confidence_for_any_label_count():
     for n_labels in (2, 5):
         labels = np.zeros((4, 4), np.int64)

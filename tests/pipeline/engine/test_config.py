@@ -107,3 +107,12 @@ class _Outer:
 
 def test_fingerprint_excludes_execution_settings():
     assert fingerprint_params(_Outer()) == {"inner": {"layer": 11}, "k": 3}
+
+
+def test_a_stage_device_of_backbone_follows_the_backbones_device(registry):
+    """Tensor stages run where the backbone runs unless set apart."""
+    assert build_config("tiny", list(all_stages())).params("refine").device == "auto"
+    cfg = build_config("tiny", list(all_stages()), ["backbone.device=cuda:1"])
+    assert cfg.params("refine").device == "cuda:1"
+    cfg = build_config("tiny", list(all_stages()), ["backbone.device=cuda:1", "refine.device=cpu"])
+    assert cfg.params("refine").device == "cpu"
