@@ -48,10 +48,12 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import torch
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from stages.spectral import minmax, spectral_clusters
+from pipeline.models.backbones import tensor_device
+from stages.spectral import choose_k, eigengap_k, embed_rows, kmeans_labels, minmax, spectra_torch
 
 
 @dataclass(frozen=True)
@@ -72,6 +74,14 @@ class Params:
     small: Literal["merge", "drop"] = param("merge", help="what happens to clusters below min_area")
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
+    backend: Literal["auto", "numpy", "torch"] = param(
+        "auto",
+        help="auto: torch on a GPU device (affinity, kNN graph and eigh batched), numpy on the CPU",
+        fingerprint=False,
+    )
+    device: str = param(
+        "backbone", help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...", fingerprint=False
+    )
 
     def __post_init__(self) -> None:
         if self.k_min < 1:
@@ -94,6 +104,8 @@ class Params:
             raise ConfigError(f"cluster.min_area must be in [0, 1), got {self.min_area}")
         if self.small not in ("merge", "drop"):
             raise ConfigError(f"cluster.small must be 'merge' or 'drop', got {self.small!r}")
+        if self.backend not in ("auto", "numpy", "torch"):
+            raise ConfigError(f"cluster.backend must be auto, numpy or torch, got {self.backend!r}")
 
 
 @functools.lru_cache(maxsize=16)
@@ -169,11 +181,64 @@ def cluster_frame(
     if idx.size == 0:
         return out, eig
     a = affinity(rollout, idx, gh, gw, p)
-    labels, k, vals = spectral_clusters(a, p.k_min, p.k_max, p.seed, p.n_init, p.knn_fraction)
+    k, vals, vecs = choose_k(a, p.k_min, p.k_max, p.knn_fraction)
+    return _assign(a, idx, k, vals, vecs, n_total, p)
+
+
+def _assign(
+    a: np.ndarray, idx: np.ndarray, k: int, vals: np.ndarray, vecs: np.ndarray, n_total: int, p: Params
+) -> tuple[np.ndarray, np.ndarray]:
+    """k-means on the embedding, small clusters resolved, labels 1..n over all patches; eigvals padded."""
+    out = np.zeros(n_total, dtype=np.int64)
+    eig = np.full(p.k_max + 1, np.nan, dtype=np.float32)
     eig[: vals.size] = vals
-    labels = _resolve_small(labels, k, a, n_total, p)
+    labels = kmeans_labels(embed_rows(vecs, k), k, p.seed, p.n_init)
+    labels = _resolve_small(labels, int(labels.max()) + 1, a, n_total, p)
     out[idx] = _relabel(labels)
     return out, eig
+
+
+def cluster_frames_torch(
+    rollout: np.ndarray, keep: np.ndarray, gh: int, gw: int, p: Params, device: torch.device
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`cluster_frame` for F frames (rollout (F, N, N), keep (F, N)) with the affinity, the kNN graph
+    and the eigen-decomposition batched on `device`; k-means (n <= N points in <= k_max dimensions)
+    stays with scikit-learn, which seeds it the same way on every device."""
+    r = torch.from_numpy(np.ascontiguousarray(rollout)).to(device, torch.float64)
+    valid = torch.from_numpy(np.ascontiguousarray(keep)).to(device)
+    n = r.shape[1]
+    eye = torch.eye(n, dtype=torch.bool, device=device)
+    off = valid[:, :, None] & valid[:, None, :] & ~eye
+    if p.affinity == "profile":
+        rows = r / torch.clamp(torch.linalg.vector_norm(r, dim=2, keepdim=True), min=1e-12)
+        sim = rows @ rows.transpose(1, 2)
+    else:
+        sim = r + r.transpose(1, 2)
+    a = _minmax_torch(sim, off)
+    if p.weight > 0:
+        s = torch.from_numpy(position_similarity(gh, gw, p.bandwidth)).to(device)
+        a = a + p.weight * _minmax_torch(s.expand_as(a), off)
+    a = torch.where(off, a, 0.0)
+    spectra = spectra_torch(a, valid, p.k_max, p.knn_fraction)
+    out = []
+    for i, (vals, vecs) in enumerate(spectra):
+        idx = np.flatnonzero(keep[i])
+        if idx.size == 0:
+            out.append((np.zeros(gh * gw, np.int64), np.full(p.k_max + 1, np.nan, np.float32)))
+            continue
+        k = eigengap_k(vals, p.k_min, p.k_max)
+        a_i = a[i][torch.from_numpy(idx).to(device)][:, torch.from_numpy(idx).to(device)].cpu().numpy()
+        out.append(_assign(a_i, idx, k, vals, vecs, gh * gw, p))
+    return out
+
+
+def _minmax_torch(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """`minmax` per frame of (F, N, N) over each frame's `mask`; a frame with no spread maps to 0."""
+    lo = torch.where(mask, x, torch.inf).amin(dim=(1, 2), keepdim=True)
+    hi = torch.where(mask, x, -torch.inf).amax(dim=(1, 2), keepdim=True)
+    spread = hi - lo
+    ok = torch.isfinite(spread) & (spread > 0)
+    return torch.where(ok, (x - lo) / torch.where(ok, spread, 1.0), 0.0)
 
 
 def feature_similarity(feats: np.ndarray) -> np.ndarray:
@@ -203,12 +268,23 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             raise ValueError(
                 f"cluster: {where}: attend/rollout is {rollout.shape[1:]} but attend/grid_shape is ({fh}, {fw})"
             )
-        r = np.asarray(rollout[i], dtype=np.float32)
-        if not np.isfinite(r).all():
-            bad = int((~np.isfinite(r)).sum())
+        if not np.isfinite(rollout[i]).all():
+            bad = int((~np.isfinite(rollout[i])).sum())
             raise ValueError(f"cluster: {where}: attend/rollout has {bad} non-finite (NaN/inf) values")
-        keep = np.ones(n, dtype=bool) if keep_all is None else np.asarray(keep_all[i], dtype=bool)
-        lab, eigvals[i] = cluster_frame(r, keep, fh, fw, p)
+    keep = np.ones((n_frames, n), dtype=bool) if keep_all is None else np.asarray(keep_all, dtype=bool)
+    device = tensor_device(p.backend, p.device)
+    one_grid = bool(n_frames) and bool((grid == grid[0]).all())
+    if device is not None and one_grid:
+        with torch.inference_mode():
+            results = cluster_frames_torch(np.asarray(rollout), keep, gh, gw, p, device)
+    else:
+        results = [
+            cluster_frame(np.asarray(rollout[i], dtype=np.float32), keep[i], int(grid[i, 0]), int(grid[i, 1]), p)
+            for i in range(n_frames)
+        ]
+    for i, (lab, eig) in enumerate(results):
+        fh, fw = int(grid[i, 0]), int(grid[i, 1])
+        eigvals[i] = eig
         labels[i, :fh, :fw] = lab.reshape(fh, fw)
         n_objects[i] = int(lab.max())
     return {"cluster/labels": labels, "cluster/n_objects": n_objects, "cluster/eigvals": eigvals}
@@ -220,7 +296,7 @@ STAGE = Stage(
     reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
     optional_reads=("attend/rollout", "background/keep"),
     writes=("cluster/labels", "cluster/n_objects", "cluster/eigvals"),
-    helpers=("stages.spectral",),
+    helpers=("stages.spectral", "pipeline.models.backbones"),
     compute=compute,
     version="2",
     doc="Spectral clustering of rollout-profile affinity over kept patches, k by kNN-graph eigengap.",

@@ -41,7 +41,7 @@ from pydensecrf.utils import unary_from_softmax
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from pipeline.models.backbones import resolve_device
+from pipeline.models.backbones import tensor_device
 from stages.permutohedral import Kernel, mean_field, pixel_features
 
 UNARY_CLIP = 1e-5  # pydensecrf.utils.unary_from_softmax's floor on a probability
@@ -88,10 +88,7 @@ class Params:
 
     def torch_device(self) -> torch.device | None:
         """The device the torch backend runs on, or None when this configuration uses pydensecrf."""
-        device = resolve_device("auto" if self.device == "backbone" else self.device)
-        if self.backend == "pydensecrf" or (self.backend == "auto" and device.type == "cpu"):
-            return None
-        return device
+        return tensor_device(self.backend, self.device)
 
 
 def soft_assignments(

@@ -1,6 +1,8 @@
 """Spectral-clustering math shared by `cluster` and the baselines (maskcut, odin).
 
-Pure numpy/scipy on one affinity matrix at a time; no stage contract here.
+Pure numpy/scipy on one affinity matrix at a time; no stage contract here. The batched
+torch form of `choose_k`'s graph and spectrum (`spectra_torch`) is what `cluster` runs on
+an accelerator; tests/stages/test_spectral.py checks it against the numpy functions.
 The normalised Laplacian is L = I - D^-1/2 W D^-1/2 (von Luxburg 2007, "L_sym");
 its smallest eigenpairs are the largest of M = D^-1/2 W D^-1/2, which
 `scipy.linalg.eigh(subset_by_index=...)` computes without a full decomposition.
@@ -10,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
+import torch
 from sklearn.cluster import KMeans
 
 
@@ -149,3 +152,44 @@ def spectral_clusters(
     k, vals, vecs = choose_k(affinity, k_min, k_max, knn_fraction)
     labels = kmeans_labels(embed_rows(vecs, k), k, seed, n_init)
     return labels, int(labels.max()) + 1, vals
+
+
+def spectra_torch(
+    affinity: torch.Tensor, valid: torch.Tensor, k_max: int, knn_fraction: float
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """`knn_sparsify` and `spectral_embedding` for a batch of frames at once, on the tensors' device.
+
+    affinity (B, N, N) float64 with a zero diagonal; valid (B, N) bool marks each frame's nodes
+    (the kept patches). Returns, per frame, (eigvals ascending (m,), eigvecs (n, m)) over its
+    valid nodes as `spectral_embedding` gives them, m = min(k_max + 1, n). Invalid nodes are
+    disconnected and given M-eigenvalue -2, below any of a normalised adjacency's ([-1, 1]), so
+    the batch's one `eigh` returns each frame's own spectrum.
+    """
+    b, n, _ = affinity.shape
+    device = affinity.device
+    counts = valid.sum(1).tolist()
+    pair = valid[:, :, None] & valid[:, None, :]
+    eye = torch.eye(n, dtype=torch.bool, device=device)
+    w = torch.where(pair & ~eye, affinity, 0.0)
+    ks = torch.tensor([knn_count(c, knn_fraction) for c in counts], device=device)
+    sparse = (ks > 0) & (ks < torch.tensor(counts, device=device) - 1)
+    if bool(sparse.any()):
+        k_top = int(ks[sparse].max())
+        strongest = torch.where(pair & ~eye, w, -torch.inf).topk(k_top, dim=2).indices  # (B, N, k_top)
+        within = (torch.arange(k_top, device=device)[None, :] < ks[:, None])[:, None, :].expand_as(strongest)
+        mask = torch.zeros(b, n, n, dtype=torch.bool, device=device).scatter_(2, strongest, within)
+        mask = (mask | mask.transpose(1, 2)) & pair & ~eye
+        w = torch.where(sparse[:, None, None] & ~mask, 0.0, w)
+    inv_sqrt = 1.0 / torch.sqrt(torch.clamp(w.sum(2), min=1e-12))
+    sym = w * inv_sqrt[:, :, None] * inv_sqrt[:, None, :]
+    sym = (0.5 * (sym + sym.transpose(1, 2))).float()  # float32, as spectral_embedding
+    sym = sym - 2.0 * torch.diag_embed((~valid).float())
+    vals, vecs = torch.linalg.eigh(sym)  # ascending
+    vals, vecs = vals.double().cpu().numpy(), vecs.double().cpu().numpy()
+    out = []
+    for i, c in enumerate(counts):
+        m = min(k_max + 1, c)
+        idx = np.flatnonzero(valid[i].cpu().numpy())
+        top = slice(n - 1, n - 1 - m, -1) if n - 1 - m >= 0 else slice(n - 1, None, -1)
+        out.append((np.clip(1.0 - vals[i, top], 0.0, 2.0), vecs[i][idx][:, top]))
+    return out

@@ -84,9 +84,15 @@ class RunParams:
 
     chunk_frames: int = 16  # frames per zarr chunk and per Dask task; changing it rebuilds the store
     workers: int = 2  # Dask workers (threads or processes)
+    threads_per_worker: int = 1  # threads in each worker process of --scheduler distributed
     # What the store keeps (schemas.specs.RETENTION): all | compact | outputs. None: what the store was
     # last built with, "compact" for a new store. Dropped arrays are recomputed when a run needs them.
     retention: Literal["all", "compact", "outputs"] | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("chunk_frames", "workers", "threads_per_worker"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass

@@ -347,7 +347,16 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
     if not targets:
         return {}
     totals = {p.stage.name: sum(min(chunk, n - i * chunk) for i in p.todo) for p in plans if p.runs}
-    return execute_graph(graph, targets, frames_per_key, totals, scheduler, config.run.workers, progress)
+    return execute_graph(
+        graph,
+        targets,
+        frames_per_key,
+        totals,
+        scheduler,
+        config.run.workers,
+        progress,
+        threads_per_worker=config.run.threads_per_worker,
+    )
 
 
 def _upstream_keys(reads, chunks, location) -> list[Any]:

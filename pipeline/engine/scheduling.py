@@ -82,6 +82,7 @@ def execute_graph(
     scheduler: str,
     workers: int,
     progress: bool,
+    threads_per_worker: int = 1,
 ) -> dict[str, float]:
     """Run `graph` to compute `targets`; return wall seconds per stage.
 
@@ -99,7 +100,7 @@ def execute_graph(
             with _Callback(bars):
                 dask.multiprocessing.get(graph, targets, num_workers=workers)
         elif scheduler == "distributed" or "://" in scheduler:
-            _run_distributed(graph, targets, bars, scheduler, workers)
+            _run_distributed(graph, targets, bars, scheduler, workers, threads_per_worker)
         else:
             raise ValueError(
                 f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT"
@@ -109,13 +110,15 @@ def execute_graph(
     return seconds
 
 
-def _run_distributed(graph, targets, bars: _Progress, scheduler: str, workers: int) -> None:
+def _run_distributed(
+    graph, targets, bars: _Progress, scheduler: str, workers: int, threads_per_worker: int = 1
+) -> None:
     from distributed import Client, LocalCluster, as_completed
 
     cluster = None
     if scheduler == "distributed":
         cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+            n_workers=workers, threads_per_worker=threads_per_worker, processes=True, dashboard_address=None
         )
         client = Client(cluster)
     else:

@@ -111,9 +111,18 @@ BACKBONES: dict[str, BackboneInfo] = {e.name: e for e in _ENTRIES}
 
 def resolve_device(device: str) -> torch.device:
     """A torch device from a `device` setting: "auto" is CUDA when available, else the CPU."""
-    if device == "auto":
+    if device in ("auto", "backbone"):  # "backbone" outside a resolved config: the backbone's default
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(device)
+
+
+def tensor_device(backend: str, device: str) -> torch.device | None:
+    """Where a stage with a CPU implementation and a torch one runs: the torch device, or None
+    for the CPU implementation. "auto" takes torch only on an accelerator; "torch" always."""
+    if backend not in ("auto", "torch"):
+        return None
+    resolved = resolve_device(device)
+    return None if backend == "auto" and resolved.type == "cpu" else resolved
 
 
 def backbone_info(name: str) -> BackboneInfo:

@@ -196,3 +196,28 @@ def test_without_rollout_features_give_the_affinity():
     assert out["cluster/n_objects"][0] == 2
     assert len(set(labels[:2].ravel())) == 1 and len(set(labels[2:].ravel())) == 1
     assert labels[0, 0] != labels[3, 0]
+
+
+def test_torch_backend_gives_the_numpy_labels():
+    """The batched tensor path (as on a GPU, here with device cpu) against the per-frame numpy one."""
+    gts = [_scene(), np.flipud(_scene()).copy(), np.zeros((GH, GW), np.int64)]
+    gts[2][:, 8:] = 1
+    keeps = [gts[0].ravel() > 0, np.ones(N, bool), gts[2].ravel() >= 0]
+    keeps[2][:40] = False
+    inputs = _inputs(
+        [_rollout(g, i) for i, g in enumerate(gts)] + [_rollout(gts[0], 9)], keeps + [np.zeros(N, bool)]
+    )
+    # "sum" adds float16 rollout entries, whose ties the two kNN selections (argpartition, topk)
+    # break differently: the graphs then differ by a few edges and eigenvalues by ~1e-3.
+    for extra, atol in (
+        ({}, 1e-5),
+        ({"affinity": "sum"}, 3e-3),
+        ({"weight": 0.5}, 1e-5),
+        ({"knn_fraction": 0.0}, 1e-5),
+    ):
+        ref = compute(Params(backend="numpy", **extra), inputs, {})
+        ours = compute(Params(backend="torch", device="cpu", **extra), inputs, {})
+        np.testing.assert_array_equal(ours["cluster/labels"], ref["cluster/labels"])
+        np.testing.assert_array_equal(ours["cluster/n_objects"], ref["cluster/n_objects"])
+        np.testing.assert_allclose(ours["cluster/eigvals"], ref["cluster/eigvals"], atol=atol)
+    assert ref["cluster/n_objects"][3] == 0  # nothing kept

@@ -124,3 +124,35 @@ def test_knn_sparsify_keeps_strongest_edges_symmetrically():
         assert np.isin(strongest, s[i]).all()  # each node keeps its own 3 strongest
     assert knn_count(100, 0.2) == 20 and knn_count(10, 0.2) == 5 and knn_count(100, 0.0) == 0
     np.testing.assert_array_equal(knn_sparsify(w, 0), w)
+
+
+@pytest.mark.parametrize("knn_fraction", [0.0, 0.2])
+def test_batched_torch_spectra_equal_the_numpy_ones(knn_fraction):
+    """spectra_torch on a batch of frames with different valid sets gives each frame the graph and
+    spectrum `knn_sparsify` + `spectral_embedding` give it alone (eigenvectors up to sign)."""
+    import torch
+
+    from stages.spectral import knn_count, knn_sparsify, spectra_torch
+
+    n, k_max = 90, 8
+    frames, valid = [], []
+    for seed, sizes in enumerate([[30, 30, 30], [40, 25], [20, 15, 10, 5], [6]]):
+        w, _ = _blocks(sizes, 0.8, 0.1, 0.3, seed)
+        np.fill_diagonal(w, 0.0)
+        full = np.zeros((n, n))
+        idx = np.sort(np.random.default_rng(seed).choice(n, size=w.shape[0], replace=False))
+        full[np.ix_(idx, idx)] = w
+        frames.append(full)
+        valid.append(np.isin(np.arange(n), idx))
+    got = spectra_torch(
+        torch.from_numpy(np.stack(frames)), torch.from_numpy(np.stack(valid)), k_max, knn_fraction
+    )
+    for full, ok, (vals, vecs) in zip(frames, valid, got):
+        idx = np.flatnonzero(ok)
+        a = full[np.ix_(idx, idx)]
+        ref_vals, ref_vecs = spectral_embedding(knn_sparsify(a, knn_count(idx.size, knn_fraction)), k_max)
+        assert vals.shape == ref_vals.shape == (min(k_max + 1, idx.size),)
+        np.testing.assert_allclose(vals, ref_vals, atol=1e-5)
+        # compare the spanned subspaces, robust to sign and to rotation inside repeated eigenvalues
+        proj = vecs @ vecs.T - ref_vecs @ ref_vecs.T
+        assert np.abs(proj).max() < 1e-3
