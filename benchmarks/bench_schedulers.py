@@ -22,17 +22,15 @@ import logging
 import os
 import resource
 import shutil
-import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).parent))
-from bench_pipeline import FirstFrames, table  # noqa: E402
+from bench_pipeline import FirstFrames, table
 
-from pipeline.engine.config import build_config  # noqa: E402
-from pipeline.engine.dataset_source import open_source  # noqa: E402
-from pipeline.engine.registry import all_stages  # noqa: E402
-from pipeline.engine.runner import run  # noqa: E402
+from pipeline.engine.config import build_config
+from pipeline.engine.dataset_source import open_source
+from pipeline.engine.registry import all_stages
+from pipeline.engine.runner import run
 
 BENCH_DIR = Path("data/bench/schedulers")
 
