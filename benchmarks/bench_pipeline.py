@@ -90,9 +90,10 @@ def forward_only(frames: np.ndarray, attend_params) -> tuple[float, float]:
         return time.perf_counter() - t, time.process_time() - c
 
 
-def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[float, float]]:
-    """stage -> (compute seconds over all frames, fit seconds), run sequentially on the store's arrays.
-    Process CPU seconds (all threads) rather than wall: less disturbed by other load on the machine."""
+def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[float, float, float]]:
+    """stage -> (compute CPU seconds over all frames, fit CPU seconds, compute wall seconds), run
+    sequentially on the store's arrays. Process CPU seconds (all threads) are less disturbed by
+    other load on the machine; wall is what counts for work on an accelerator."""
     chunk = config.run.chunk_frames
     out: dict[str, tuple[float, float]] = {}
     for s in all_stages():
@@ -112,20 +113,34 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
             s.fit(params, fit_in)
             fit_s = time.process_time() - t
             state = read_fit_state(str(store), s.name)
-        total = 0.0
+        total = wall = 0.0
         for start in range(0, n, chunk):
             stop = min(n, start + chunk)
             if s.name == "ingest":
-                t = time.process_time()
+                t, w = time.process_time(), time.perf_counter()
                 raw = source.read(start, stop)
                 s.compute(params, {SOURCE_PREFIX + k: v for k, v in raw.items()}, state)
             else:
                 inputs = read_inputs(inputs_spec, slice(start, stop), s.optional_reads)
-                t = time.process_time()
+                t, w = time.process_time(), time.perf_counter()
                 s.compute(params, inputs, state)
             total += time.process_time() - t
-        out[s.name] = (total, fit_s)
+            wall += time.perf_counter() - w
+        out[s.name] = (total, fit_s, wall)
     return out
+
+
+def tensor_backends(config) -> str:
+    """Where each stage with tensor code runs in this configuration."""
+    from pipeline.models.backbones import resolve_device, tensor_device
+
+    parts = [f"attend {resolve_device(config.params('attend').backbone.device)}"]
+    for name, cpu_impl in (("cluster", "numpy"), ("refine", "pydensecrf")):
+        p = config.params(name)
+        device = tensor_device(p.backend, p.device)
+        parts.append(f"{name} {'torch on ' + str(device) if device is not None else cpu_impl + ' on cpu'}")
+    parts.append(f"background {resolve_device(config.params('background').device)}")
+    return ", ".join(parts)
 
 
 def table(rows: list[tuple[str, ...]]) -> str:
@@ -220,20 +235,25 @@ def main() -> None:
         f"torch threads {threads}, BLAS/OpenMP caps {args.blas_threads or '-'}/{args.openmp_threads or '-'}, "
         f"load avg {load:.1f}, sets {' '.join(sets)}"
     )
-    rows = [("stage", "status", "runner span s", "compute CPU ms/frame", "fit CPU s")]
+    print(f"tensor stages: {tensor_backends(config)}")
+    rows = [
+        ("stage", "status", "runner span s", "compute CPU ms/frame", "compute wall ms/frame", "fit CPU s")
+    ]
     for r in report.stages:
-        c, f = compute.get(r.stage, (0.0, 0.0))
+        c, f, w = compute.get(r.stage, (0.0, 0.0, 0.0))
         rows.append(
             (
                 r.stage,
                 r.status,
                 f"{r.seconds:.2f}",
                 f"{1000 * c / n:.1f}" if r.stage in compute else "-",
+                f"{1000 * w / n:.1f}" if r.stage in compute else "-",
                 f"{f:.2f}" if f else "-",
             )
         )
-    total_compute = sum(c + f for c, f in compute.values())
-    rows.append(("sum", "", "", f"{1000 * total_compute / n:.1f}", ""))
+    total_compute = sum(c + f for c, f, _ in compute.values())
+    total_wall = sum(w for _, _, w in compute.values())
+    rows.append(("sum", "", "", f"{1000 * total_compute / n:.1f}", f"{1000 * total_wall / n:.1f}", ""))
     print(table(rows))
     fps_fwd = n / fwd
     fps_pipe = n / report.seconds

@@ -55,6 +55,8 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=64)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
+    import distributed  # noqa: F401  (it configures its loggers on import; quiet them after)
+
     logging.getLogger("distributed").setLevel(logging.WARNING)
     from stages.attend import _load
 

@@ -41,7 +41,7 @@ from sklearn.cluster import KMeans
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, FitContext, Stage, param
-from pipeline.models.backbones import backbone_info
+from pipeline.models.backbones import backbone_info, resolve_device
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,11 @@ class Params:
         "otsu", help="otsu: threshold from the reference frames' held-out scores; fixed: `threshold`"
     )
     threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
+    device: str = param(
+        "backbone",
+        help="where the key similarities run: backbone (attend's), auto, cpu, cuda, ...",
+        fingerprint=False,
+    )
 
     def __post_init__(self) -> None:
         if self.n_reference < 1:
@@ -249,15 +254,22 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
 # --- compute ----------------------------------------------------------------------------------
 
 
-def backgroundness(keys: np.ndarray, fg_keys: np.ndarray, bg_keys: np.ndarray, top_k: int) -> np.ndarray:
-    """(N,) score of one frame's keys (N, Dk): top-k cos to bg minus top-k cos to fg.
+def backgroundness(
+    keys: np.ndarray, fg_keys: np.ndarray, bg_keys: np.ndarray, top_k: int, device: str = "cpu"
+) -> np.ndarray:
+    """(..., N) score of frames' keys (..., N, Dk): top-k cos to bg minus top-k cos to fg.
 
-    torch's matmul + topk: ~30 % faster than numpy's matmul + partition at N=784, 2x4096 keys.
+    One batched matmul + topk per reference set for all frames of a chunk, on `device` (the
+    backbone's): torch's matmul + topk was ~30 % faster than numpy's matmul + partition at
+    N=784, 2x4096 keys, even per frame.
     """
-    q = torch.from_numpy(_unit(keys))
-    s_bg = (q @ torch.from_numpy(bg_keys).T).topk(min(top_k, bg_keys.shape[0]), dim=1).values.mean(1)
-    s_fg = (q @ torch.from_numpy(fg_keys).T).topk(min(top_k, fg_keys.shape[0]), dim=1).values.mean(1)
-    return (s_bg - s_fg).numpy().astype(np.float32)
+    dev = resolve_device(device)
+    q = torch.from_numpy(_unit(keys)).to(dev)
+    scores = []
+    for ref in (bg_keys, fg_keys):
+        r = torch.from_numpy(np.ascontiguousarray(ref, dtype=np.float32)).to(dev)
+        scores.append((q @ r.T).topk(min(top_k, ref.shape[0]), dim=-1).values.mean(-1))
+    return (scores[0] - scores[1]).cpu().numpy().astype(np.float32)
 
 
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
@@ -270,10 +282,8 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             f"background: reference keys are {fg_keys.shape[1]} wide but attend/keys are {keys.shape[-1]}; "
             "the fit state is from another backbone, rerun the stage"
         )
-    n_frames, n = keys.shape[:2]
-    score = np.zeros((n_frames, n), dtype=np.float32)
-    for i in range(n_frames):
-        score[i] = backgroundness(keys[i], fg_keys, bg_keys, p.top_k)
+    with torch.inference_mode():
+        score = backgroundness(np.asarray(keys), fg_keys, bg_keys, p.top_k, p.device)
     keep = score <= float(np.asarray(state["threshold"]).reshape(-1)[0])  # fit chose it (rule or fixed)
     if artifact is not None:
         keep &= ~np.asarray(artifact, dtype=bool)

@@ -80,7 +80,9 @@ class Params:
         fingerprint=False,
     )
     device: str = param(
-        "backbone", help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...", fingerprint=False
+        "backbone",
+        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
+        fingerprint=False,
     )
 
     def __post_init__(self) -> None:
@@ -216,7 +218,9 @@ def cluster_frames_torch(
         sim = r + r.transpose(1, 2)
     a = _minmax_torch(sim, off)
     if p.weight > 0:
-        s = torch.from_numpy(position_similarity(gh, gw, p.bandwidth)).to(device)
+        s = torch.from_numpy(np.array(position_similarity(gh, gw, p.bandwidth))).to(
+            device
+        )  # cached read-only
         a = a + p.weight * _minmax_torch(s.expand_as(a), off)
     a = torch.where(off, a, 0.0)
     spectra = spectra_torch(a, valid, p.k_max, p.knn_fraction)
@@ -279,7 +283,9 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             results = cluster_frames_torch(np.asarray(rollout), keep, gh, gw, p, device)
     else:
         results = [
-            cluster_frame(np.asarray(rollout[i], dtype=np.float32), keep[i], int(grid[i, 0]), int(grid[i, 1]), p)
+            cluster_frame(
+                np.asarray(rollout[i], dtype=np.float32), keep[i], int(grid[i, 0]), int(grid[i, 1]), p
+            )
             for i in range(n_frames)
         ]
     for i, (lab, eig) in enumerate(results):

@@ -19,6 +19,7 @@ index_add) instead of pydensecrf's per-pixel C++ loops, so that
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -108,21 +109,23 @@ def build_lattice(features: torch.Tensor, group: torch.Tensor) -> Lattice:
             pos = torch.searchsorted(uniq, code).clamp_(max=n_vertices - 1)
             blur[axis, side] = torch.where(uniq[pos] == code, pos + 1, 0)
     # Sparse CSR operators, row/column 0 being the "no vertex" slot: splat (M+1, P) and slice (P, M+1).
-    weights = bary[:, : d + 1].reshape(-1)
-    counts = torch.bincount(vertex_of_sorted, minlength=n_vertices)
-    splat_rows = torch.cat([counts.new_zeros(2), torch.cumsum(counts, 0)])
-    splat = torch.sparse_csr_tensor(
-        splat_rows, order // (d + 1), weights[order], (n_vertices + 1, n_points), check_invariants=False
-    )
-    cols, within = torch.sort(vertex.view(n_points, d + 1) + 1, dim=1)
-    slice_rows = torch.arange(0, n_points * (d + 1) + 1, d + 1, device=device)
-    slice_ = torch.sparse_csr_tensor(
-        slice_rows,
-        cols.reshape(-1),
-        weights.view(n_points, d + 1).gather(1, within).reshape(-1),
-        (n_points, n_vertices + 1),
-        check_invariants=False,
-    )
+    with warnings.catch_warnings():  # torch: "sparse CSR support is in beta", "invariant checks disabled"
+        warnings.filterwarnings("ignore", message="Sparse", category=UserWarning)
+        weights = bary[:, : d + 1].reshape(-1)
+        counts = torch.bincount(vertex_of_sorted, minlength=n_vertices)
+        splat_rows = torch.cat([counts.new_zeros(2), torch.cumsum(counts, 0)])
+        splat = torch.sparse_csr_tensor(
+            splat_rows, order // (d + 1), weights[order], (n_vertices + 1, n_points), check_invariants=False
+        )
+        cols, within = torch.sort(vertex.view(n_points, d + 1) + 1, dim=1)
+        slice_rows = torch.arange(0, n_points * (d + 1) + 1, d + 1, device=device)
+        slice_ = torch.sparse_csr_tensor(
+            slice_rows,
+            cols.reshape(-1),
+            weights.view(n_points, d + 1).gather(1, within).reshape(-1),
+            (n_points, n_vertices + 1),
+            check_invariants=False,
+        )
     return Lattice(splat, slice_, blur, d)
 
 

@@ -12,6 +12,7 @@ from stages.background import (
     STAGE,
     Params,
     backbone_has_cls_attention,
+    backgroundness,
     compute,
     fit,
     saliency_foreground,
@@ -85,6 +86,21 @@ def test_keeps_objects_drops_background_and_artifacts():
     np.testing.assert_array_equal(out["background/keep"], objects)
     assert (out["background/score"][objects] < 0).all()
     assert (out["background/score"][~objects & ~frames["attend/artifact"]] > 0).all()
+
+
+def test_a_chunk_scored_at_once_equals_its_frames_scored_alone():
+    """compute scores every frame of a chunk in one batched matmul (on the backbone's device)."""
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    frames, _ = _frames(5, seed=2)
+    keys = frames["attend/keys"]
+    batched = compute(Params(device="cpu"), {"attend/keys": keys}, state)["background/score"]
+    fg, bg = (state[k].astype(np.float32) for k in ("fg_keys", "bg_keys"))
+    fg, bg = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in (fg, bg))
+    for i in range(keys.shape[0]):
+        alone = backgroundness(keys[i], fg, bg, Params().top_k)
+        assert alone.shape == (N,)
+        np.testing.assert_allclose(batched[i], alone, atol=1e-5)
 
 
 def test_reference_sets_exclude_artifacts_and_follow_the_vote():
