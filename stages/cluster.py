@@ -76,7 +76,7 @@ class Params:
     n_init: int = param(4, help="k-means restarts")
     backend: Literal["auto", "numpy", "torch"] = param(
         "auto",
-        help="auto: torch on a GPU device (affinity, kNN graph and eigh batched), numpy on the CPU",
+        help="auto: torch on CUDA (affinity, kNN graph and eigh batched), numpy otherwise",
         fingerprint=False,
     )
     device: str = param(

@@ -23,9 +23,9 @@ scenes; docs/discovery.md). Label 0 (background) takes part like any other label
 Two implementations of the same mean field (`backend`): pydensecrf's C++ per frame, and
 `stages.permutohedral`, the same lattice algorithm as batched torch that runs on the
 backbone's device. They agree to ~4e-6 in the label probabilities (tested). `auto` takes
-torch on an accelerator and pydensecrf on the CPU, where the C++ costs about half the CPU
-time (docs/architecture.md); but pydensecrf holds Python's interpreter lock throughout,
-so its frames never overlap other stages' threads.
+torch on CUDA and pydensecrf elsewhere: on the CPU the C++ costs less than half the CPU
+time (72 against 173 ms/frame, docs/architecture.md), though it holds Python's interpreter
+lock throughout, so its frames never overlap other stages' threads.
 """
 
 from __future__ import annotations
@@ -62,7 +62,7 @@ class Params:
     )
     backend: Literal["auto", "pydensecrf", "torch"] = param(
         "auto",
-        help="auto: torch on a GPU device, pydensecrf on the CPU; both compute the same mean field",
+        help="auto: torch on CUDA, pydensecrf otherwise; both compute the same mean field",
         fingerprint=False,
     )
     device: str = param(

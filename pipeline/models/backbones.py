@@ -118,11 +118,12 @@ def resolve_device(device: str) -> torch.device:
 
 def tensor_device(backend: str, device: str) -> torch.device | None:
     """Where a stage with a CPU implementation and a torch one runs: the torch device, or None
-    for the CPU implementation. "auto" takes torch only on an accelerator; "torch" always."""
+    for the CPU implementation. "auto" takes torch on CUDA only: on the CPU the C++/LAPACK
+    implementations cost less, and MPS lacks the sparse and eigen kernels; "torch" always."""
     if backend not in ("auto", "torch"):
         return None
     resolved = resolve_device(device)
-    return None if backend == "auto" and resolved.type == "cpu" else resolved
+    return None if backend == "auto" and resolved.type != "cuda" else resolved
 
 
 def backbone_info(name: str) -> BackboneInfo:

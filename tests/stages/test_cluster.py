@@ -205,7 +205,7 @@ def test_torch_backend_gives_the_numpy_labels():
     keeps = [gts[0].ravel() > 0, np.ones(N, bool), gts[2].ravel() >= 0]
     keeps[2][:40] = False
     inputs = _inputs(
-        [_rollout(g, i) for i, g in enumerate(gts)] + [_rollout(gts[0], 9)], keeps + [np.zeros(N, bool)]
+        [_rollout(g, i) for i, g in enumerate(gts)] + [_rollout(gts[0], 9)], [*keeps, np.zeros(N, bool)]
     )
     # "sum" adds float16 rollout entries, whose ties the two kNN selections (argpartition, topk)
     # break differently: the graphs then differ by a few edges and eigenvalues by ~1e-3.

@@ -91,6 +91,7 @@ def test_auto_backend_is_pydensecrf_on_the_cpu_and_torch_on_an_accelerator():
     assert Params(backend="torch", device="cpu").torch_device().type == "cpu"
     assert Params(backend="pydensecrf", device="cuda").torch_device() is None
     assert Params(device="cuda").torch_device().type == "cuda"  # resolved lazily, no GPU needed
+    assert Params(device="mps").torch_device() is None  # no sparse kernels there
     with pytest.raises(ConfigError, match="backend"):
         Params(backend="opencv")
 
