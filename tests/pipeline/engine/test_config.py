@@ -116,3 +116,9 @@ def test_a_stage_device_of_backbone_follows_the_backbones_device(registry):
     assert cfg.params("refine").device == "cuda:1"
     cfg = build_config("tiny", list(all_stages()), ["backbone.device=cuda:1", "refine.device=cpu"])
     assert cfg.params("refine").device == "cpu"
+
+
+@pytest.mark.parametrize("key", ["workers", "threads_per_worker", "chunk_frames"])
+def test_run_counts_below_one_are_refused(registry, key):
+    with pytest.raises(ConfigError, match=f"run.{key} must be >= 1"):
+        build_config("tiny", list(all_stages()), [f"run.{key}=0"])

@@ -170,10 +170,15 @@ def test_missing_source_path_named(registry, tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
-def test_threads_and_distributed_give_identical_arrays(registry, tmp_path):
+@pytest.mark.parametrize("threads_per_worker", [1, 2])
+def test_threads_and_a_two_process_local_cluster_give_identical_arrays(
+    registry, tmp_path, threads_per_worker
+):
+    """--scheduler distributed: a LocalCluster of 2 worker processes writes the threaded run's store."""
     a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
     features("tiny", a, scheduler="threads")
-    features("tiny", b, scheduler="distributed")
+    sets = ["run.workers=2", f"run.threads_per_worker={threads_per_worker}"]
+    features("tiny", b, sets=sets, scheduler="distributed")
     xa, xb = arrays(a), arrays(b)
     assert xa.keys() == xb.keys()
     for k in xa:
