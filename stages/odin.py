@@ -6,20 +6,25 @@ full partition of the image (labels 1..k, no 0 = background). k is fixed
 (`k` > 0) or chosen per frame by exactly the k rule SOFT's `cluster` uses
 (`stages.spectral.choose_k`: eigengap of the kNN-sparsified graph, with cluster's
 defaults for k_min, k_max and knn_fraction), applied to the keys' cosine affinity
-clipped at 0, so the two methods differ only in what they cluster.
+clipped at 0, so the two methods differ only in what they cluster. On CUDA
+(`backend=auto`) the affinities, kNN graphs and eigen-decompositions of a chunk run
+batched on the device (`stages.spectral.spectra_torch`), as in `cluster`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
+import torch
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
+from pipeline.models.backbones import tensor_device
 from stages.cluster import Params as ClusterParams
 from stages.key_labels import label_key_frames
-from stages.spectral import choose_k, kmeans_labels
+from stages.spectral import choose_k, eigengap_k, kmeans_labels, spectra_torch
 
 
 @dataclass(frozen=True)
@@ -35,6 +40,16 @@ class OdinParams:
     normalize: bool = param(True, help="L2-normalise keys before k-means (cosine geometry, as the affinity)")
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
+    backend: Literal["auto", "numpy", "torch"] = param(
+        "auto",
+        help="auto: the eigengap's graphs and eigh batched in torch on CUDA, numpy otherwise",
+        fingerprint=False,
+    )
+    device: str = param(
+        "backbone",
+        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
+        fingerprint=False,
+    )
 
     def __post_init__(self) -> None:
         if self.k < 0 or self.k > 127:
@@ -50,21 +65,45 @@ def unit_rows(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
 
 
-def frame_labels(params: OdinParams, keys: np.ndarray) -> np.ndarray:
-    """Labels 1..k for the N patches of one frame (keys (N, Dk) float32)."""
+def frame_labels(params: OdinParams, keys: np.ndarray, k: int | None = None) -> np.ndarray:
+    """Labels 1..k for the N patches of one frame (keys (N, Dk) float32); `k` when already chosen."""
     u = unit_rows(keys)
-    k = params.k
-    if k == 0:
-        a = np.clip(u @ u.T, 0.0, None).astype(np.float64)
-        np.fill_diagonal(a, 0.0)
-        k, _, _ = choose_k(a, params.k_min, params.k_max, params.knn_fraction)
+    if k is None:
+        k = params.k or choose_k(key_affinity(u), params.k_min, params.k_max, params.knn_fraction)[0]
     labels = kmeans_labels(u if params.normalize else keys, k, params.seed, params.n_init)
     return labels + 1
 
 
+def key_affinity(u: np.ndarray) -> np.ndarray:
+    """Cosine affinity of unit keys, clipped at 0, zero diagonal (float64)."""
+    a = np.clip(u @ u.T, 0.0, None).astype(np.float64)
+    np.fill_diagonal(a, 0.0)
+    return a
+
+
+def eigengap_ks_torch(params: OdinParams, keys: np.ndarray, device: torch.device) -> list[int]:
+    """The eigengap k of every frame of a chunk (keys (F, N, Dk)), graphs and eigh batched on `device`."""
+    u = torch.from_numpy(np.ascontiguousarray(keys, dtype=np.float32)).to(device, torch.float64)
+    u = u / torch.clamp(torch.linalg.vector_norm(u, dim=2, keepdim=True), min=1e-12)
+    a = torch.clamp(u @ u.transpose(1, 2), min=0.0)
+    a = a * ~torch.eye(a.shape[1], dtype=torch.bool, device=device)
+    valid = torch.ones(a.shape[:2], dtype=torch.bool, device=device)
+    spectra = spectra_torch(a, valid, params.k_max, params.knn_fraction)
+    return [eigengap_k(vals, params.k_min, params.k_max) for vals, _ in spectra]
+
+
 def compute(params: OdinParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    keys = inputs["attend/keys"]
+    device = tensor_device(params.backend, params.device)
+    if params.k or device is None or keys.shape[0] == 0 or not np.isfinite(keys).all():
+        # (non-finite keys: the per-frame loop names the frame)
+        return label_key_frames(
+            "odin", keys, inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x)
+        )
+    with torch.inference_mode():
+        ks = iter(eigengap_ks_torch(params, np.asarray(keys), device))
     return label_key_frames(
-        "odin", inputs["attend/keys"], inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x)
+        "odin", keys, inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x, next(ks))
     )
 
 
@@ -73,7 +112,7 @@ STAGE = Stage(
     params=OdinParams,
     reads=("attend/keys", "attend/grid_shape"),
     writes=("odin/labels", "odin/n_objects"),
-    helpers=("stages.cluster", "stages.key_labels", "stages.spectral"),
+    helpers=("stages.cluster", "stages.key_labels", "stages.spectral", "pipeline.models.backbones"),
     compute=compute,
     version="2",
     doc="baseline: k-means of last-layer keys (k fixed or by eigengap)",

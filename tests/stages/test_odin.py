@@ -79,3 +79,16 @@ def test_k_rule_is_softs_own():
     np.fill_diagonal(a, 0.0)
     k, _, _ = choose_k(a, c.k_min, c.k_max, c.knn_fraction)
     assert frame_labels(p, keys).max() == k
+
+
+def test_torch_backend_gives_the_numpy_labels():
+    """The eigengap's graphs and eigh batched in torch (as on CUDA; here on the CPU) choose the same k."""
+    frames = [blob_keys(seed=s, noise=n)[0] for s, n in ((0, 0.05), (1, 0.3), (2, 0.8), (3, 2.0))]
+    ref = compute(OdinParams(backend="numpy"), _inputs(*frames), {})
+    ours = compute(OdinParams(backend="torch", device="cpu"), _inputs(*frames), {})
+    np.testing.assert_array_equal(ours["odin/labels"], ref["odin/labels"])
+    np.testing.assert_array_equal(ours["odin/n_objects"], ref["odin/n_objects"])
+    bad = np.stack(frames).astype(np.float16)
+    bad[2, 5, 0] = np.nan
+    with pytest.raises(ValueError, match="frame 2"):
+        compute(OdinParams(backend="torch", device="cpu"), {**_inputs(*frames), "attend/keys": bad}, {})
