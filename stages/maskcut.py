@@ -15,6 +15,10 @@ Per frame, up to `max_objects` times, following CutLER's `maskcut_forward`:
    of the foreground that contains the seed (CutLER's rule; `component="largest"`
    takes the largest one instead), minus patches of earlier objects.
 
+On CUDA (`backend=auto`) each round's affinities and eigenvectors for all frames of a
+chunk are computed at once on the device (`stages.spectral.spectra_torch`); steps 3-4
+stay per frame.
+
 CutLER's rejection rules: a cut whose object mostly lies in earlier objects (more
 than `max_overlap` of its patches already taken) is rejected, and so is an object
 smaller than `min_area` of the frame (tiny fragments). A rejected or empty cut ends
@@ -35,13 +39,15 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import torch
 from scipy import ndimage
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
+from pipeline.models.backbones import tensor_device
 from stages.key_labels import label_key_frames
 from stages.odin import unit_rows
-from stages.spectral import spectral_embedding
+from stages.spectral import spectra_torch, spectral_embedding
 
 EPS = 1e-5  # CutLER's weight of a below-threshold edge
 
@@ -61,6 +67,16 @@ class MaskCutParams:
     )
     mask_out: Literal["zero", "remove"] = param(
         "zero", help="earlier objects: keys zeroed but kept in the graph (CutLER), or removed from it"
+    )
+    backend: Literal["auto", "numpy", "torch"] = param(
+        "auto",
+        help="auto: each round's cuts of a chunk batched in torch on CUDA, numpy otherwise",
+        fingerprint=False,
+    )
+    device: str = param(
+        "backbone",
+        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
+        fingerprint=False,
     )
 
     def __post_init__(self) -> None:
@@ -98,7 +114,13 @@ def cut_once(
     if idx.size < 2:
         return np.zeros(grid, bool)
     v = u[idx]
-    x = fiedler_vector(np.where(v @ v.T > tau, 1.0, EPS))
+    return cut_from_fiedler(fiedler_vector(np.where(v @ v.T > tau, 1.0, EPS)), idx, n, grid, component)
+
+
+def cut_from_fiedler(
+    x: np.ndarray, idx: np.ndarray, n: int, grid: tuple[int, int], component: str
+) -> np.ndarray:
+    """The object's patch mask (gh, gw) from the Fiedler vector `x` over the patches `idx` of n."""
     side = x > x.mean()
     fg = np.zeros(n, bool)
     fg[idx[side]] = True
@@ -131,30 +153,84 @@ def frame_labels(params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int])
     """Labels (gh, gw), 0 = background, 1..n objects, for one frame's keys (N, Dk)."""
     u = unit_rows(keys.astype(np.float64))
     tau = frame_tau(params, u)
-    labels = np.zeros(grid, np.int8)
-    taken = np.zeros(grid, bool)
-    n = 0
-    min_patches = params.min_area * taken.size
+    cuts = _Cuts(params, 1, grid)
     for _ in range(params.max_objects):
+        taken = cuts.taken[0].reshape(-1)
         if params.mask_out == "remove":
-            cut = cut_once(u, grid, tau, params.component, free=~taken.reshape(-1))
+            cut = cut_once(u, grid, tau, params.component, free=~taken)
         else:  # CutLER: zero the taken patches' keys, keep them in the graph
-            cut = cut_once(np.where(taken.reshape(-1, 1), 0.0, u), grid, tau, params.component)
+            cut = cut_once(np.where(taken[:, None], 0.0, u), grid, tau, params.component)
+        cuts.add(0, cut)
+    return cuts.labels[0]
+
+
+class _Cuts:
+    """CutLER's acceptance of each frame's successive cuts: labels and taken patches so far."""
+
+    def __init__(self, params: MaskCutParams, n_frames: int, grid: tuple[int, int]):
+        self.params = params
+        self.labels = np.zeros((n_frames, *grid), np.int8)
+        self.taken = np.zeros((n_frames, *grid), bool)
+        self.found = np.zeros(n_frames, np.int64)
+        self.min_patches = params.min_area * grid[0] * grid[1]
+
+    def add(self, i: int, cut: np.ndarray) -> None:
+        taken = self.taken[i]
         obj = cut & ~taken
-        if not cut.any() or (cut & taken).sum() > params.max_overlap * cut.sum():
-            continue  # CutLER: a cut that mostly re-finds earlier objects is no new object
-        if obj.sum() < max(1.0, min_patches):
-            continue  # CutLER: tiny masks are rejected
+        if not cut.any() or (cut & taken).sum() > self.params.max_overlap * cut.sum():
+            return  # CutLER: a cut that mostly re-finds earlier objects is no new object
+        if obj.sum() < max(1.0, self.min_patches):
+            return  # CutLER: tiny masks are rejected
         taken |= obj
-        n += 1
-        labels[obj] = n
-    return labels
+        self.found[i] += 1
+        self.labels[i][obj] = self.found[i]
+
+
+def frames_labels_torch(
+    params: MaskCutParams, keys: np.ndarray, grid: tuple[int, int], device: torch.device
+) -> np.ndarray:
+    """`frame_labels` for a chunk (keys (F, N, Dk)): each round's affinities and Fiedler vectors
+    for every frame at once on `device`; the bipartition and components per frame, as above."""
+    n_frames, n = keys.shape[:2]
+    u = unit_rows(keys.astype(np.float64).reshape(-1, keys.shape[2])).reshape(keys.shape)
+    taus = torch.tensor(
+        [frame_tau(params, u[i]) for i in range(n_frames)], device=device, dtype=torch.float64
+    )
+    ut = torch.from_numpy(u).to(device)
+    cuts = _Cuts(params, n_frames, grid)
+    for _ in range(params.max_objects):
+        taken = torch.from_numpy(cuts.taken.reshape(n_frames, n)).to(device)
+        if params.mask_out == "remove":
+            v, valid = ut, ~taken
+        else:
+            v, valid = torch.where(taken[:, :, None], 0.0, ut), torch.ones_like(taken)
+        a = torch.where(v @ v.transpose(1, 2) > taus[:, None, None], 1.0, EPS)
+        pair = valid[:, :, None] & valid[:, None, :]
+        deg = torch.where(pair, a, 0.0).sum(2).cpu().numpy()
+        for i, (_, vecs) in enumerate(spectra_torch(a, valid, 1, 0.0)):
+            idx = np.flatnonzero(valid[i].cpu().numpy())
+            if idx.size < 2:
+                continue
+            x = vecs[:, 1] / np.sqrt(np.maximum(deg[i, idx], 1e-12))
+            cuts.add(i, cut_from_fiedler(x, idx, n, grid, params.component))
+    return cuts.labels
 
 
 def compute(params: MaskCutParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    return label_key_frames(
-        "maskcut", inputs["attend/keys"], inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x, g)
-    )
+    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
+    device = tensor_device(params.backend, params.device)
+    if device is None or keys.shape[0] == 0 or not np.isfinite(keys).all():
+        # (non-finite keys: the per-frame loop names the frame)
+        return label_key_frames("maskcut", keys, grid, lambda x, g: frame_labels(params, x, g))
+    out = label_key_frames("maskcut", keys, grid, lambda x, g: np.zeros(g, np.int8))  # checks the grids
+    with torch.inference_mode():
+        labels = frames_labels_torch(
+            params, np.asarray(keys, np.float32), out["maskcut/labels"].shape[1:], device
+        )
+    return {
+        "maskcut/labels": labels,
+        "maskcut/n_objects": labels.reshape(len(labels), -1).max(1).astype(np.int16),
+    }
 
 
 STAGE = Stage(
@@ -162,7 +238,13 @@ STAGE = Stage(
     params=MaskCutParams,
     reads=("attend/keys", "attend/grid_shape"),
     writes=("maskcut/labels", "maskcut/n_objects"),
-    helpers=("stages.key_labels", "stages.odin", "stages.cluster", "stages.spectral"),
+    helpers=(
+        "stages.key_labels",
+        "stages.odin",
+        "stages.cluster",
+        "stages.spectral",
+        "pipeline.models.backbones",
+    ),
     compute=compute,
     version="2",
     doc="baseline: CutLER's MaskCut (iterative normalised cut on last-layer keys)",

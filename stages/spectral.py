@@ -159,7 +159,7 @@ def spectra_torch(
 ) -> list[tuple[np.ndarray, np.ndarray]]:
     """`knn_sparsify` and `spectral_embedding` for a batch of frames at once, on the tensors' device.
 
-    affinity (B, N, N) float64 with a zero diagonal; valid (B, N) bool marks each frame's nodes
+    affinity (B, N, N) float64; valid (B, N) bool marks each frame's nodes
     (the kept patches). Returns, per frame, (eigvals ascending (m,), eigvecs (n, m)) over its
     valid nodes as `spectral_embedding` gives them, m = min(k_max + 1, n). Invalid nodes are
     disconnected and given M-eigenvalue -2, below any of a normalised adjacency's ([-1, 1]), so
@@ -170,7 +170,7 @@ def spectra_torch(
     counts = valid.sum(1).tolist()
     pair = valid[:, :, None] & valid[:, None, :]
     eye = torch.eye(n, dtype=torch.bool, device=device)
-    w = torch.where(pair & ~eye, affinity, 0.0)
+    w = torch.where(pair, affinity, 0.0)  # a dense graph keeps its diagonal, as spectral_embedding does
     ks = torch.tensor([knn_count(c, knn_fraction) for c in counts], device=device)
     sparse = (ks > 0) & (ks < torch.tensor(counts, device=device) - 1)
     if bool(sparse.any()):

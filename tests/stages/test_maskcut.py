@@ -128,3 +128,23 @@ def test_tiny_and_overlapping_cuts_are_rejected():
     assert rejected[0, 9] == 0
     for obj in range(1, rejected.max() + 1):
         assert (rejected == obj).sum() >= 2  # no object below the size floor
+
+
+@pytest.mark.parametrize("mask_out", ["zero", "remove"])
+def test_torch_backend_gives_the_numpy_labels(mask_out):
+    """Each round's cuts of a chunk batched in torch (as on CUDA; here on the CPU) equal the per-frame
+    ones. Objects differ in size: with two identical disconnected objects the Fiedler vector is any
+    mix of a repeated eigenvalue's, and which comes first is arbitrary on either path."""
+    truth = np.zeros((10, 10), np.int64)
+    truth[1:4, 1:5] = 1
+    truth[5:10, 4:10] = 2
+    truth[6:9, 0:2] = 3
+    frames = [scene_keys(truth, noise=n, seed=s) for s, n in ((0, 0.05), (1, 0.5), (2, 1.0), (3, 1.5))]
+    for extra in ({}, {"component": "largest"}, {"tau_rule": "fixed", "tau": 0.3}):
+        ref = compute(MaskCutParams(backend="numpy", mask_out=mask_out, **extra), _inputs(*frames), {})
+        ours = compute(
+            MaskCutParams(backend="torch", device="cpu", mask_out=mask_out, **extra), _inputs(*frames), {}
+        )
+        np.testing.assert_array_equal(ours["maskcut/labels"], ref["maskcut/labels"])
+        np.testing.assert_array_equal(ours["maskcut/n_objects"], ref["maskcut/n_objects"])
+    assert ref["maskcut/n_objects"][0] >= 2
