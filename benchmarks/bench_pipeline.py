@@ -132,7 +132,7 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
 
 def tensor_backends(config) -> str:
     """Where each stage with tensor code runs in this configuration."""
-    from pipeline.models.backbones import resolve_device, tensor_device
+    from pipeline.models.devices import resolve_device, tensor_device
 
     parts = [f"attend {resolve_device(config.params('attend').backbone.device)}"]
     for name, cpu_impl in (("cluster", "numpy"), ("refine", "pydensecrf")):

@@ -24,13 +24,8 @@ import torch.nn.functional as F
 
 from pipeline.engine.stage import Stage, param
 from pipeline.models.attention import capture, fill_from_neighbours, high_norm_tokens, patch_rollout, rollout
-from pipeline.models.backbones import (
-    DEFAULT_BACKBONE,
-    BackboneInfo,
-    backbone_info,
-    load_backbone,
-    resolve_device,
-)
+from pipeline.models.backbones import DEFAULT_BACKBONE, BackboneInfo, backbone_info, load_backbone
+from pipeline.models.devices import resolve_device
 
 FACETS = ("token", "key", "query", "value")
 QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
@@ -273,6 +268,7 @@ STAGE = Stage(
         "pipeline.models.attention",
         "pipeline.models.backbones",
         "pipeline.models.embedded",
+        "pipeline.models.devices",
         "pipeline.engine.paths",
     ),
     doc=__doc__ or "",

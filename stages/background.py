@@ -41,7 +41,8 @@ from sklearn.cluster import KMeans
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, FitContext, Stage, param
-from pipeline.models.backbones import backbone_info, resolve_device
+from pipeline.models.backbones import backbone_info
+from pipeline.models.devices import device_param, resolve_device
 
 
 @dataclass(frozen=True)
@@ -62,11 +63,7 @@ class Params:
         "otsu", help="otsu: threshold from the reference frames' held-out scores; fixed: `threshold`"
     )
     threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
-    device: str = param(
-        "backbone",
-        help="where the key similarities run: backbone (attend's), auto, cpu, cuda, ...",
-        fingerprint=False,
-    )
+    device: str = device_param("where the key similarities run")
 
     def __post_init__(self) -> None:
         if self.n_reference < 1:
@@ -320,7 +317,7 @@ STAGE = Stage(
     reads=("attend/keys",),
     optional_reads=("attend/artifact",),
     writes=("background/score", "background/keep"),
-    helpers=("pipeline.models.backbones", "pipeline.models.embedded"),
+    helpers=("pipeline.models.backbones", "pipeline.models.embedded", "pipeline.models.devices"),
     compute=compute,
     version="2",
     fit=fit,

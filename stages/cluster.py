@@ -52,7 +52,7 @@ import torch
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from pipeline.models.backbones import tensor_device
+from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
 from stages.spectral import choose_k, eigengap_k, embed_rows, kmeans_labels, minmax, spectra_torch
 
 
@@ -74,16 +74,10 @@ class Params:
     small: Literal["merge", "drop"] = param("merge", help="what happens to clusters below min_area")
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
-    backend: Literal["auto", "numpy", "torch"] = param(
-        "auto",
-        help="auto: torch on CUDA (affinity, kNN graph and eigh batched), numpy otherwise",
-        fingerprint=False,
+    backend: Literal["auto", "numpy", "torch"] = backend_param(
+        "numpy", "affinity, kNN graph and eigh batched"
     )
-    device: str = param(
-        "backbone",
-        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
-        fingerprint=False,
-    )
+    device: str = device_param()
 
     def __post_init__(self) -> None:
         if self.k_min < 1:
@@ -106,8 +100,7 @@ class Params:
             raise ConfigError(f"cluster.min_area must be in [0, 1), got {self.min_area}")
         if self.small not in ("merge", "drop"):
             raise ConfigError(f"cluster.small must be 'merge' or 'drop', got {self.small!r}")
-        if self.backend not in ("auto", "numpy", "torch"):
-            raise ConfigError(f"cluster.backend must be auto, numpy or torch, got {self.backend!r}")
+        check_backend("cluster", self.backend, "numpy")
 
 
 @functools.lru_cache(maxsize=16)
@@ -302,7 +295,7 @@ STAGE = Stage(
     reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
     optional_reads=("attend/rollout", "background/keep"),
     writes=("cluster/labels", "cluster/n_objects", "cluster/eigvals"),
-    helpers=("stages.spectral", "pipeline.models.backbones"),
+    helpers=("stages.spectral", "pipeline.models.devices"),
     compute=compute,
     version="2",
     doc="Spectral clustering of rollout-profile affinity over kept patches, k by kNN-graph eigengap.",

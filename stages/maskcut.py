@@ -44,7 +44,7 @@ from scipy import ndimage
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from pipeline.models.backbones import tensor_device
+from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
 from stages.key_labels import label_key_frames
 from stages.odin import unit_rows
 from stages.spectral import spectra_torch, spectral_embedding
@@ -68,16 +68,10 @@ class MaskCutParams:
     mask_out: Literal["zero", "remove"] = param(
         "zero", help="earlier objects: keys zeroed but kept in the graph (CutLER), or removed from it"
     )
-    backend: Literal["auto", "numpy", "torch"] = param(
-        "auto",
-        help="auto: each round's cuts of a chunk batched in torch on CUDA, numpy otherwise",
-        fingerprint=False,
+    backend: Literal["auto", "numpy", "torch"] = backend_param(
+        "numpy", "each round's cuts of a chunk batched"
     )
-    device: str = param(
-        "backbone",
-        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
-        fingerprint=False,
-    )
+    device: str = device_param()
 
     def __post_init__(self) -> None:
         if not 1 <= self.max_objects <= 127:
@@ -90,6 +84,7 @@ class MaskCutParams:
             raise ConfigError(f"maskcut.component must be 'seed' or 'largest', got {self.component!r}")
         if self.mask_out not in ("remove", "zero"):
             raise ConfigError(f"maskcut.mask_out must be 'remove' or 'zero', got {self.mask_out!r}")
+        check_backend("maskcut", self.backend, "numpy")
 
 
 def fiedler_vector(affinity: np.ndarray) -> np.ndarray:

@@ -21,7 +21,7 @@ import torch
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from pipeline.models.backbones import tensor_device
+from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
 from stages.cluster import Params as ClusterParams
 from stages.key_labels import label_key_frames
 from stages.spectral import choose_k, eigengap_k, kmeans_labels, spectra_torch
@@ -40,16 +40,10 @@ class OdinParams:
     normalize: bool = param(True, help="L2-normalise keys before k-means (cosine geometry, as the affinity)")
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
-    backend: Literal["auto", "numpy", "torch"] = param(
-        "auto",
-        help="auto: the eigengap's graphs and eigh batched in torch on CUDA, numpy otherwise",
-        fingerprint=False,
+    backend: Literal["auto", "numpy", "torch"] = backend_param(
+        "numpy", "the eigengap's graphs and eigh batched"
     )
-    device: str = param(
-        "backbone",
-        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
-        fingerprint=False,
-    )
+    device: str = device_param()
 
     def __post_init__(self) -> None:
         if self.k < 0 or self.k > 127:
@@ -58,6 +52,7 @@ class OdinParams:
             raise ConfigError(f"odin: need 1 <= k_min <= k_max, got k_min={self.k_min}, k_max={self.k_max}")
         if self.k_max > 127:
             raise ConfigError(f"odin.k_max must be <= 127 (labels are int8), got {self.k_max}")
+        check_backend("odin", self.backend, "numpy")
 
 
 def unit_rows(x: np.ndarray) -> np.ndarray:
@@ -112,7 +107,7 @@ STAGE = Stage(
     params=OdinParams,
     reads=("attend/keys", "attend/grid_shape"),
     writes=("odin/labels", "odin/n_objects"),
-    helpers=("stages.cluster", "stages.key_labels", "stages.spectral", "pipeline.models.backbones"),
+    helpers=("stages.cluster", "stages.key_labels", "stages.spectral", "pipeline.models.devices"),
     compute=compute,
     version="2",
     doc="baseline: k-means of last-layer keys (k fixed or by eigengap)",

@@ -41,7 +41,7 @@ from pydensecrf.utils import unary_from_softmax
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
-from pipeline.models.backbones import tensor_device
+from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
 from stages.permutohedral import Kernel, mean_field, pixel_features
 
 UNARY_CLIP = 1e-5  # pydensecrf.utils.unary_from_softmax's floor on a probability
@@ -60,16 +60,8 @@ class Params:
     scale: float = param(
         1.0, help="CRF grid size as a fraction of the frame (sxy scale with it); 1 = every pixel"
     )
-    backend: Literal["auto", "pydensecrf", "torch"] = param(
-        "auto",
-        help="auto: torch on CUDA, pydensecrf otherwise; both compute the same mean field",
-        fingerprint=False,
-    )
-    device: str = param(
-        "backbone",
-        help="torch backend's device: backbone (attend's), auto, cpu, cuda, ...",
-        fingerprint=False,
-    )
+    backend: Literal["auto", "pydensecrf", "torch"] = backend_param("pydensecrf", "the mean field")
+    device: str = device_param()
     batch_frames: int = param(16, help="frames per torch mean-field batch", fingerprint=False)
 
     def __post_init__(self) -> None:
@@ -81,8 +73,7 @@ class Params:
             raise ConfigError(f"refine.scale must be in [0.1, 1], got {self.scale}")
         if not 0.5 < self.confidence < 1:
             raise ConfigError(f"refine.confidence must be in (0.5, 1), got {self.confidence}")
-        if self.backend not in ("auto", "pydensecrf", "torch"):
-            raise ConfigError(f"refine.backend must be auto, pydensecrf or torch, got {self.backend!r}")
+        check_backend("refine", self.backend, "pydensecrf")
         if self.batch_frames < 1:
             raise ConfigError(f"refine.batch_frames must be >= 1, got {self.batch_frames}")
 
@@ -213,6 +204,6 @@ STAGE = Stage(
     writes=("refine/masks",),
     compute=compute,
     version="2",
-    helpers=("stages.permutohedral", "pipeline.models.backbones"),
+    helpers=("stages.permutohedral", "pipeline.models.devices"),
     doc="Multi-label dense CRF from upsampled patch labels to pixel masks.",
 )

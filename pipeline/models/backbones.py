@@ -109,23 +109,6 @@ _ENTRIES = [
 BACKBONES: dict[str, BackboneInfo] = {e.name: e for e in _ENTRIES}
 
 
-def resolve_device(device: str) -> torch.device:
-    """A torch device from a `device` setting: "auto" is CUDA when available, else the CPU."""
-    if device in ("auto", "backbone"):  # "backbone" outside a resolved config: the backbone's default
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
-def tensor_device(backend: str, device: str) -> torch.device | None:
-    """Where a stage with a CPU implementation and a torch one runs: the torch device, or None
-    for the CPU implementation. "auto" takes torch on CUDA only: on the CPU the C++/LAPACK
-    implementations cost less, and MPS lacks the sparse and eigen kernels; "torch" always."""
-    if backend not in ("auto", "torch"):
-        return None
-    resolved = resolve_device(device)
-    return None if backend == "auto" and resolved.type != "cuda" else resolved
-
-
 def backbone_info(name: str) -> BackboneInfo:
     try:
         return BACKBONES[name]
