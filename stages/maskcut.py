@@ -193,13 +193,14 @@ def frames_labels_torch(
     )
     ut = torch.from_numpy(u).to(device)
     cuts = _Cuts(params, n_frames, grid)
+    one = torch.ones((), dtype=torch.float64, device=device)
     for _ in range(params.max_objects):
         taken = torch.from_numpy(cuts.taken.reshape(n_frames, n)).to(device)
         if params.mask_out == "remove":
             v, valid = ut, ~taken
         else:
             v, valid = torch.where(taken[:, :, None], 0.0, ut), torch.ones_like(taken)
-        a = torch.where(v @ v.transpose(1, 2) > taus[:, None, None], 1.0, EPS)
+        a = torch.where(v @ v.transpose(1, 2) > taus[:, None, None], one, EPS)  # float64, as np.where
         pair = valid[:, :, None] & valid[:, None, :]
         deg = torch.where(pair, a, 0.0).sum(2).cpu().numpy()
         for i, (_, vecs) in enumerate(spectra_torch(a, valid, 1, 0.0)):

@@ -157,7 +157,7 @@ class Kernel:
         return cls(lattice, norm, weight)
 
     def message(self, q: torch.Tensor) -> torch.Tensor:
-        return self.weight * lattice_filter(self.lattice, q * self.norm) * self.norm
+        return self.weight * lattice_filter(self.lattice, (q * self.norm).contiguous()) * self.norm
 
 
 def mean_field(unary: torch.Tensor, kernels: list[Kernel], n_iter: int) -> torch.Tensor:
