@@ -4,16 +4,18 @@ The algorithm is pydensecrf's (Krähenbühl & Koltun 2011, with the lattice of A
 & Davis 2010): each Gaussian kernel over pixel features (position, or position and
 colour) is applied by splatting values onto the vertices of a permutohedral lattice,
 blurring along its d + 1 axes with [1/2, 1, 1/2], and slicing back, with the kernel's
-symmetric normalisation. The steps are written as whole-tensor operations (sort, gather,
-index_add) instead of pydensecrf's per-pixel C++ loops, so that
+symmetric normalisation. The steps are written as whole-tensor operations (sorts,
+searchsorted, sparse CSR matmuls for splat and slice) instead of pydensecrf's per-pixel
+C++ loops, so that
 
 - many frames run as one batch: a frame id is part of every lattice key, so frames never
   share a vertex;
-- the work runs on the backbone's device (CUDA, MPS) as well as on the CPU;
+- the work runs on the backbone's device (CUDA) as well as on the CPU;
 - the Python interpreter lock is released inside each operation, whereas pydensecrf
   holds it for the whole inference and so serialises with every other stage's thread.
 
-`tests/stages/test_permutohedral.py` checks the mean field against pydensecrf's.
+`tests/stages/test_permutohedral.py` checks the mean field against pydensecrf's. Memory
+grows with the batch: 16 frames at 224 px add about 1.2 GB of peak RSS on the CPU.
 """
 
 from __future__ import annotations

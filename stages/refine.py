@@ -62,7 +62,9 @@ class Params:
     )
     backend: Literal["auto", "pydensecrf", "torch"] = backend_param("pydensecrf", "the mean field")
     device: str = device_param()
-    batch_frames: int = param(16, help="frames per torch mean-field batch", fingerprint=False)
+    batch_frames: int = param(
+        16, help="frames per torch mean-field batch (memory grows with it)", fingerprint=False
+    )
 
     def __post_init__(self) -> None:
         if self.n_iter < 1:
