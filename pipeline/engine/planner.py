@@ -137,20 +137,6 @@ def downstream(name: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
     return out
 
 
-def upstream(name: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
-    """`name` and every stage among `stages` whose arrays it reads (optional reads too), directly or not."""
-    by_group = writers(stages)
-    by_name = {s.name: s for s in stages}
-    out, todo = set(), [name]
-    while todo:
-        n = todo.pop()
-        if n in out or n not in by_name:
-            continue
-        out.add(n)
-        todo += sorted(producers_of(by_name[n], by_group))
-    return out
-
-
 def arrays_needed(array: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
     """`array` and every array among `stages`' writes it is computed from, directly or not.
 

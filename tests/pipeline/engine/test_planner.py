@@ -174,13 +174,10 @@ def test_a_publish_cut_between_groups_is_finished_not_trusted():
     assert p.status == Status.STALE and p.reason == "partly published: a hold another build"
 
 
-def test_upstream_walks_reads_to_the_source():
-    from pipeline.engine.planner import downstream, upstream
+def test_downstream_walks_readers():
+    from pipeline.engine.planner import downstream
 
     stages = toy_stages()
-    assert upstream("c", stages) == {"c", "b", "a", "ingest"}
-    assert upstream("d", stages) == {"d", "a", "ingest"}
-    assert upstream("d", [s for s in stages if s.name != "a"]) == {"d"}  # stops at a missing stage
     assert downstream("a", stages) == {"a", "b", "c", "d"}
 
 
