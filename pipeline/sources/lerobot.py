@@ -187,6 +187,7 @@ class LeRobotSource(OpenFilesPerThread):
         self.on_error = on_error
         self.revision = revision
         self._scanned: tuple[SourceIndex, tuple[_Episode, ...], str, dict] | None = None
+        self._meta: dict[Path, tuple[str, dict, list[_Episode], float]] = {}  # describe and scan share it
         self._local = threading.local()
 
     # ---- location and metadata
@@ -219,7 +220,12 @@ class LeRobotSource(OpenFilesPerThread):
         return root
 
     def _load_meta(self, root: Path) -> tuple[str, dict, list[_Episode], float]:
-        """(codebase_version, features, all episodes in order, fps)."""
+        """(codebase_version, features, all episodes in order, fps), read once per root."""
+        if root not in self._meta:
+            self._meta[root] = self._read_meta(root)
+        return self._meta[root]
+
+    def _read_meta(self, root: Path) -> tuple[str, dict, list[_Episode], float]:
         info_path = root / "meta" / "info.json"
         try:
             raw = json.loads(info_path.read_text())
