@@ -239,7 +239,7 @@ STAGE = Stage(
         "stages.odin",
         "stages.cluster",
         "stages.spectral",
-        "pipeline.models.backbones",
+        "pipeline.models.devices",
     ),
     compute=compute,
     version="2",
