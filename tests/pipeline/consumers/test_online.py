@@ -7,7 +7,7 @@ import pytest
 import zarr
 from fixtures_data import register_builtin
 
-from pipeline.consumers.online import OnlineFeatures, config_from_store, feature_array
+from pipeline.consumers.online import OnlineFeatures, apply_overrides, config_from_store, feature_array
 from pipeline.engine.config import ConfigError, build_config
 from pipeline.engine.dataset_source import open_source
 from pipeline.engine.registry import all_stages
@@ -161,3 +161,15 @@ def test_optional_reads_change_only_the_writes_declared(shapes_store):
         for name in set(s.writes) - set(s.optional_changes):
             np.testing.assert_array_equal(full[name], bare[name], err_msg=f"{s.name}: {name}")
         assert any(not np.array_equal(full[n], bare[n]) for n in s.optional_changes), s.name
+
+
+def test_tensor_stages_follow_a_backbone_device_given_online(registry):
+    """A store's stages that ran where the backbone ran follow `attend.backbone.device` given online."""
+    built = build_config("tiny", list(all_stages()), ["backbone.device=cpu"])
+    moved = apply_overrides(built, ["attend.backbone.device=cuda"])
+    assert moved.params("attend").backbone.device == "cuda"
+    assert {moved.params(s).device for s in ("background", "cluster", "odin", "maskcut", "refine")} == {
+        "cuda"
+    }
+    kept = apply_overrides(built, ["attend.backbone.device=cuda", "refine.device=cpu"])
+    assert kept.params("refine").device == "cpu" and kept.params("cluster").device == "cuda"
