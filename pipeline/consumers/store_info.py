@@ -10,10 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from pipeline.engine.tables import aligned
-from pipeline.store import Store, disk_bytes, open_root
+from pipeline.store import Store, disk_bytes
 
 
 @dataclass
@@ -54,19 +52,6 @@ class GroupInfo:
         return "current"
 
 
-def _codec(arr) -> str:
-    comps = getattr(arr, "compressors", ()) or ()
-    return (
-        ", ".join(
-            type(c).__name__
-            + (f"({c.cname}, {c.clevel}, {c.shuffle})" if hasattr(c, "cname") else "")
-            + (f"({c.level})" if hasattr(c, "level") else "")
-            for c in comps
-        )
-        or "-"
-    )
-
-
 def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
     """(frames, groups) of a published store."""
     from pipeline.engine.registry import all_stages
@@ -76,13 +61,13 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
     if not store.exists():
         raise FileNotFoundError(f"{path}: no store here (no zarr.json)")
     versions = {s.name: s.version for s in all_stages()}
-    root = open_root(store.path)
+    layout = store.layout()
     attrs = store.attrs()
     n_frames = int(attrs.get("n_frames") or 0)
     runs = attrs.get("stages") or {}
     current = store.current_stages()
     groups = []
-    for gname, group in sorted(root.groups()):
+    for gname, arrays in layout.items():
         stage = next((s.stage for s in SPECS.values() if s.group == gname), None)
         manifest = store.manifest(gname) or {}
         info = GroupInfo(
@@ -93,17 +78,16 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         if isinstance(run_state, dict) and current is not None:
             info.current = stage in current
             info.run_status = run_state.get("status")
-        for aname, arr in sorted(group.arrays()):
-            raw = int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0)
+        for a in arrays:
             info.arrays.append(
                 ArrayInfo(
-                    f"{gname}/{aname}",
-                    tuple(arr.shape),
-                    str(arr.dtype),
-                    tuple(arr.chunks),
-                    _codec(arr),
-                    disk_bytes(store.path / gname / aname),
-                    raw,
+                    f"{gname}/{a.name}",
+                    a.shape,
+                    a.dtype,
+                    a.chunks,
+                    a.codecs,
+                    disk_bytes(store.path / gname / a.name),
+                    a.raw_bytes,
                 )
             )
         fit = store.path / gname / "fit"

@@ -18,6 +18,7 @@ import shutil
 import time
 import warnings
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -119,6 +120,31 @@ def write_small_array(root: Path, name: str, values: np.ndarray) -> None:
         a[...] = values
 
 
+@dataclass(frozen=True)
+class ArrayLayout:
+    """One published array as stored: shape, dtype, chunks, codecs, and its bytes uncompressed."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str
+    chunks: tuple[int, ...]
+    codecs: str
+    raw_bytes: int
+
+
+def codec_description(arr: zarr.Array) -> str:
+    comps = getattr(arr, "compressors", ()) or ()
+    return (
+        ", ".join(
+            type(c).__name__
+            + (f"({c.cname}, {c.clevel}, {c.shuffle})" if hasattr(c, "cname") else "")
+            + (f"({c.level})" if hasattr(c, "level") else "")
+            for c in comps
+        )
+        or "-"
+    )
+
+
 class Store:
     """Read-only view of one store: published state, manifests, building folders, arrays.
 
@@ -155,6 +181,24 @@ class Store:
             for arr_name, arr in group.arrays():
                 out[f"{group_name}/{arr_name}"] = (arr.shape, str(arr.dtype))
         return out
+
+    def layout(self) -> dict[str, list[ArrayLayout]]:
+        """group -> how each of its published arrays is stored (for `soft info`)."""
+        root = open_root(self.path)
+        return {
+            group_name: [
+                ArrayLayout(
+                    arr_name,
+                    tuple(arr.shape),
+                    str(arr.dtype),
+                    tuple(arr.chunks),
+                    codec_description(arr),
+                    int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0),
+                )
+                for arr_name, arr in sorted(group.arrays())
+            ]
+            for group_name, group in sorted(root.groups())
+        }
 
     def read_arrays(self, names: Iterable[str]) -> dict[str, np.ndarray]:
         """Whole published arrays by name ("group/array", "stage/fit/key"); KeyError when absent."""
