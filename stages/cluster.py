@@ -211,9 +211,8 @@ def cluster_frames_torch(
         sim = r + r.transpose(1, 2)
     a = _minmax_torch(sim, off)
     if p.weight > 0:
-        s = torch.from_numpy(np.array(position_similarity(gh, gw, p.bandwidth))).to(
-            device
-        )  # cached read-only
+        cached = np.array(position_similarity(gh, gw, p.bandwidth))  # a writable copy of the cached array
+        s = torch.from_numpy(cached).to(device)
         a = a + p.weight * _minmax_torch(s.expand_as(a), off)
     a = torch.where(off, a, 0.0)
     spectra = spectra_torch(a, valid, p.k_max, p.knn_fraction)
@@ -224,7 +223,8 @@ def cluster_frames_torch(
             out.append((np.zeros(gh * gw, np.int64), np.full(p.k_max + 1, np.nan, np.float32)))
             continue
         k = eigengap_k(vals, p.k_min, p.k_max)
-        a_i = a[i][torch.from_numpy(idx).to(device)][:, torch.from_numpy(idx).to(device)].cpu().numpy()
+        at = torch.from_numpy(idx).to(device)
+        a_i = a[i][at][:, at].cpu().numpy()
         out.append(_assign(a_i, idx, k, vals, vecs, gh * gw, p))
     return out
 

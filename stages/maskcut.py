@@ -45,7 +45,7 @@ from scipy import ndimage
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
 from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
-from stages.key_labels import label_key_frames
+from stages.key_labels import check_key_frames, key_label_arrays, label_key_frames
 from stages.odin import unit_rows
 from stages.spectral import spectra_torch, spectral_embedding
 
@@ -203,8 +203,9 @@ def frames_labels_torch(
         a = torch.where(v @ v.transpose(1, 2) > taus[:, None, None], one, EPS)  # float64, as np.where
         pair = valid[:, :, None] & valid[:, None, :]
         deg = torch.where(pair, a, 0.0).sum(2).cpu().numpy()
+        valid_np = valid.cpu().numpy()
         for i, (_, vecs) in enumerate(spectra_torch(a, valid, 1, 0.0)):
-            idx = np.flatnonzero(valid[i].cpu().numpy())
+            idx = np.flatnonzero(valid_np[i])
             if idx.size < 2:
                 continue
             x = vecs[:, 1] / np.sqrt(np.maximum(deg[i, idx], 1e-12))
@@ -215,18 +216,12 @@ def frames_labels_torch(
 def compute(params: MaskCutParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
     device = tensor_device(params.backend, params.device)
-    if device is None or keys.shape[0] == 0 or not np.isfinite(keys).all():
-        # (non-finite keys: the per-frame loop names the frame)
+    if device is None or keys.shape[0] == 0:
         return label_key_frames("maskcut", keys, grid, lambda x, g: frame_labels(params, x, g))
-    out = label_key_frames("maskcut", keys, grid, lambda x, g: np.zeros(g, np.int8))  # checks the grids
+    shape = check_key_frames("maskcut", keys, grid)
     with torch.inference_mode():
-        labels = frames_labels_torch(
-            params, np.asarray(keys, np.float32), out["maskcut/labels"].shape[1:], device
-        )
-    return {
-        "maskcut/labels": labels,
-        "maskcut/n_objects": labels.reshape(len(labels), -1).max(1).astype(np.int16),
-    }
+        labels = frames_labels_torch(params, np.asarray(keys, np.float32), shape, device)
+    return key_label_arrays("maskcut", labels)
 
 
 STAGE = Stage(

@@ -23,7 +23,7 @@ from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, Stage, param
 from pipeline.models.devices import backend_param, check_backend, device_param, tensor_device
 from stages.cluster import Params as ClusterParams
-from stages.key_labels import label_key_frames
+from stages.key_labels import check_key_frames, key_label_arrays, label_key_frames
 from stages.spectral import choose_k, eigengap_k, kmeans_labels, spectra_torch
 
 
@@ -88,18 +88,15 @@ def eigengap_ks_torch(params: OdinParams, keys: np.ndarray, device: torch.device
 
 
 def compute(params: OdinParams, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    keys = inputs["attend/keys"]
+    keys, grid = inputs["attend/keys"], inputs["attend/grid_shape"]
     device = tensor_device(params.backend, params.device)
-    if params.k or device is None or keys.shape[0] == 0 or not np.isfinite(keys).all():
-        # (non-finite keys: the per-frame loop names the frame)
-        return label_key_frames(
-            "odin", keys, inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x)
-        )
+    if params.k or device is None or keys.shape[0] == 0:
+        return label_key_frames("odin", keys, grid, lambda x, g: frame_labels(params, x))
+    gh, gw = check_key_frames("odin", keys, grid)
     with torch.inference_mode():
-        ks = iter(eigengap_ks_torch(params, np.asarray(keys), device))
-    return label_key_frames(
-        "odin", keys, inputs["attend/grid_shape"], lambda x, g: frame_labels(params, x, next(ks))
-    )
+        ks = eigengap_ks_torch(params, np.asarray(keys), device)
+    labels = [frame_labels(params, keys[i].astype(np.float32), k).reshape(gh, gw) for i, k in enumerate(ks)]
+    return key_label_arrays("odin", np.stack(labels))
 
 
 STAGE = Stage(

@@ -186,10 +186,11 @@ def spectra_torch(
     sym = sym - 2.0 * torch.diag_embed((~valid).float())
     vals, vecs = torch.linalg.eigh(sym)  # ascending
     vals, vecs = vals.double().cpu().numpy(), vecs.double().cpu().numpy()
+    valid_np = valid.cpu().numpy()
     out = []
     for i, c in enumerate(counts):
         m = min(k_max + 1, c)
-        idx = np.flatnonzero(valid[i].cpu().numpy())
+        idx = np.flatnonzero(valid_np[i])
         top = slice(n - 1, n - 1 - m, -1) if n - 1 - m >= 0 else slice(n - 1, None, -1)
         out.append((np.clip(1.0 - vals[i, top], 0.0, 2.0), vecs[i][idx][:, top]))
     return out

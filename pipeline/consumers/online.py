@@ -119,8 +119,6 @@ def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
     store's: refused with the key named.
     """
     params = dict(config.stage_params)
-    backbone_before = params["attend"].backbone.device if "attend" in params else None
-    set_apart = set()
     for item in overrides:
         key, value = split_override(item, "attend.threads=2")
         head, _, rest = key.partition(".")
@@ -133,14 +131,6 @@ def apply_overrides(config: Config, overrides: Iterable[str]) -> Config:
                 "no longer match the store (only device, threads, batch size may change)"
             )
         params[head] = new
-        if rest == "device":
-            set_apart.add(head)
-    # Stages that ran where the backbone ran when the store was built follow it here too.
-    backbone_now = params["attend"].backbone.device if "attend" in params else None
-    if backbone_now != backbone_before:
-        for name, p in params.items():
-            if name not in set_apart and getattr(p, "device", None) == backbone_before:
-                params[name] = dataclasses.replace(p, device=backbone_now)
     return dataclasses.replace(config, stage_params=params)
 
 

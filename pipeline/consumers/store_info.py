@@ -11,18 +11,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.engine.tables import aligned
-from pipeline.store import Store, disk_bytes
-
-
-@dataclass
-class ArrayInfo:
-    name: str
-    shape: tuple[int, ...]
-    dtype: str
-    chunks: tuple[int, ...]
-    codec: str
-    disk_bytes: int
-    raw_bytes: int
+from pipeline.store import ArrayLayout, Store, disk_bytes
 
 
 @dataclass
@@ -32,7 +21,7 @@ class GroupInfo:
     built_version: str | None
     code_version: str | None
     disk_bytes: int = 0  # everything under the group's folder, metadata included
-    arrays: list[ArrayInfo] = field(default_factory=list)
+    arrays: list[ArrayLayout] = field(default_factory=list)
     dropped: list[str] = field(default_factory=list)  # by retention; recomputed when a run needs them
     current: bool | None = None  # the last run's verdict (root attrs), None when unrecorded
     run_status: str | None = None  # the last run's plan status of the stage (fresh, disabled, ...)
@@ -78,21 +67,10 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         if isinstance(run_state, dict) and current is not None:
             info.current = stage in current
             info.run_status = run_state.get("status")
-        for a in arrays:
-            info.arrays.append(
-                ArrayInfo(
-                    f"{gname}/{a.name}",
-                    a.shape,
-                    a.dtype,
-                    a.chunks,
-                    a.codecs,
-                    disk_bytes(store.path / gname / a.name),
-                    a.raw_bytes,
-                )
-            )
+        info.arrays.extend(arrays)
         fit = store.path / gname / "fit"
         if fit.exists():
-            info.arrays.append(ArrayInfo(f"{gname}/fit/*", (), "", (), "", disk_bytes(fit), 0))
+            info.arrays.append(ArrayLayout(f"{gname}/fit/*", (), "", (), "", disk_bytes(fit), 0))
         groups.append(info)
     return n_frames, groups
 

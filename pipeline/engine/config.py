@@ -95,6 +95,9 @@ class RunParams:
                 raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
 
 
+FOLLOW_BACKBONE = "backbone"  # a stage's `device` setting that means "wherever attend runs the backbone"
+
+
 @dataclass
 class Config:
     """A resolved configuration: dataset entry, one Params instance per stage, run settings."""
@@ -104,10 +107,16 @@ class Config:
     run: RunParams = field(default_factory=RunParams)
 
     def params(self, stage: str) -> Any:
+        """The stage's parameters; a `device` of "backbone" reads as attend.backbone.device, so tensor
+        stages run where the backbone runs, whatever later overrides move it to (online too)."""
         try:
-            return self.stage_params[stage]
+            p = self.stage_params[stage]
         except KeyError:
             raise ConfigError(f"no stage {stage!r}; stages: {', '.join(self.stage_params)}") from None
+        if getattr(p, "device", None) == FOLLOW_BACKBONE:
+            attend = self.stage_params.get("attend")
+            return dataclasses.replace(p, device=getattr(getattr(attend, "backbone", None), "device", "auto"))
+        return p
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -155,21 +164,7 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
             raise ConfigError(
                 f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
             )
-    return Config(dataset=entry, stage_params=follow_backbone_device(params), run=run)
-
-
-FOLLOW_BACKBONE = "backbone"  # a stage's `device` setting that means "wherever attend runs the backbone"
-
-
-def follow_backbone_device(params: dict[str, Any]) -> dict[str, Any]:
-    """Stages with tensor code run it where the backbone runs unless told otherwise: a `device`
-    parameter set to "backbone" takes attend.backbone.device."""
-    attend = params.get("attend")
-    backbone = getattr(getattr(attend, "backbone", None), "device", "auto")
-    return {
-        name: dataclasses.replace(p, device=backbone) if getattr(p, "device", None) == FOLLOW_BACKBONE else p
-        for name, p in params.items()
-    }
+    return Config(dataset=entry, stage_params=params, run=run)
 
 
 def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry:

@@ -1,7 +1,7 @@
 """Where tensor code runs: the `device` and `backend` settings of stages with torch code.
 
 A stage whose `device` is "backbone" runs where attend runs the backbone
-(`engine.config.follow_backbone_device`). A stage with a CPU implementation beside a torch
+(`engine.config.Config.params`). A stage with a CPU implementation beside a torch
 one (cluster, odin, maskcut, refine) picks between them by its `backend`.
 """
 

@@ -122,13 +122,14 @@ def write_small_array(root: Path, name: str, values: np.ndarray) -> None:
 
 @dataclass(frozen=True)
 class ArrayLayout:
-    """One published array as stored: shape, dtype, chunks, codecs, and its bytes uncompressed."""
+    """One published array as stored: shape, dtype, chunks, codecs, bytes on disk and uncompressed."""
 
-    name: str
+    name: str  # "group/array"
     shape: tuple[int, ...]
     dtype: str
     chunks: tuple[int, ...]
-    codecs: str
+    codec: str
+    disk_bytes: int
     raw_bytes: int
 
 
@@ -188,11 +189,12 @@ class Store:
         return {
             group_name: [
                 ArrayLayout(
-                    arr_name,
+                    f"{group_name}/{arr_name}",
                     tuple(arr.shape),
                     str(arr.dtype),
                     tuple(arr.chunks),
                     codec_description(arr),
+                    disk_bytes(self.path / group_name / arr_name),
                     int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0),
                 )
                 for arr_name, arr in sorted(group.arrays())
