@@ -104,6 +104,16 @@ _ALL = [
         ("describe/colour", "float32", ("F", "K", "3"), "mean RGB in [0, 1] over the object's patches"),
     ),
     *_specs(
+        "track",
+        ("track/ids", "int16", ("F", "K"), "track id of each describe slot in its episode, 0 = no slot"),
+        (
+            "track/labels",
+            "int16",
+            ("F", "gh", "gw"),
+            "patch labels as track ids, one id per object over an episode, 0 = background",
+        ),
+    ),
+    *_specs(
         "bind",
         ("bind/slots", "float32", ("F", "B", "D"), "slots in the reference order, zero where missing"),
         ("bind/vector", "float32", ("F", "BD"), "concat(s_1..s_k*) for behaviour cloning"),
@@ -191,6 +201,7 @@ FEATURE_SETS: dict[str, str] = {
 SEGMENTATIONS: dict[str, str] = {
     "SOFT": "refine/masks",
     "SOFT-patch": "cluster/labels",
+    "SOFT-track": "track/labels",
     "ODIN": "odin/labels",
     "MaskCut": "maskcut/labels",
 }

@@ -11,6 +11,7 @@ STAGE_MODULES = [
     "cluster",
     "refine",
     "describe",
+    "track",
     "bind",
     "odin",
     "maskcut",

@@ -48,6 +48,8 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.ndimage
+import scipy.sparse.csgraph
 import torch
 
 from pipeline.engine.errors import ConfigError
@@ -72,6 +74,11 @@ class Params:
     weight: float = param(0.0, help="weight w of minmax(S) in the affinity (the paper's plain sum: 1)")
     min_area: float = param(0.005, help="clusters below this fraction of all patches are merged or dropped")
     small: Literal["merge", "drop"] = param("merge", help="what happens to clusters below min_area")
+    split_gap: int = param(
+        2,
+        help="a cluster whose pieces lie more than this many patches apart becomes one cluster per "
+        "piece (each at least min_area); 0 = never split",
+    )
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
     backend: Literal["auto", "numpy", "torch"] = backend_param(
@@ -98,6 +105,8 @@ class Params:
             raise ConfigError(f"cluster.weight must be >= 0, got {self.weight}")
         if not 0 <= self.min_area < 1:
             raise ConfigError(f"cluster.min_area must be in [0, 1), got {self.min_area}")
+        if self.split_gap < 0:
+            raise ConfigError(f"cluster.split_gap must be >= 0 (0 = never split), got {self.split_gap}")
         if self.small not in ("merge", "drop"):
             raise ConfigError(f"cluster.small must be 'merge' or 'drop', got {self.small!r}")
         check_backend("cluster", self.backend, "numpy")
@@ -154,6 +163,42 @@ def _resolve_small(labels: np.ndarray, k: int, a: np.ndarray, n_total: int, p: P
     return out
 
 
+def split_apart(labels: np.ndarray, gh: int, gw: int, gap: int, min_size: float) -> np.ndarray:
+    """Labels (N,) in 0..n over the grid with each cluster's far-apart pieces made clusters of their own.
+
+    Two look-alike objects (two arms, two cups) draw from the same inputs, so the rollout
+    gives them one cluster; on the patch grid they are apart. Pieces within `gap` patches
+    of each other (Chebyshev distance of their nearest patches; touching = 1) stay one
+    object, so a thin occluder (a gripper across a handle) does not cut it; pieces smaller
+    than `min_size` patches stay with the largest. A connected cluster is never split.
+    """
+    if gap <= 0:
+        return labels
+    grid = labels.reshape(gh, gw)
+    out = labels.copy().reshape(gh, gw)
+    next_id = int(labels.max()) + 1
+    eight = scipy.ndimage.generate_binary_structure(2, 2)
+    for c in range(1, int(labels.max()) + 1):
+        pieces, n = scipy.ndimage.label(grid == c, structure=eight)
+        if n < 2:
+            continue
+        # Pieces i and j are one object when j meets i dilated by `gap`: their distance is at most `gap`.
+        near = np.zeros((n + 1, n + 1), dtype=bool)
+        for i in range(1, n + 1):
+            grown = scipy.ndimage.binary_dilation(pieces == i, structure=eight, iterations=gap)
+            near[i, np.unique(pieces[grown])] = True
+        _, group_of_piece = scipy.sparse.csgraph.connected_components(near[1:, 1:], directed=False)
+        group = np.concatenate([[-1], group_of_piece])[pieces]  # (gh, gw), meaningful on the cluster
+        ids, sizes = np.unique(group[pieces > 0], return_counts=True)
+        if ids.size < 2:
+            continue
+        for g in ids[np.argsort(-sizes, kind="stable")][1:]:
+            if sizes[ids == g][0] >= min_size:
+                out[(pieces > 0) & (group == g)] = next_id
+                next_id += 1
+    return out.reshape(-1)
+
+
 def _relabel(labels: np.ndarray) -> np.ndarray:
     """Map cluster ids (>= 0; -1 = dropped) to 1..n by decreasing size (ties: first patch); -1 -> 0."""
     out = np.zeros(labels.shape, dtype=np.int64)
@@ -177,19 +222,30 @@ def cluster_frame(
         return out, eig
     a = affinity(rollout, idx, gh, gw, p)
     k, vals, vecs = choose_k(a, p.k_min, p.k_max, p.knn_fraction)
-    return _assign(a, idx, k, vals, vecs, n_total, p)
+    return _assign(a, idx, k, vals, vecs, (gh, gw), p)
 
 
 def _assign(
-    a: np.ndarray, idx: np.ndarray, k: int, vals: np.ndarray, vecs: np.ndarray, n_total: int, p: Params
+    a: np.ndarray,
+    idx: np.ndarray,
+    k: int,
+    vals: np.ndarray,
+    vecs: np.ndarray,
+    grid: tuple[int, int],
+    p: Params,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """k-means on the embedding, small clusters resolved, labels 1..n over all patches; eigvals padded."""
+    """k-means on the embedding, small clusters resolved, far-apart pieces split, labels 1..n over
+    all patches; eigvals padded."""
+    gh, gw = grid
+    n_total = gh * gw
     out = np.zeros(n_total, dtype=np.int64)
     eig = np.full(p.k_max + 1, np.nan, dtype=np.float32)
     eig[: vals.size] = vals
     labels = kmeans_labels(embed_rows(vecs, k), k, p.seed, p.n_init)
     labels = _resolve_small(labels, int(labels.max()) + 1, a, n_total, p)
     out[idx] = _relabel(labels)
+    if p.split_gap > 0:
+        out = _relabel(split_apart(out, gh, gw, p.split_gap, p.min_area * n_total) - 1)
     return out, eig
 
 
@@ -225,7 +281,7 @@ def cluster_frames_torch(
         k = eigengap_k(vals, p.k_min, p.k_max)
         at = torch.from_numpy(idx).to(device)
         a_i = a[i][at][:, at].cpu().numpy()
-        out.append(_assign(a_i, idx, k, vals, vecs, gh * gw, p))
+        out.append(_assign(a_i, idx, k, vals, vecs, (gh, gw), p))
     return out
 
 

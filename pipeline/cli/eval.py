@@ -22,7 +22,9 @@ def _seg(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         progress=not args.no_progress,
         background_ids=_ints(args.background_ids),
+        merge_ids=[_ints(g) for g in args.merge_ids],
         calibration=not args.no_calibration,
+        video_episodes=args.video_episodes,
     )
     return 0
 
@@ -101,6 +103,20 @@ def add_parser(subparsers) -> None:
         metavar="IDS",
         help="ground-truth ids scored as background, e.g. 5 or 4,7 (built-in datasets already label "
         "furniture 0)",
+    )
+    s.add_argument(
+        "--merge-ids",
+        action="append",
+        default=[],
+        metavar="IDS",
+        help="ground-truth ids scored as one object, as the first, e.g. 4,3 (mw_hammer's gripper 3 as part "
+        "of the arm 4); repeatable",
+    )
+    s.add_argument(
+        "--video-episodes",
+        type=int,
+        default=6,
+        help="episodes scored over time (temporal consistency, video FG-ARI), evenly spaced (default 6)",
     )
     s.add_argument(
         "--no-calibration", action="store_true", help="skip the oracle rows (oracle k, oracle fg, GT patches)"

@@ -51,6 +51,20 @@ class FitJob:
     inputs: tuple[tuple[str, str], ...]
 
 
+def import_shared_modules() -> None:
+    """Finish importing, in this thread, the modules that a task may import lazily in another.
+
+    A worker runs tasks in threads. The LeRobot reader's ``pq.read_table`` imports
+    ``pyarrow.dataset`` and with it pandas (0.5 s or more in a fresh worker), while
+    scikit-learn's KMeans reads ``sys.modules["pandas"].DataFrame`` without importing it, and so
+    can see a half-initialised module ("partially initialized module 'pandas' has no attribute
+    'DataFrame'"). ``import`` blocks until a module another thread is importing is complete, so
+    importing both here, before any stage code, closes that window.
+    """
+    import pandas  # noqa: F401
+    import pyarrow.dataset  # noqa: F401
+
+
 def one_thread_pools() -> None:
     """Limit this worker's BLAS/OpenMP pools to one thread (see the stage contract). Left in place:
     every task sets the same value, so concurrent tasks never race on a restore."""
@@ -85,6 +99,7 @@ def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
 
 
 def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
+    import_shared_modules()
     stage = lookup_stage(job.stage)
     inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
     one_thread_pools()
@@ -128,6 +143,7 @@ def call_stage(
 
 
 def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
+    import_shared_modules()
     stage = lookup_stage(job.stage)
     rows = slice(job.start, job.stop)
     if job.source is not None:

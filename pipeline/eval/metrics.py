@@ -17,7 +17,22 @@ The paper's Table I "ARI" is the foreground ARI and its "MSC" the foreground
 covering of the object-centric literature it compares with (Genesis-v2, AST-SEG
 on Shapestacks): `fg_ari` and `fg_msc` here.
 
-All functions take one frame; `frame_scores` computes every variant at once and
+Over-segmentation and time (VideoSAUR, SlotContrast and SlotCurri report these for video
+object discovery):
+
+- `fragmentation`: predicted segments per ground-truth object. Each predicted segment
+  (label > 0) belongs to the ground-truth region holding most of its pixels; the score
+  is the mean count over the objects that own at least one segment (1 = one segment
+  each; an arm cut in three counts 3; an object merged into another owns none and is
+  left to FG-ARI).
+- `temporal_consistency`: over consecutive frame pairs of an episode and the objects in
+  both, the fraction in which the object's dominant predicted id (the label covering
+  most of it) is the same, and not background, in both frames.
+- `video_fg_ari`: FG-ARI over all foreground pixels of an episode at once, so a label
+  must mean the same object in every frame to score (labels that swap between frames
+  score as if the object were split).
+
+All per-frame functions take one frame; `frame_scores` computes every variant at once and
 upsamples patch-level predictions to the ground truth's resolution. Each metric
 is in [0, 1] (ARI can go below 0 for worse-than-chance); NaN where undefined (no
 foreground pixels).
@@ -94,6 +109,49 @@ def object_ious(gt: np.ndarray, pred: np.ndarray) -> dict[int, float]:
     return {int(i): float(b) for i, b in zip(gt_ids, best) if i != 0}
 
 
+def dominant_ids(gt: np.ndarray, pred: np.ndarray) -> dict[int, int]:
+    """Ground-truth object id -> the predicted label covering most of its pixels (0 included)."""
+    g, p = _pair(gt, pred, foreground=True)
+    out = {}
+    for i in np.unique(g):
+        labels, counts = np.unique(p[g == i], return_counts=True)
+        out[int(i)] = int(labels[np.argmax(counts)])
+    return out
+
+
+def fragmentation(gt: np.ndarray, pred: np.ndarray) -> float:
+    """Mean number of predicted segments per ground-truth object that owns any (module doc)."""
+    g, p = _pair(gt, pred, foreground=False)
+    c = contingency_matrix(g, p)  # (GT regions, predicted labels), sorted ids
+    gt_ids, pred_ids = np.unique(g), np.unique(p)
+    owner = gt_ids[np.argmax(c, axis=0)]  # the GT region holding most of each predicted segment
+    owner = owner[pred_ids != 0]
+    counts = np.bincount(np.searchsorted(gt_ids, owner[owner != 0]), minlength=gt_ids.size)
+    owned = counts[counts > 0]
+    return float(owned.mean()) if owned.size else float("nan")
+
+
+def temporal_consistency(gts: np.ndarray, preds: np.ndarray) -> tuple[int, int]:
+    """(pairs kept, pairs) over consecutive frames (T, H, W) of one episode and the objects in both."""
+    if len(gts) != len(preds):
+        raise ValueError(f"{len(gts)} ground-truth frames but {len(preds)} predictions")
+    kept = pairs = 0
+    prev = None
+    for g, p in zip(gts, preds, strict=True):
+        now = dominant_ids(g, p)
+        if prev is not None:
+            for obj in now.keys() & prev.keys():
+                pairs += 1
+                kept += int(now[obj] == prev[obj] != 0)
+        prev = now
+    return kept, pairs
+
+
+def video_fg_ari(gts: np.ndarray, preds: np.ndarray) -> float:
+    """FG-ARI over every foreground pixel of an episode's frames (T, H, W) at once."""
+    return ari(np.asarray(gts), np.asarray(preds), foreground=True)
+
+
 def msc(gt: np.ndarray, pred: np.ndarray, foreground: bool = False) -> float:
     """Mean segmentation covering (unweighted), as in the paper's appendix."""
     return covering(gt, pred, foreground=foreground, weighted=False)
@@ -111,6 +169,7 @@ def frame_scores(gt: np.ndarray, pred: np.ndarray) -> dict[str, float]:
         "msc": covering(gt, pred),
         "fg_msc": covering(gt, pred, foreground=True),
         "sc": covering(gt, pred, weighted=True),
+        "fragmentation": fragmentation(gt, pred),
     }
 
 

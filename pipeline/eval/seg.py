@@ -11,6 +11,8 @@ ground truth's resolution (patch labels upsampled by nearest patch centre):
 
     SOFT            refine/masks   (patch clusters refined by the dense CRF)
     SOFT-patch      cluster/labels (the spectral clusters before the CRF)
+    SOFT-track      track/labels   (the clusters as episode-wide tracks, co-moving fragments merged)
+    SOFT tracked    refine/masks with each cluster's track id (the CRF masks, tracked)
     ODIN            odin/labels    (k-means of last-layer keys)
     ODIN + CRF      the same labels through SOFT's CRF (refine's parameters)
     MaskCut         maskcut/labels (iterative normalised cuts)
@@ -23,10 +25,20 @@ Ground truth: built-in datasets label scene furniture (table, walls, floor) 0;
 `background_ids` maps further ids to 0 for datasets with other conventions.
 
 Metrics: ARI over all pixels, FG-ARI over ground-truth foreground pixels, MSC
-(unweighted mean segmentation covering, background a segment too) and FG-MSC
-(Genesis: objects only, each against the whole predicted segment); mean over frames
-with its standard error. The paper's Table I "ARI" is FG-ARI and its "MSC" is FG-MSC.
-Writes ``seg.csv`` and ``seg.png`` under ``data/eval/<dataset>/``.
+(unweighted mean segmentation covering, background a segment too), FG-MSC
+(Genesis: objects only, each against the whole predicted segment) and fragmentation
+(predicted segments per ground-truth object); mean over frames with its standard
+error. The paper's Table I "ARI" is FG-ARI and its "MSC" is FG-MSC.
+
+Over time, on `video_episodes` episodes evenly spaced over the store, every frame at
+`VIDEO_SIZE` px: temporal consistency (the share of consecutive frame pairs in which an
+object keeps its id, with a binomial standard error) and video FG-ARI (FG-ARI over a
+whole episode's pixels, mean over episodes). Every frame of those episodes is used,
+reference frames included, since a pair needs both frames.
+
+`merge_ids` scores ground-truth ids as one object (the gripper with the arm, for
+datasets that label them together). Writes ``seg.csv``, ``seg_objects.csv``,
+``seg_video.csv`` and ``seg.png`` under ``data/eval/<dataset>/``.
 """
 
 from __future__ import annotations
@@ -42,10 +54,18 @@ import numpy as np
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.tables import aligned
 from pipeline.eval.common import dataset_gt_names, up_to_date_store
-from pipeline.eval.metrics import frame_scores, object_ious, upsample_labels
+from pipeline.eval.metrics import (
+    frame_scores,
+    object_ious,
+    temporal_consistency,
+    upsample_labels,
+    video_fg_ari,
+)
 from schemas.specs import GROUND_TRUTH, SEGMENTATIONS
+from stages.track import tracked_masks
 
 METHODS: tuple[tuple[str, str], ...] = tuple(SEGMENTATIONS.items())
+TRACKED = ("SOFT tracked", "refine/masks+track/labels")  # the CRF masks with track ids
 # Baselines also scored after SOFT's CRF: (row name, patch-label array).
 CRF_BASELINES: tuple[tuple[str, str], ...] = (
     ("ODIN + CRF", "odin/labels"),
@@ -53,8 +73,11 @@ CRF_BASELINES: tuple[tuple[str, str], ...] = (
 )
 SEGMENTATION_FITS = ("background",)  # fitted stages whose reference frames are never scored
 PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
-METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc")
-METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC"}
+METRICS: tuple[str, ...] = ("ari", "fg_ari", "msc", "fg_msc", "fragmentation")
+BOUNDED = ("ari", "fg_ari", "msc", "fg_msc")  # in [-1, 1]; fragmentation counts segments (>= 1)
+METRIC_TITLES = {"ari": "ARI", "fg_ari": "FG-ARI", "msc": "MSC", "fg_msc": "FG-MSC", "fragmentation": "frag"}
+DEFAULT_VIDEO_EPISODES = 6
+VIDEO_SIZE = 64  # px: the fixed mask resolution of the video metrics
 GT = GROUND_TRUTH
 DEFAULT_FRAMES = 320
 EVAL_DIR = Path("data/eval")
@@ -72,6 +95,32 @@ class MethodScore:
 
 
 @dataclass
+class VideoScore:
+    """A method over whole episodes: ids that hold from frame to frame."""
+
+    method: str
+    kept: int  # consecutive frame pairs in which an object kept its id
+    pairs: int
+    video_fg_ari: list[float]  # one per episode
+    n_frames: int
+
+    @property
+    def consistency(self) -> tuple[float, float]:
+        """(fraction kept, binomial standard error)."""
+        if self.pairs == 0:
+            return float("nan"), float("nan")
+        q = self.kept / self.pairs
+        return q, float(np.sqrt(q * (1 - q) / self.pairs))
+
+    @property
+    def video_ari(self) -> tuple[float, float]:
+        v = np.array([x for x in self.video_fg_ari if np.isfinite(x)])
+        if v.size == 0:
+            return float("nan"), float("nan")
+        return float(v.mean()), float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else float("nan")
+
+
+@dataclass
 class SegReport:
     dataset: str
     store: Path
@@ -81,6 +130,26 @@ class SegReport:
     seconds_pipeline: float = 0.0
     seconds_scoring: float = 0.0
     gt_names: dict[int, str] = field(default_factory=dict)
+    video: list[VideoScore] = field(default_factory=list)
+    video_episodes: list[int] = field(default_factory=list)
+
+    def video_table(self) -> str:
+        if not self.video:
+            return ""
+        head = ["over time", "temporal consistency", "video FG-ARI", "pairs", "frames"]
+        rows = [head]
+        for v in self.video:
+            (c, ce), (a, ae) = v.consistency, v.video_ari
+            rows.append(
+                [v.method, f"{c:.3f} ± {ce:.3f}", f"{a:.3f} ± {ae:.3f}", str(v.pairs), str(v.n_frames)]
+            )
+        return "\n".join(
+            [
+                f"Over time: every frame of {len(self.video_episodes)} episodes at {VIDEO_SIZE} px "
+                "(mean ± standard error; consistency: share of consecutive pairs an object keeps its id)",
+                *aligned(rows),
+            ]
+        )
 
     def object_table(self) -> str:
         """Per ground-truth object, each method's mean best IoU: which objects a method finds."""
@@ -110,6 +179,9 @@ class SegReport:
         objects = self.object_table()
         if objects:
             lines += ["", objects]
+        video = self.video_table()
+        if video:
+            lines += ["", video]
         lines += [f"not scored: {m}" for m in self.missing]
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
@@ -151,11 +223,17 @@ def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS
     return np.unique(np.concatenate(found)) if found else np.zeros(0, dtype=np.int64)
 
 
-def map_background(gt: np.ndarray, background_ids: Sequence[int]) -> np.ndarray:
-    """Ground truth with the ids in `background_ids` set to 0 (background)."""
-    if not len(background_ids):
+def map_background(
+    gt: np.ndarray, background_ids: Sequence[int], merge_ids: Sequence[Sequence[int]] = ()
+) -> np.ndarray:
+    """Ground truth with the ids in `background_ids` set to 0 and each group of `merge_ids` made its
+    first id (``[(4, 3)]``: the gripper 3 scored as part of the arm 4)."""
+    if not len(background_ids) and not merge_ids:
         return gt
-    return np.where(np.isin(gt, np.asarray(background_ids)), 0, gt).astype(gt.dtype)
+    out = np.where(np.isin(gt, np.asarray(background_ids, dtype=np.int64)), 0, gt) if background_ids else gt
+    for group in merge_ids:
+        out = np.where(np.isin(out, np.asarray(group[1:], dtype=np.int64)), group[0], out)
+    return np.asarray(out).astype(gt.dtype)
 
 
 def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibration: bool) -> MethodScore:
@@ -181,6 +259,7 @@ def score_store(
     methods: Sequence[tuple[str, str]] = METHODS,
     *,
     background_ids: Sequence[int] = (),
+    merge_ids: Sequence[Sequence[int]] = (),
     params: Callable[[str], object] | None = None,
     calibration: bool = False,
 ) -> tuple[np.ndarray, list[MethodScore], list[str]]:
@@ -199,7 +278,7 @@ def score_store(
             "mw_hammer, sim_pickupcup, shapestacks_sim, mw_hammer_mcap"
         )
     rows = eval_frames(fs.n_frames, n, reference_frames(fs.path))
-    gt = map_background(fs.rows(GT, rows), background_ids)
+    gt = map_background(fs.rows(GT, rows), background_ids, merge_ids)
     scores, missing, stored = [], [], {}
     for method, name in methods:
         try:
@@ -209,6 +288,9 @@ def score_store(
             continue
         stored[name] = fs.rows(name, rows)
         scores.append(_score(method, name, gt, stored[name], False))
+    if {"refine/masks", "cluster/labels", "track/labels"} <= stored.keys():
+        tracked = tracked_masks(stored["refine/masks"], stored["cluster/labels"], stored["track/labels"])
+        scores.insert(1, _score(*TRACKED, gt, tracked, False))
     if params is None:
         return rows, scores, missing
     from pipeline.eval import seg_calibration as cal
@@ -240,6 +322,57 @@ def score_store(
     return rows, scores, missing
 
 
+def video_episodes(episode_from: np.ndarray, episode_to: np.ndarray, n: int) -> np.ndarray:
+    """Up to `n` store positions of episodes with at least two frames, evenly spaced over the store."""
+    long = np.flatnonzero(np.asarray(episode_to) - np.asarray(episode_from) >= 2)
+    if long.size == 0 or n < 1:
+        return np.zeros(0, dtype=np.int64)
+    return np.unique(long[np.linspace(0, long.size - 1, min(n, long.size)).round().astype(np.int64)])
+
+
+def score_video(
+    store_path: Path | str,
+    n_episodes: int = DEFAULT_VIDEO_EPISODES,
+    methods: Sequence[tuple[str, str]] = METHODS,
+    *,
+    background_ids: Sequence[int] = (),
+    merge_ids: Sequence[Sequence[int]] = (),
+) -> tuple[list[int], list[VideoScore]]:
+    """Temporal consistency and video FG-ARI of each method over whole episodes (module doc)."""
+    from pipeline.consumers.loader import FeatureStore, LoaderError
+
+    fs = FeatureStore(store_path)
+    ep = fs.episode_ids, fs.episode_from, fs.episode_to
+    chosen = video_episodes(ep[1], ep[2], n_episodes)
+    present = []
+    for method, name in methods:
+        try:
+            fs.array_name(name)
+            present.append((method, name))
+        except LoaderError:
+            continue
+    names = {n for _, n in present}
+    if {"refine/masks", "cluster/labels", "track/labels"} <= names:
+        present.insert(1, TRACKED)
+    scores = {m: VideoScore(m, 0, 0, [], 0) for m, _ in present}
+    size = (VIDEO_SIZE, VIDEO_SIZE)
+    for e in chosen:
+        rows = np.arange(int(ep[1][e]), int(ep[2][e]))
+        gt = upsample_labels(map_background(fs.rows(GT, rows), background_ids, merge_ids), size)
+        arrays = {n: fs.rows(n, rows) for n in names}
+        for method, name in present:
+            if (method, name) == TRACKED:
+                pred = tracked_masks(arrays["refine/masks"], arrays["cluster/labels"], arrays["track/labels"])
+            else:
+                pred = arrays[name]
+            pred = upsample_labels(np.asarray(pred), size)
+            kept, pairs = temporal_consistency(gt, pred)
+            v = scores[method]
+            v.kept, v.pairs, v.n_frames = v.kept + kept, v.pairs + pairs, v.n_frames + rows.size
+            v.video_fg_ari.append(video_fg_ari(gt, pred))
+    return [int(ep[0][e]) for e in chosen], list(scores.values())
+
+
 def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     """seg.csv (one row per method) and seg.png (grouped bars with standard errors)."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -255,6 +388,22 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
                 + [f"{s.mean[m]:.4f}" for m in METRICS]
                 + [f"{s.sem[m]:.4f}" for m in METRICS]
             )
+    with (out_dir / "seg_video.csv").open("w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(
+            [
+                *("dataset", "method", "episodes", "frames", "pairs"),
+                *("consistency", "consistency_sem", "video_fg_ari", "video_fg_ari_sem"),
+            ]
+        )
+        for v in report.video:
+            (c, ce), (a, ae) = v.consistency, v.video_ari
+            w.writerow(
+                [
+                    *(report.dataset, v.method, len(report.video_episodes), v.n_frames, v.pairs),
+                    *(f"{x:.4f}" for x in (c, ce, a, ae)),
+                ]
+            )
     with (out_dir / "seg_objects.csv").open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["dataset", "method", "object_id", "object", "frames", "mean_best_iou"])
@@ -269,17 +418,17 @@ def write_outputs(report: SegReport, out_dir: Path) -> tuple[Path, Path]:
     shown = [s for s in report.scores if not s.calibration]
     fig, ax = plt.subplots(figsize=(7, 3.5))
     width = 0.8 / max(1, len(shown))
-    x = np.arange(len(METRICS))
+    x = np.arange(len(BOUNDED))
     for i, s in enumerate(shown):
         ax.bar(
             x + i * width,
-            [s.mean[m] for m in METRICS],
+            [s.mean[m] for m in BOUNDED],
             width,
-            yerr=[0 if np.isnan(s.sem[m]) else s.sem[m] for m in METRICS],
+            yerr=[0 if np.isnan(s.sem[m]) else s.sem[m] for m in BOUNDED],
             label=s.method,
             capsize=2,
         )
-    ax.set_xticks(x + width * (len(shown) - 1) / 2, [METRIC_TITLES[m] for m in METRICS])
+    ax.set_xticks(x + width * (len(shown) - 1) / 2, [METRIC_TITLES[m] for m in BOUNDED])
     ax.set_ylim(min(0.0, ax.get_ylim()[0]), 1.0)
     ax.set_title(f"{report.dataset}: segmentation ({len(report.frames)} frames)")
     ax.legend(fontsize=8)
@@ -300,7 +449,9 @@ def eval_seg(
     progress: bool = True,
     echo: Callable[[str], None] = print,
     background_ids: Sequence[int] = (),
+    merge_ids: Sequence[Sequence[int]] = (),
     calibration: bool = True,
+    video_episodes: int = DEFAULT_VIDEO_EPISODES,
 ) -> SegReport:
     """Run the pipeline on `dataset`'s store, score its segmentations, write CSV and plot."""
     from pipeline.engine.config import build_config
@@ -319,10 +470,25 @@ def eval_seg(
     )
     t1 = time.perf_counter()
     rows, scores, missing = score_store(
-        store, frames, background_ids=background_ids, params=config.params, calibration=calibration
+        store,
+        frames,
+        background_ids=background_ids,
+        merge_ids=merge_ids,
+        params=config.params,
+        calibration=calibration,
     )
+    episodes, video = score_video(store, video_episodes, background_ids=background_ids, merge_ids=merge_ids)
     report = SegReport(
-        dataset, store, rows, scores, missing, t1 - t0, time.perf_counter() - t1, dataset_gt_names(config)
+        dataset,
+        store,
+        rows,
+        scores,
+        missing,
+        t1 - t0,
+        time.perf_counter() - t1,
+        dataset_gt_names(config),
+        video,
+        episodes,
     )
     csv_path, png_path = write_outputs(report, out_dir or EVAL_DIR / dataset)
     echo(report.table())

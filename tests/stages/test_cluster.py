@@ -74,7 +74,7 @@ def test_position_term_separates_distant_patches():
     keep = gt.ravel() > 0
     flat = (np.full((N, N), 0.05) + 2.0 * np.eye(N)).astype(np.float16)  # rollout with no structure
     inp = _inputs([flat], [keep])
-    dense_sum = Params(affinity="sum", knn_fraction=0.0, k_min=1)
+    dense_sum = Params(affinity="sum", knn_fraction=0.0, k_min=1, split_gap=0)  # the affinity alone
     alone = compute(dataclasses.replace(dense_sum, weight=0.0), inp, {})
     assert alone["cluster/n_objects"][0] == 1
     spatial = compute(dataclasses.replace(dense_sum, weight=1.0, bandwidth=0.2), inp, {})
@@ -221,3 +221,44 @@ def test_torch_backend_gives_the_numpy_labels():
         np.testing.assert_array_equal(ours["cluster/n_objects"], ref["cluster/n_objects"])
         np.testing.assert_allclose(ours["cluster/eigvals"], ref["cluster/eigvals"], atol=atol)
     assert ref["cluster/n_objects"][3] == 0  # nothing kept
+
+
+def _twins_scene() -> np.ndarray:
+    """Two identical objects far apart (one id: the rollout cannot tell them apart) and a third."""
+    gt = np.zeros((GH, GW), np.int64)
+    gt[2:6, 1:5] = 1
+    gt[2:6, 11:15] = 1  # the twin, six patches to the right
+    gt[10:15, 5:11] = 2
+    return gt
+
+
+def test_two_identical_objects_far_apart_get_two_segments():
+    gt = _twins_scene()
+    keep = gt.ravel() > 0
+    lab = compute(Params(), _inputs([_rollout(gt, 3)], [keep]), {})["cluster/labels"][0]
+    left, right, other = lab[2:6, 1:5], lab[2:6, 11:15], lab[10:15, 5:11]
+    for part in (left, right, other):
+        assert len(np.unique(part)) == 1 and part.flat[0] > 0
+    assert len({left.flat[0], right.flat[0], other.flat[0]}) == 3
+    # split_gap=0 is the rollout's own grouping: the twins are one segment
+    merged = compute(Params(split_gap=0), _inputs([_rollout(gt, 3)], [keep]), {})["cluster/labels"][0]
+    assert merged[3, 2] == merged[3, 12]
+
+
+def test_connected_and_barely_broken_objects_are_not_split():
+    gt = np.zeros((GH, GW), np.int64)
+    gt[2:12, 2:4] = 1  # an L: one object, connected
+    gt[10:12, 2:10] = 1
+    gt[2:6, 12:15] = 2  # cut by a one-patch occluder at row 6
+    gt[7:11, 12:15] = 2
+    keep = gt.ravel() > 0
+    lab = compute(Params(), _inputs([_rollout(gt, 4)], [keep]), {})["cluster/labels"][0]
+    assert adjusted_rand_score(gt[gt > 0], lab[gt > 0]) == 1.0
+    assert (
+        compute(Params(split_gap=1), _inputs([_rollout(gt, 4)], [keep]), {})["cluster/labels"][0].max() == 3
+    )
+
+
+def test_split_gap_must_not_be_negative():
+    with pytest.raises(ConfigError, match="split_gap"):
+        Params(split_gap=-1)

@@ -13,20 +13,22 @@ from pipeline.cli import main
 from pipeline.engine.errors import ConfigError
 from pipeline.eval.metrics import frame_scores
 from pipeline.eval.seg import (
+    BOUNDED,
     CRF_BASELINES,
     METHODS,
-    METRICS,
+    TRACKED,
     eval_frames,
     eval_seg,
     map_background,
     reference_frames,
     score_store,
+    video_episodes,
 )
 
 pytestmark = pytest.mark.integration
 
 SETS = ["ingest.size=112", "run.chunk_frames=4", "background.n_reference=2"]
-ROWS = [m for m, _ in METHODS] + [m for m, _ in CRF_BASELINES]
+ROWS = [METHODS[0][0], TRACKED[0]] + [m for m, _ in METHODS[1:]] + [m for m, _ in CRF_BASELINES]
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +70,19 @@ def test_background_ids_map_to_zero():
     assert map_background(gt, []) is gt
 
 
+def test_merge_ids_score_a_group_as_its_first_id():
+    gt = np.array([[0, 1, 3], [4, 3, 2]], np.uint8)
+    np.testing.assert_array_equal(map_background(gt, [], [(4, 3)]), [[0, 1, 4], [4, 4, 2]])
+    np.testing.assert_array_equal(map_background(gt, [1], [(2, 3, 4)]), [[0, 0, 2], [2, 2, 2]])
+
+
+def test_video_episodes_evenly_spaced_and_long_enough():
+    starts, stops = np.array([0, 5, 6, 10, 20]), np.array([5, 6, 10, 20, 30])
+    np.testing.assert_array_equal(video_episodes(starts, stops, 2), [0, 4])  # episode 1 has one frame
+    np.testing.assert_array_equal(video_episodes(starts, stops, 9), [0, 2, 3, 4])
+    assert video_episodes(starts[1:2], stops[1:2], 3).size == 0
+
+
 def test_scores_match_metrics_on_the_store(seg_run):
     report, tmp, _, _ = seg_run
     refs = reference_frames(tmp / "s.zarr")
@@ -78,12 +93,15 @@ def test_scores_match_metrics_on_the_store(seg_run):
     assert "SOFT oracle k + CRF" in calibration and "GT patches (patch)" in calibration
     g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
     gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
-    for s in report.scores[: len(METHODS)]:
+    for s in report.scores[: len(METHODS) + 1]:
+        if s.method == TRACKED[0]:
+            continue
         pred = g[s.array].get_orthogonal_selection((report.frames,))
         expect = np.nanmean([frame_scores(a, b)["fg_ari"] for a, b in zip(gt, pred)])
         assert s.mean["fg_ari"] == pytest.approx(expect)
     for s in report.scores:
-        assert all(-1 <= s.mean[m] <= 1 for m in METRICS), s.method
+        assert all(-1 <= s.mean[m] <= 1 for m in BOUNDED), s.method
+        assert np.isnan(s.mean["fragmentation"]) or s.mean["fragmentation"] >= 1, s.method
     soft = report.scores[0]
     assert soft.mean["fg_msc"] > 0  # the CRF masks cover some shape
 

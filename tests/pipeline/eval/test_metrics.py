@@ -3,7 +3,18 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.eval.metrics import ari, covering, frame_scores, mean_scores, msc, object_ious, upsample_labels
+from pipeline.eval.metrics import (
+    ari,
+    covering,
+    fragmentation,
+    frame_scores,
+    mean_scores,
+    msc,
+    object_ious,
+    temporal_consistency,
+    upsample_labels,
+    video_fg_ari,
+)
 
 
 def _random_map(seed: int = 0, k: int = 4) -> np.ndarray:
@@ -102,3 +113,37 @@ def test_object_ious_are_the_fg_msc_terms_by_hand():
     ious = object_ious(gt, pred)
     assert ious == pytest.approx({1: 3 / 5, 2: 1 / 2})
     assert np.mean(list(ious.values())) == pytest.approx(covering(gt, pred, foreground=True))
+
+
+def test_fragmentation_by_hand():
+    gt = np.array([[0, 1, 1, 1, 2, 2, 0, 0]])
+    # object 1 owns predicted 1 and 2 (3 is mostly background); object 2 owns predicted 4
+    pred = np.array([[0, 1, 1, 2, 4, 4, 3, 3]])
+    assert fragmentation(gt, pred) == pytest.approx((2 + 1) / 2)
+    # one segment per object: 1; a segment spilling over both goes to the larger, the other owns none
+    assert fragmentation(gt, np.array([[0, 5, 5, 5, 7, 7, 0, 0]])) == 1.0
+    assert fragmentation(gt, np.array([[0, 5, 5, 5, 5, 5, 0, 0]])) == 1.0
+    assert math.isnan(fragmentation(gt, np.zeros_like(gt)))  # predicted background only
+
+
+def test_temporal_consistency_by_hand():
+    gt = np.array([[[1, 1, 2, 2]], [[1, 1, 2, 2]], [[1, 1, 0, 0]]])
+    # frame 0 -> 1: object 1 keeps id 3, object 2 swaps from 4 to 3; frame 1 -> 2: object 1 keeps 3
+    pred = np.array([[[3, 3, 4, 4]], [[3, 3, 3, 3]], [[3, 3, 0, 0]]])
+    assert temporal_consistency(gt, pred) == (2, 3)
+    # an object lost to background (dominant label 0) does not keep its id
+    lost = np.array([[[3, 3, 4, 4]], [[0, 0, 4, 4]], [[0, 0, 0, 0]]])
+    assert temporal_consistency(gt, lost) == (1, 3)
+
+
+def test_video_fg_ari_needs_ids_that_hold_across_frames():
+    gt = np.array([[[0, 1, 1, 2, 2]], [[0, 1, 1, 2, 2]]])
+    same = np.array([[[0, 5, 5, 6, 6]], [[9, 5, 5, 6, 6]]])
+    swapped = np.array([[[0, 5, 5, 6, 6]], [[0, 6, 6, 5, 5]]])
+    assert video_fg_ari(gt, same) == pytest.approx(1.0)
+    # per frame both are perfect; over the episode the swap mixes the objects: ARI of
+    # gt [1,1,2,2,1,1,2,2] vs pred [5,5,6,6,6,6,5,5]: every cell holds 2, so pairs together in
+    # both: 4 x C(2,2) = 4; gt pairs 2 x C(4,2) = 12, pred pairs 12, all pairs C(8,2) = 28;
+    # ARI = (4 - 12*12/28) / (12 - 12*12/28) = -1/6
+    assert all(ari(g, s, foreground=True) == pytest.approx(1.0) for g, s in zip(gt, swapped))
+    assert video_fg_ari(gt, swapped) == pytest.approx(-1 / 6)

@@ -1,0 +1,281 @@
+"""`track`: one id per physical object across an episode, and fragments that move together merged.
+
+Every other stage sees one frame at a time, so a segment's label is only its rank by
+area in that frame: the same cup is 2 in one frame and 3 in the next, and an arm
+that the rollout cut in two stays two. A manipulation video says more than its
+frames do. This stage links the segments of consecutive frames into tracks, as
+video object segmentation links masks (DINO's label propagation matches features
+between nearby frames; here whole segments are matched, since their slots are
+already pooled):
+
+- **Linking.** Within an episode, frame by frame, each segment is matched to the
+  tracks seen in the last `window` frames by a Hungarian assignment on
+  ``cos(slot, track slot) + overlap``: the slot is describe's mean feature, the
+  track's slot a running mean of its segments', and `overlap` the IoU of
+  the segment's patches with the track's last patches. A pair links only when the
+  cosine reaches `min_similarity`; otherwise the segment starts a new track.
+- **Co-motion.** Two tracks are one object when, over the frames they share (at
+  least `merge_min_frames`), their patches touch in every frame, both move (their
+  centroid paths are at least `merge_min_motion` of the image), and they move
+  alike: the summed difference of their centroid steps is at most `merge_motion`
+  of their mean path length. A wrist and a gripper, or two links of a rigid arm
+  moving as one, merge; a hand passing an object that stays put does not, and
+  nothing that never moves merges with its neighbour.
+
+Track ids are 1..T per episode in order of first appearance; 0 is background or
+a segment without a slot (beyond describe's K). The linking runs in `fit` over
+every frame of the dataset (describe's slots, K x D floats a frame, and the patch
+labels), because a track spans chunks; `compute` only looks its frames up.
+``--set track.enabled=false`` leaves the per-frame pipeline of the paper.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.ndimage
+import scipy.sparse.csgraph
+from scipy.optimize import linear_sum_assignment
+
+from pipeline.engine.errors import ConfigError
+from pipeline.engine.stage import Arrays, FitContext, Stage, param
+from stages.describe import slot_label_ids
+
+EIGHT = np.ones((3, 3), dtype=bool)
+
+
+@dataclass(frozen=True)
+class Params:
+    enabled: bool = param(True, help="link segments into tracks over each episode (off: per-frame labels)")
+    window: int = param(4, help="frames a track may go unseen and still be found again")
+    min_similarity: float = param(0.6, help="least slot cosine for a segment to join a track")
+    merge: bool = param(True, help="merge tracks that touch and move together (co-motion)")
+    merge_min_frames: int = param(3, help="frames two tracks must share before co-motion can merge them")
+    merge_motion: float = param(
+        0.5, help="most summed centroid-step difference, as a fraction of the mean path, to merge"
+    )
+    merge_min_motion: float = param(0.05, help="least centroid path (fraction of the image) of each track")
+
+    def __post_init__(self) -> None:
+        if self.window < 1:
+            raise ConfigError(f"track.window must be >= 1, got {self.window}")
+        if not -1 <= self.min_similarity <= 1:
+            raise ConfigError(f"track.min_similarity must be in [-1, 1], got {self.min_similarity}")
+        if self.merge_min_frames < 2:
+            raise ConfigError(f"track.merge_min_frames must be >= 2, got {self.merge_min_frames}")
+        if self.merge_motion < 0 or self.merge_min_motion < 0:
+            raise ConfigError("track.merge_motion and track.merge_min_motion must be >= 0")
+
+
+# --- linking ----------------------------------------------------------------------------------
+
+
+@dataclass
+class Track:
+    slot: np.ndarray  # running mean of unit slots
+    patches: np.ndarray  # (gh, gw) bool, last seen
+    last: int  # frame (within the episode) last seen
+    n: int = 1
+    frames: dict[int, int] = field(default_factory=dict)  # frame -> label id in that frame
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-9)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> float:
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 0.0
+
+
+def link_episode(
+    slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params
+) -> tuple[list[Track], list[np.ndarray]]:
+    """Tracks of one episode: slots (T, K, D), valid (T, K), patch labels (T, gh, gw).
+
+    Returns the tracks and, per frame, the label id of each of its slots (describe's order).
+    """
+    tracks: list[Track] = []
+    slot_ids = []
+    for t in range(labels.shape[0]):
+        ids = slot_label_ids(labels[t], slots.shape[1])[: int(valid[t].sum())]
+        slot_ids.append(ids)
+        if ids.size == 0:
+            continue
+        x = _unit(slots[t, : ids.size])
+        masks = [labels[t] == j for j in ids]
+        live = [i for i, tr in enumerate(tracks) if t - tr.last <= p.window]
+        taken: set[int] = set()
+        if live:
+            sim = x @ np.stack([_unit(tracks[i].slot) for i in live]).T
+            over = np.array([[_iou(m, tracks[i].patches) for i in live] for m in masks])
+            rows, cols = linear_sum_assignment(-(sim + over))
+            for r, c in zip(rows, cols):
+                if sim[r, c] >= p.min_similarity:
+                    tr = tracks[live[c]]
+                    tr.slot = tr.slot + (x[r] - tr.slot) / (tr.n + 1)
+                    tr.n += 1
+                    tr.patches, tr.last = masks[r], t
+                    tr.frames[t] = int(ids[r])
+                    taken.add(r)
+        for r in range(ids.size):
+            if r not in taken:
+                tracks.append(Track(x[r].copy(), masks[r], t, frames={t: int(ids[r])}))
+    return tracks, slot_ids
+
+
+def _centroid(mask: np.ndarray) -> np.ndarray:
+    rows, cols = np.nonzero(mask)
+    return np.array([rows.mean() / mask.shape[0], cols.mean() / mask.shape[1]])
+
+
+def co_moving(a: Track, b: Track, labels: np.ndarray, p: Params) -> bool:
+    """Whether tracks a and b touch in every frame they share and move alike (module doc)."""
+    shared = sorted(set(a.frames) & set(b.frames))
+    if len(shared) < p.merge_min_frames:
+        return False
+    ca, cb = [], []
+    for t in shared:
+        ma, mb = labels[t] == a.frames[t], labels[t] == b.frames[t]
+        if not (scipy.ndimage.binary_dilation(ma, structure=EIGHT) & mb).any():
+            return False  # they separate in this frame: two objects
+        ca.append(_centroid(ma))
+        cb.append(_centroid(mb))
+    da, db = np.diff(np.array(ca), axis=0), np.diff(np.array(cb), axis=0)
+    path_a, path_b = np.linalg.norm(da, axis=1).sum(), np.linalg.norm(db, axis=1).sum()
+    if min(path_a, path_b) < p.merge_min_motion:
+        return False
+    return float(np.linalg.norm(da - db, axis=1).sum()) <= p.merge_motion * 0.5 * (path_a + path_b)
+
+
+def merge_groups(tracks: list[Track], labels: np.ndarray, p: Params) -> np.ndarray:
+    """(len(tracks),) group of each track after co-motion merging: connected components of co-moving pairs."""
+    n = len(tracks)
+    joined = np.eye(n, dtype=bool)
+    if p.merge:
+        for i in range(n):
+            for j in range(i + 1, n):
+                joined[i, j] = co_moving(tracks[i], tracks[j], labels, p)
+    _, group = scipy.sparse.csgraph.connected_components(joined, directed=False)
+    return group
+
+
+def episode_track_ids(slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
+    """(T, K) int16 track id (1.. in order of first appearance, 0 = no slot) of each slot of an episode."""
+    tracks, slot_ids = link_episode(slots, valid, labels, p)
+    groups = merge_groups(tracks, labels, p)
+    first = {}
+    for g in groups:  # tracks are in order of first appearance, so their roots are too
+        first.setdefault(int(g), len(first) + 1)
+    out = np.zeros(valid.shape, dtype=np.int16)
+    for i, tr in enumerate(tracks):
+        for t, lab in tr.frames.items():
+            s = int(np.flatnonzero(slot_ids[t] == lab)[0])
+            out[t, s] = first[int(groups[i])]
+    return out
+
+
+# --- stage ------------------------------------------------------------------------------------
+
+
+def select_fit_frames(p: Params, ctx: FitContext) -> np.ndarray:
+    """Every frame: a track spans the whole episode, across chunks."""
+    return np.arange(ctx.n_frames, dtype=np.int64)
+
+
+def frame_keys(episodes: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """One sortable int64 key per (episode, frame index): how compute finds its rows in the fit table."""
+    return np.asarray(episodes, dtype=np.int64) * (1 << 32) + np.asarray(frames, dtype=np.int64)
+
+
+def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
+    episodes = np.asarray(inputs["frames/episode_index"])
+    frames = np.asarray(inputs["frames/frame_index"])
+    valid = np.asarray(inputs["describe/valid"], dtype=bool)
+    slots = np.asarray(inputs["describe/slots"])
+    labels = np.asarray(inputs["cluster/labels"])
+    ids = np.zeros(valid.shape, dtype=np.int16)
+    for e in np.unique(episodes):
+        rows = np.flatnonzero(episodes == e)
+        rows = rows[np.argsort(frames[rows], kind="stable")]
+        ids[rows] = episode_track_ids(slots[rows], valid[rows], labels[rows], p)
+    return {"keys": frame_keys(episodes, frames), "ids": ids}
+
+
+def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
+    labels = np.asarray(inputs["cluster/labels"])
+    keys = np.asarray(state["keys"])
+    order = np.argsort(keys, kind="stable")
+    want = frame_keys(inputs["frames/episode_index"], inputs["frames/frame_index"])
+    at = np.searchsorted(keys, want, sorter=order)
+    found = (at < keys.size) & (keys[order[np.minimum(at, keys.size - 1)]] == want)
+    if not found.all():
+        i = int(np.flatnonzero(~found)[0])
+        raise ValueError(
+            f"track: episode {int(inputs['frames/episode_index'][i])} frame "
+            f"{int(inputs['frames/frame_index'][i])} is not in the fit; rerun the stage"
+        )
+    ids = np.asarray(state["ids"])[order[at]]
+    out = np.zeros(labels.shape, dtype=np.int16)
+    for i in range(labels.shape[0]):
+        sids = slot_label_ids(labels[i], ids.shape[1])
+        for s, j in enumerate(sids):
+            out[i][labels[i] == j] = ids[i, s]
+    return {"track/ids": ids, "track/labels": out}
+
+
+def tracked_masks(masks: np.ndarray, cluster_labels: np.ndarray, track_labels: np.ndarray) -> np.ndarray:
+    """Pixel masks (F, H, W) with each cluster label replaced by its track id (int16).
+
+    refine's CRF keeps cluster ids; track/labels says, patch by patch, which track each
+    cluster joined, so the pair gives the per-frame map from one to the other.
+    """
+    out = np.zeros(masks.shape, dtype=np.int16)
+    for i in range(masks.shape[0]):
+        c = np.asarray(cluster_labels[i], dtype=np.int64).reshape(-1)
+        t = np.asarray(track_labels[i], dtype=np.int64).reshape(-1)
+        lut = np.zeros(max(int(c.max(initial=0)), int(masks[i].max(initial=0))) + 1, dtype=np.int16)
+        lut[c] = t
+        out[i] = lut[np.asarray(masks[i], dtype=np.int64)]
+    return out
+
+
+def describe_enabled(config: object) -> bool:
+    """Tracks link describe's slots: no slots, no tracks."""
+    return getattr(config.params("describe"), "enabled", True)  # type: ignore[attr-defined]
+
+
+def summary(arrays: Arrays) -> str:
+    ids = np.asarray(arrays["track/fit/ids"])
+    keys = np.asarray(arrays["track/fit/keys"])
+    episodes = keys >> 32
+    per_episode = [int(ids[episodes == e].max(initial=0)) for e in np.unique(episodes)]
+    return (
+        f"{sum(per_episode)} tracks over {len(per_episode)} episodes "
+        f"(median {np.median(per_episode) if per_episode else 0:.0f} per episode)"
+    )
+
+
+STAGE = Stage(
+    name="track",
+    params=Params,
+    reads=("cluster/labels", "frames/episode_index", "frames/frame_index"),
+    writes=("track/ids", "track/labels"),
+    compute=compute,
+    fit=fit,
+    fit_reads=(
+        "describe/slots",
+        "describe/valid",
+        "cluster/labels",
+        "frames/episode_index",
+        "frames/frame_index",
+    ),
+    select_fit_frames=select_fit_frames,
+    enabled=describe_enabled,
+    summary=summary,
+    summary_reads=("track/fit/ids", "track/fit/keys"),
+    helpers=("stages.describe",),
+    doc="Segments linked across each episode's frames (slot cosine + overlap), co-moving fragments merged.",
+)
