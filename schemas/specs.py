@@ -78,6 +78,7 @@ _ALL = [
         "background",
         ("background/score", "float32", ("F", "N"), "backgroundness of each patch"),
         ("background/keep", "bool", ("F", "N"), "patches kept as foreground"),
+        ("background/scene", "int16", ("F",), "the reference scene each frame was scored against"),
     ),
     *_specs(
         "cluster",

@@ -25,6 +25,16 @@ uses the per-patch labels as they are). DINOv2's high-norm artifact tokens (atte
 attention regardless of content, so they are excluded from the saliency scaling and
 from both reference sets, and are never kept in a frame.
 
+**Scenes.** A dataset may mix scenes (several tasks, lab set-ups, a moved camera), and a
+background learnt from all of them at once matches furniture of one scene to objects
+of another. The reference frames are therefore grouped by scene first: each frame's
+global descriptor is the mean of its unit keys, the descriptors are clustered
+(Ward linkage) into 2..`max_scenes` groups, and the grouping with the best mean
+silhouette is taken when that silhouette reaches `scene_silhouette` (0.5, Kaufman and
+Rousseeuw's "reasonable structure"), else the dataset is one scene. Each scene gets
+its own fg/bg keys and its own held-out Otsu threshold, and every frame is scored
+against the scene whose mean descriptor is nearest (`background/scene`).
+
 Backbones without CLS attention (SOFT*, e.g. ConvNeXt) skip this stage, as the paper does.
 The paper also skips it for supervised ViTs (DeiT); those have CLS attention, so here
 that is the user's choice: ``--set background.enabled=false``.
@@ -63,6 +73,10 @@ class Params:
         "otsu", help="otsu: threshold from the reference frames' held-out scores; fixed: `threshold`"
     )
     threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
+    max_scenes: int = param(4, help="most scenes the reference frames are grouped into; 1 = one scene")
+    scene_silhouette: float = param(
+        0.5, help="least mean silhouette for the reference frames to count as several scenes"
+    )
     device: str = device_param("where the key similarities run")
 
     def __post_init__(self) -> None:
@@ -82,6 +96,10 @@ class Params:
             )
         if self.max_keys < 1 or self.top_k < 1:
             raise ConfigError("background.max_keys and background.top_k must be >= 1")
+        if self.max_scenes < 1:
+            raise ConfigError(f"background.max_scenes must be >= 1, got {self.max_scenes}")
+        if not -1 <= self.scene_silhouette <= 1:
+            raise ConfigError(f"background.scene_silhouette must be in [-1, 1], got {self.scene_silhouette}")
 
 
 # --- reference frames -------------------------------------------------------------------------
@@ -214,10 +232,48 @@ def held_out_scores(keys: np.ndarray, frame: np.ndarray, fg: np.ndarray, top_k: 
     return out
 
 
-def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
-    keys = inputs["attend/keys"]
-    cls_attn = inputs["attend/cls_attn"]
-    artifact = np.asarray(inputs["attend/artifact"], dtype=bool)
+MIN_SCENE_FRAMES = 2  # a scene's held-out threshold needs another frame to score against
+
+
+def frame_descriptors(keys: np.ndarray, artifact: np.ndarray | None = None) -> np.ndarray:
+    """(F, Dk) unit mean of each frame's unit keys (artifact tokens left out): what a scene looks like."""
+    unit = _unit(keys)
+    if artifact is not None:
+        unit = np.where(np.asarray(artifact, dtype=bool)[..., None], 0.0, unit)
+        count = np.maximum((~np.asarray(artifact, dtype=bool)).sum(-1, keepdims=True), 1)
+    else:
+        count = np.full((*unit.shape[:-2], 1), unit.shape[-2])
+    return _unit(unit.sum(-2) / count)
+
+
+def group_scenes(descriptors: np.ndarray, max_scenes: int, min_silhouette: float) -> np.ndarray:
+    """(F,) scene index of each reference frame: Ward clusters of the descriptors with the best mean
+    silhouette over 2..max_scenes, when it reaches `min_silhouette`; else one scene (all 0)."""
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from sklearn.metrics import silhouette_score
+
+    n = descriptors.shape[0]
+    one = np.zeros(n, dtype=np.int64)
+    top = min(max_scenes, n // MIN_SCENE_FRAMES)
+    if top < 2:
+        return one
+    tree = linkage(np.asarray(descriptors, dtype=np.float64), method="ward")
+    best, best_score = one, min_silhouette
+    for k in range(2, top + 1):
+        labels = fcluster(tree, t=k, criterion="maxclust") - 1
+        sizes = np.bincount(labels)
+        if labels.max() < 1 or sizes.min() < MIN_SCENE_FRAMES:
+            continue
+        score = silhouette_score(descriptors, labels, metric="cosine")
+        if score >= best_score:
+            best, best_score = labels, score
+    return best
+
+
+def fit_scene(
+    p: Params, keys: np.ndarray, cls_attn: np.ndarray, artifact: np.ndarray
+) -> dict[str, np.ndarray]:
+    """fg/bg reference keys and the threshold of one scene's reference frames."""
     pooled, salient, frame = [], [], []
     for i in range(keys.shape[0]):
         ok = ~artifact[i]
@@ -248,6 +304,28 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     return state
 
 
+def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
+    """Per scene (module doc) its reference keys and threshold, concatenated with a scene index."""
+    keys = np.asarray(inputs["attend/keys"])
+    cls_attn = np.asarray(inputs["attend/cls_attn"])
+    artifact = np.asarray(inputs["attend/artifact"], dtype=bool)
+    desc = frame_descriptors(keys, artifact)
+    scene = group_scenes(desc, p.max_scenes, p.scene_silhouette)
+    parts = [
+        fit_scene(p, keys[scene == s], cls_attn[scene == s], artifact[scene == s]) for s in np.unique(scene)
+    ]
+    out = {
+        name: np.concatenate([part[name] for part in parts]) for name in ("fg_keys", "bg_keys", "threshold")
+    }
+    for name in ("fg_keys", "bg_keys"):
+        out[f"{name[:2]}_scene"] = np.concatenate(
+            [np.full(part[name].shape[0], s, np.int16) for s, part in enumerate(parts)]
+        )
+    out["scene_centroids"] = _unit(np.stack([desc[scene == s].mean(0) for s in np.unique(scene)]))
+    out["reference_scene"] = scene.astype(np.int16)
+    return out
+
+
 # --- compute ----------------------------------------------------------------------------------
 
 
@@ -269,8 +347,17 @@ def backgroundness(
     return (scores[0] - scores[1]).cpu().numpy().astype(np.float32)
 
 
+def scene_of(keys: np.ndarray, artifact: np.ndarray | None, state: Arrays) -> np.ndarray:
+    """(F,) the fitted scene nearest each frame's descriptor (all 0 for a one-scene fit)."""
+    centroids = state.get("scene_centroids")
+    if centroids is None or np.asarray(centroids).shape[0] < 2:
+        return np.zeros(keys.shape[0], dtype=np.int64)
+    desc = frame_descriptors(keys, artifact)
+    return np.argmax(desc @ _unit(np.asarray(centroids)).T, axis=1)
+
+
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
-    keys = inputs["attend/keys"]
+    keys = np.asarray(inputs["attend/keys"])
     artifact = inputs.get("attend/artifact")
     fg_keys = _unit(state["fg_keys"])
     bg_keys = _unit(state["bg_keys"])
@@ -279,23 +366,42 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             f"background: reference keys are {fg_keys.shape[1]} wide but attend/keys are {keys.shape[-1]}; "
             "the fit state is from another backbone, rerun the stage"
         )
-    with torch.inference_mode():
-        score = backgroundness(np.asarray(keys), fg_keys, bg_keys, p.top_k, p.device)
-    keep = score <= float(np.asarray(state["threshold"]).reshape(-1)[0])  # fit chose it (rule or fixed)
+    thresholds = np.asarray(state["threshold"], dtype=np.float32).reshape(-1)  # fit chose them
+    fg_scene = np.asarray(state.get("fg_scene", np.zeros(fg_keys.shape[0], np.int16)))
+    bg_scene = np.asarray(state.get("bg_scene", np.zeros(bg_keys.shape[0], np.int16)))
+    scene = scene_of(keys, artifact, state)
+    score = np.zeros(keys.shape[:2], dtype=np.float32)
+    keep = np.zeros(keys.shape[:2], dtype=bool)
+    for s in np.unique(scene):
+        rows = np.flatnonzero(scene == s)
+        with torch.inference_mode():
+            score[rows] = backgroundness(
+                keys[rows], fg_keys[fg_scene == s], bg_keys[bg_scene == s], p.top_k, p.device
+            )
+        keep[rows] = score[rows] <= thresholds[s]
     if artifact is not None:
         keep &= ~np.asarray(artifact, dtype=bool)
-    return {"background/score": score, "background/keep": keep}
+    return {"background/score": score, "background/keep": keep, "background/scene": scene.astype(np.int16)}
 
 
 def summary(arrays: Arrays) -> str:
-    """What the run summary says: the threshold the fit chose and how much it kept."""
+    """What the run summary says: the scenes found, each one's threshold and how much it kept."""
     keep = np.asarray(arrays["background/keep"], dtype=bool)
-    t = float(np.asarray(arrays["background/fit/threshold"]).reshape(-1)[0])
+    thresholds = np.asarray(arrays["background/fit/threshold"]).reshape(-1)
+    scene = np.asarray(arrays.get("background/scene", np.zeros(keep.shape[0], np.int16))).reshape(-1)
     per_frame = keep.mean(axis=1) if keep.size else np.zeros(1)
-    return (
-        f"threshold {t:+.3f}, kept {keep.mean():.1%} of patches "
+    line = (
+        f"threshold {thresholds[0]:+.3f}, kept {keep.mean():.1%} of patches "
         f"(per frame {np.percentile(per_frame, 5):.0%}-{np.percentile(per_frame, 95):.0%}, 5th-95th percentile)"
     )
+    if thresholds.size < 2:
+        return line
+    parts = [
+        f"scene {s}: {int((scene == s).sum())} frames, threshold {thresholds[s]:+.3f}, "
+        f"kept {keep[scene == s].mean() if (scene == s).any() else 0:.1%}"
+        for s in range(thresholds.size)
+    ]
+    return f"{thresholds.size} scenes, kept {keep.mean():.1%} of patches; " + "; ".join(parts)
 
 
 # --- enabled ----------------------------------------------------------------------------------
@@ -316,7 +422,7 @@ STAGE = Stage(
     params=Params,
     reads=("attend/keys",),
     optional_reads=("attend/artifact",),
-    writes=("background/score", "background/keep"),
+    writes=("background/score", "background/keep", "background/scene"),
     helpers=("pipeline.models.backbones", "pipeline.models.embedded", "pipeline.models.devices"),
     compute=compute,
     version="2",
@@ -325,6 +431,6 @@ STAGE = Stage(
     select_fit_frames=select_fit_frames,
     enabled=enabled,
     summary=summary,
-    summary_reads=("background/keep", "background/fit/threshold"),
+    summary_reads=("background/keep", "background/fit/threshold", "background/scene"),
     doc="Backgroundness of each patch vs CLS-saliency fg/bg keys of m reference frames.",
 )

@@ -3,15 +3,17 @@ object discovery away from the scenes its defaults were tuned on.
 
 Each episode i runs the task's scripted expert (``metaworld.policies.Sawyer<Task>V3Policy``)
 from Meta-World's own random reset (seeded by ``(seed, i)``) and keeps the episode when
-it succeeds, as mw_hammer does. Options: ``task`` (e.g. ``pick-place-v3``), the camera's
+it succeeds, as mw_hammer does. Options: ``task`` (e.g. ``pick-place-v3``; several,
+comma-separated, make one dataset that mixes scenes, episode i of task i mod n), the camera's
 ``azimuth`` and ``elevation`` in degrees and ``distance`` in metres (looking at the
 table centre), ``episodes``, ``seed``.
 
 GT ids follow the built-in convention (furniture is background): 0 background (floor,
 sky, table top and its retaining walls), 1 gripper (the ``right_hand`` subtree), 2 robot
 arm (the rest of the ``base`` tree), then one id per other top-level body of the task
-(its objects: a puck, a drawer, a button box, ...) in model order. The mocap body has
-no geometry. ``gt_names`` in the GT store name each id.
+(its objects: a puck, a drawer, a button box, ...) in model order, numbered on across the
+tasks of a mixed dataset so that an id names one object. The mocap body has no geometry.
+``gt_names`` in the GT store name each id.
 """
 
 from __future__ import annotations
@@ -51,10 +53,10 @@ def policy_for(task: str) -> Any:
     return getattr(policies, name)()
 
 
-def gt_assignment(model: mujoco.MjModel) -> tuple[dict[str, int], dict[int, str]]:
-    """Body name -> GT id and GT id -> name, by the convention in the module doc."""
+def gt_assignment(model: mujoco.MjModel, next_id: int = 3) -> tuple[dict[str, int], dict[int, str]]:
+    """Body name -> GT id and GT id -> name, by the convention in the module doc; the task's
+    objects are numbered from `next_id`."""
     assign, names = {"right_hand": 1, "base": 2}, {1: "gripper", 2: "robot_arm"}
-    next_id = 3
     for b in range(1, model.nbody):
         if model.body_parentid[b] != 0:
             continue
@@ -66,14 +68,22 @@ def gt_assignment(model: mujoco.MjModel) -> tuple[dict[str, int], dict[int, str]
     return assign, names
 
 
+def task_list(task: str) -> list[str]:
+    """The tasks of a `task` option: one name or several, comma-separated."""
+    tasks = [t.strip() for t in str(task).split(",") if t.strip()]
+    if not tasks:
+        raise BuiltinError(f"{NAME}: task is empty; name a Meta-World v3 task, e.g. {DEFAULTS['task']}")
+    return tasks
+
+
 class Simulator:
-    def __init__(self, task: str, camera: FreeCamera) -> None:
+    def __init__(self, task: str, camera: FreeCamera, first_id: int = 3) -> None:
         import metaworld
 
         bench = metaworld.MT1(task, seed=0)
         self.env = bench.train_classes[task]()
         self.env.set_task(bench.train_tasks[0])
-        assign, self.gt_names = gt_assignment(self.env.model)
+        assign, self.gt_names = gt_assignment(self.env.model, first_id)
         self.renderer = MaskedRenderer(
             self.env.model, mw_hammer.HEIGHT, mw_hammer.WIDTH, geom_gt_ids(self.env.model, assign)
         )
@@ -131,9 +141,15 @@ def generate(
         "episodes": int(episodes),
         "seed": int(seed),
     }
-    policy_for(str(task))  # an unknown task fails before any rendering
-    sim = Simulator(str(task), camera)
+    tasks = task_list(str(task))
+    for t in tasks:
+        policy_for(t)  # an unknown task fails before any rendering
+    sims: list[Simulator] = []
     try:
+        for t in tasks:
+            first = max((i for s in sims for i in s.gt_names), default=2) + 1
+            sims.append(Simulator(t, camera, first))
+        gt_names = {i: n for s in sims for i, n in s.gt_names.items()}
         spec = writer.Spec(
             generator=NAME,
             repo_id=f"soft/{NAME}",
@@ -142,18 +158,19 @@ def generate(
             width=mw_hammer.WIDTH,
             action_names=mw_hammer.ACTION_NAMES,
             state_names=mw_hammer.STATE_NAMES,
-            gt_names=sim.gt_names,
+            gt_names=gt_names,
             options=options,
             robot_type="sawyer",
         )
         return writer.build(
             root,
             spec,
-            lambda i: rollout(sim, str(task), int(seed), i),
+            lambda i: rollout(sims[i % len(sims)], tasks[i % len(sims)], int(seed), i),
             int(episodes),
             max_attempts=2 * int(episodes) + 10,
             progress=progress,
             force=force,
         )
     finally:
-        sim.close()
+        for sim in sims:
+            sim.close()

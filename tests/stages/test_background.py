@@ -17,6 +17,7 @@ from stages.background import (
     fit,
     saliency_foreground,
     select_fit_frames,
+    summary,
 )
 
 GH = GW = 8
@@ -35,7 +36,14 @@ BG_LAYOUT[:2] = 0
 BG_LAYOUT[6:, :2] = 2
 
 
-def _frames(n: int, seed: int, n_artifacts: int = 2) -> tuple[dict, np.ndarray]:
+# a second scene: its own wall, table and base, and objects of its own
+PROTOS = np.concatenate([PROTOS, _unit(np.random.default_rng(101).normal(size=(5, DK)))])
+SCENE_B = {"bg": (6, 7, 8), "objects": (9, 10)}
+
+
+def _frames(
+    n: int, seed: int, n_artifacts: int = 2, bg=(0, 1, 2), object_protos=(3, 4)
+) -> tuple[dict, np.ndarray]:
     """Reference-like frames: fixed background layout, two objects at random places.
 
     CLS attention is high but uneven on objects (so the mass rule misses part of them) and
@@ -47,12 +55,12 @@ def _frames(n: int, seed: int, n_artifacts: int = 2) -> tuple[dict, np.ndarray]:
     artifact = np.zeros((n, N), bool)
     objects = np.zeros((n, N), bool)
     for i in range(n):
-        ids = BG_LAYOUT.copy()
-        for proto, (h, w) in ((3, (2, 2)), (4, (2, 3))):
+        ids = np.asarray(bg)[BG_LAYOUT]
+        for proto, (h, w) in zip(object_protos, ((2, 2), (2, 3))):
             r, c = rng.integers(2, GH - h), rng.integers(2, GW - w)
             ids[r : r + h, c : c + w] = proto
         ids = ids.ravel()
-        obj = ids >= 3
+        obj = np.isin(ids, object_protos)
         art = np.zeros(N, bool)
         art[rng.choice(np.flatnonzero(~obj), size=n_artifacts, replace=False)] = True
         ids = np.where(art, 5, ids)
@@ -249,3 +257,38 @@ def test_summary_reports_threshold_and_fraction_kept():
     keep[0, :] = True
     line = summary({"background/keep": keep, "background/fit/threshold": np.array([0.051], np.float32)})
     assert "threshold +0.051" in line and "kept 47.5% of patches" in line
+
+
+def _two_scenes(n: int, seed: int, b_table_like_a_object: bool = True) -> tuple[dict, np.ndarray]:
+    """Frames of scene A then scene B, whose table looks like one of A's objects."""
+    b = dict(SCENE_B, bg=(6, 3, 8)) if b_table_like_a_object else SCENE_B
+    a_in, a_obj = _frames(n, seed)
+    b_in, b_obj = _frames(n, seed + 1000, bg=b["bg"], object_protos=b["objects"])
+    return {k: np.concatenate([a_in[k], b_in[k]]) for k in a_in}, np.concatenate([a_obj, b_obj])
+
+
+def test_scene_grouping_separates_two_scenes_and_scores_each_against_its_own():
+    ref, _ = _two_scenes(12, seed=0)
+    state = fit(Params(), ref)
+    np.testing.assert_array_equal(state["reference_scene"], np.repeat([0, 1], 12))
+    assert state["threshold"].shape == (2,) and state["scene_centroids"].shape == (2, DK)
+    frames, objects = _two_scenes(4, seed=7)
+    inputs = {"attend/keys": frames["attend/keys"], "attend/artifact": frames["attend/artifact"]}
+    out = compute(Params(), inputs, state)
+    np.testing.assert_array_equal(out["background/scene"], np.repeat([0, 1], 4))
+    assert (out["background/keep"] != objects).mean() < 0.01
+    # A's object that looks like B's table: kept against A's own background, lost against one
+    # background for both scenes
+    look_alike = np.zeros_like(objects)
+    look_alike[:4] = _nearest_proto(frames["attend/keys"][:4].reshape(-1, DK)).reshape(4, N) == 3
+    one = compute(Params(max_scenes=1), inputs, fit(Params(max_scenes=1), ref))
+    assert out["background/keep"][look_alike].mean() >= 0.9
+    assert one["background/keep"][look_alike].mean() <= 0.7
+    line = summary({**out, "background/fit/threshold": state["threshold"]})
+    assert line.startswith("2 scenes") and "scene 1: 4 frames" in line
+
+
+def test_one_scene_stays_one_scene():
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    assert state["threshold"].shape == (1,) and (state["reference_scene"] == 0).all()
