@@ -61,6 +61,7 @@ from pipeline.eval.metrics import (
     upsample_labels,
     video_fg_ari,
 )
+from pipeline.eval.seg_background import SceneKeep, plot_scene_scores, scene_keep
 from schemas.specs import GROUND_TRUTH, SEGMENTATIONS
 from stages.track import tracked_masks
 
@@ -132,6 +133,7 @@ class SegReport:
     gt_names: dict[int, str] = field(default_factory=dict)
     video: list[VideoScore] = field(default_factory=list)
     video_episodes: list[int] = field(default_factory=list)
+    background: list[SceneKeep] = field(default_factory=list)
 
     def video_table(self) -> str:
         if not self.video:
@@ -182,6 +184,8 @@ class SegReport:
         video = self.video_table()
         if video:
             lines += ["", video]
+        if self.background:
+            lines += ["", *(b.line() for b in self.background)]
         lines += [f"not scored: {m}" for m in self.missing]
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.1f} s, scoring {self.seconds_scoring:.1f} s, "
@@ -320,6 +324,36 @@ def score_store(
         for method, labels in cal.calibration_rows(inputs, truth, params):
             scores.append(_score(method, "(oracle)", gt, labels, True))
     return rows, scores, missing
+
+
+def background_kept(
+    store_path: Path | str,
+    rows: np.ndarray,
+    *,
+    background_ids: Sequence[int] = (),
+    merge_ids: Sequence[Sequence[int]] = (),
+) -> list[SceneKeep]:
+    """What background removal kept of the object and furniture patches of the scored frames, per
+    scene (pipeline.eval.seg_background); empty when the store has no background stage."""
+    from pipeline.consumers.loader import FeatureStore, LoaderError
+    from pipeline.eval.seg_calibration import patch_truth
+
+    fs = FeatureStore(store_path)
+    try:
+        arrays = {n: fs.rows(n, rows) for n in ("background/keep", "background/score", "attend/grid_shape")}
+        thresholds = fs.store.read_arrays(["background/fit/threshold"])["background/fit/threshold"]
+    except (LoaderError, KeyError):
+        return []
+    try:
+        scene = fs.rows("background/scene", rows)
+    except (LoaderError, KeyError):
+        scene = np.zeros(rows.size, np.int16)
+    grid = tuple(int(v) for v in arrays["attend/grid_shape"][0])
+    gt = map_background(fs.rows(GT, rows), background_ids, merge_ids)
+    fg = patch_truth(gt, grid).fg.reshape(rows.size, -1)
+    return scene_keep(
+        fg, arrays["background/keep"], arrays["background/score"], scene, np.asarray(thresholds).reshape(-1)
+    )
 
 
 def video_episodes(episode_from: np.ndarray, episode_to: np.ndarray, n: int) -> np.ndarray:
@@ -477,6 +511,7 @@ def eval_seg(
         params=config.params,
         calibration=calibration,
     )
+    background = background_kept(store, rows, background_ids=background_ids, merge_ids=merge_ids)
     episodes, video = score_video(store, video_episodes, background_ids=background_ids, merge_ids=merge_ids)
     report = SegReport(
         dataset,
@@ -489,8 +524,14 @@ def eval_seg(
         dataset_gt_names(config),
         video,
         episodes,
+        background,
     )
-    csv_path, png_path = write_outputs(report, out_dir or EVAL_DIR / dataset)
+    out = out_dir or EVAL_DIR / dataset
+    csv_path, png_path = write_outputs(report, out)
+    if background:
+        plot_scene_scores(
+            background, f"{dataset}: background scores of the scored frames", out / "seg_background.png"
+        )
     echo(report.table())
     echo(f"wrote {csv_path} and {png_path}")
     return report
