@@ -24,6 +24,7 @@ GENERATORS: dict[str, str] = {
     "sim_pickupcup": "sim_pickupcup",
     "shapestacks_sim": "shapestacks",
     "mw_scenes": "mw_scenes",
+    "rs_scenes": "rs_scenes",
 }
 
 

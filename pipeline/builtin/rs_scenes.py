@@ -1,0 +1,400 @@
+"""robosuite tabletop tasks with a Panda arm: validation scenes for object discovery whose scenes,
+robot and assets this project did not write (robosuite 1.5, on MuJoCo).
+
+Why: the other built-ins are Meta-World's Sawyer or scenes made here; robosuite's tasks have
+another arm (Panda), other grippers, materials and cameras, and an independent ground truth
+taken from MuJoCo's own segmentation, so discovery is checked away from what it was tuned on.
+
+Tasks (option ``task``): ``Lift`` (one cube), ``Stack`` (two cubes), ``PickPlaceCan`` (a can and
+the two bins), ``NutAssemblySquare`` (the square nut and both pegs), ``Door`` (a hinged door).
+Each episode i resets the task from robosuite's own randomisation, seeded by ``(seed, i)``,
+and runs a scripted OSC_POSE controller for ``frames`` control steps (20 Hz): move above the
+task's grasp point (the cube, the can, the nut's handle, the door handle), descend, close
+the gripper, then lift (or pull, for the door). It need not succeed; every episode is kept.
+
+Frames are rendered here with ``mujoco.Renderer`` from one of robosuite's model cameras
+(option ``camera``; ``default`` is the task's own: ``agentview``, ``sideview`` for Door),
+224x224, with robosuite's own visibility rules (visual geoms only: collision geoms, sites
+and the mocap target markers are hidden). That
+renderer returns upright images (row 0 is the top of the picture), unlike robosuite's
+offscreen observations, which follow the OpenGL convention and come out vertically flipped;
+RGB and mask come from the same scene update, so they align pixel for pixel.
+
+GT ids (sidecar zarr ``masks``), by the built-in convention that scene furniture is
+background: 0 background (floor, walls, table, the bins, the robot's pedestal/mount),
+1 gripper (every body of the Panda gripper: hand, fingers, pads), 2 robot arm (the Panda
+links ``robot0_*``), then 3.. the task's objects in the order of ``TASKS[task].objects``
+(e.g. Stack: 3 cubeA, 4 cubeB; NutAssemblySquare: 3 square_nut, 4 square_peg, 5 round_peg).
+Objects robosuite moves out of the scene (the other PickPlace items and nut) and its
+ghost target markers in the PickPlace bin are background. ``gt_names`` in the GT store name
+each id. The store also holds per frame ``object_pos`` (F,K,3) the world position of each
+object's root body (ids 3.. in order), ``camera_pos`` (F,3), ``camera_xmat`` (F,3,3) and
+``camera_fovy`` (F,) the camera's pose and field of view (MuJoCo convention: it looks along
+-z, +y is up in the image; `project` maps world points to pixels with them), and
+``object_state`` robosuite's ``object-state`` observation; attrs ``camera`` name the camera.
+
+Frames: ``observation.image`` (224,224,3); ``observation.state`` (9,) = eef xyz, eef quaternion
+(x,y,z,w) and the two finger joint positions; ``action`` (7,) = the OSC_POSE delta (dx, dy, dz,
+dax, day, daz in [-1,1]) and the gripper command (-1 open, 1 close).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from pipeline.builtin import mw_hammer, writer
+from pipeline.builtin.errors import BuiltinError
+from pipeline.builtin.render import geom_gt_ids, make_renderer, seg_to_mask
+
+NAME = "rs_scenes"
+HEIGHT, WIDTH = mw_hammer.HEIGHT, mw_hammer.WIDTH
+CONTROL_FREQ = 20  # robosuite's default control rate; one frame per control step
+ROBOT = "Panda"
+GRIPPER_ID, ARM_ID, FIRST_OBJECT_ID = 1, 2, 3
+STATE_NAMES = (
+    "eef_x",
+    "eef_y",
+    "eef_z",
+    "eef_qx",
+    "eef_qy",
+    "eef_qz",
+    "eef_qw",
+    "finger_left",
+    "finger_right",
+)
+ACTION_NAMES = ("dx", "dy", "dz", "dax", "day", "daz", "grip")
+VISUAL_GEOM_GROUP = 1  # robosuite: group 0 collision geoms, 1 visual geoms, 2 the mocap target markers
+DEFAULTS = {"task": "Lift", "camera": "default", "frames": 40, "episodes": 3, "seed": 0}
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """How a robosuite task is labelled and driven."""
+
+    text: str  # the LeRobot task string
+    objects: tuple[tuple[str, str], ...]  # (GT name, robosuite root body), ids 3.. in this order
+    grasp: str  # the site the controller reaches for; "" = the first object's root body
+    after: tuple[float, float, float] = (0.0, 0.0, 0.2)  # eef displacement once the gripper is closed
+    camera: str = "agentview"  # the camera of camera="default"
+
+
+TASKS: dict[str, TaskSpec] = {
+    "Lift": TaskSpec("lift the cube", (("cube", "cube_main"),), ""),
+    "Stack": TaskSpec(
+        "stack the red cube on the green cube", (("cubeA", "cubeA_main"), ("cubeB", "cubeB_main")), ""
+    ),
+    "PickPlaceCan": TaskSpec(
+        "pick up the can and place it in its bin", (("can", "Can_main"),), "", (0.05, 0.1, 0.2)
+    ),
+    "NutAssemblySquare": TaskSpec(
+        "put the square nut on the square peg",
+        (("square_nut", "SquareNut_main"), ("square_peg", "peg1"), ("round_peg", "peg2")),
+        "SquareNut_handle_site",
+    ),
+    "Door": TaskSpec(
+        "open the door", (("door", "Door_main"),), "Door_handle", (-0.15, 0.0, -0.05), camera="sideview"
+    ),
+}
+
+
+def task_spec(task: str) -> TaskSpec:
+    if task not in TASKS:
+        raise BuiltinError(f"{NAME}: unknown task {task!r}; known: {', '.join(sorted(TASKS))}")
+    return TASKS[task]
+
+
+def resolve_camera(task: str, camera: str) -> str:
+    """The robosuite camera name; "default" is the task's own (agentview, sideview for Door)."""
+    return task_spec(task).camera if camera == "default" else camera
+
+
+def gt_names(task: str) -> dict[int, str]:
+    names = {GRIPPER_ID: "gripper", ARM_ID: "robot_arm"}
+    for k, (name, _) in enumerate(task_spec(task).objects):
+        names[FIRST_OBJECT_ID + k] = name
+    return names
+
+
+# What robosuite logs at import about optional extras this generator does not use.
+_IMPORT_HINTS = ("private macro file", "setup_macros.py", "robosuite_models", "mink-based whole-body IK")
+
+
+def _not_an_import_hint(record: logging.LogRecord) -> bool:
+    return not any(hint in record.getMessage() for hint in _IMPORT_HINTS)
+
+
+def _import_robosuite() -> Any:
+    """robosuite without its setup hints at import and its INFO line per env; warnings stay."""
+    logger = logging.getLogger("robosuite_logs")
+    if _not_an_import_hint not in logger.filters:
+        logger.addFilter(_not_an_import_hint)
+    import robosuite
+
+    logger.setLevel(logging.WARNING)
+    return robosuite
+
+
+def make_env(task: str) -> Any:
+    """The robosuite env (no robosuite renderer: frames are rendered by `Renderer` here)."""
+    robosuite = _import_robosuite()
+    return robosuite.make(
+        task,
+        robots=ROBOT,
+        has_renderer=False,
+        has_offscreen_renderer=False,
+        use_camera_obs=False,
+        use_object_obs=True,
+        control_freq=CONTROL_FREQ,
+        hard_reset=False,  # keep one compiled model: the renderer holds it
+        ignore_done=True,
+    )
+
+
+def body_names(model: mujoco.MjModel) -> list[str]:
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or "" for b in range(model.nbody)]
+
+
+def gt_assignment(model: mujoco.MjModel, env: Any, task: str) -> dict[str, int]:
+    """Body name -> GT id. Robot and mount bodies are listed one by one (the mount hangs under
+    the robot's base body); an object's root body covers its subtree; the rest is background."""
+    robot = env.robots[0]
+    arm_prefix = robot.robot_model.naming_prefix  # "robot0_"
+    gripper_prefixes = tuple(g.naming_prefix for g in robot.gripper.values())  # ("gripper0_right_",)
+    mount_prefix = robot.robot_model.base.naming_prefix  # "fixed_mount0_": pedestal, feet, controller box
+    assign: dict[str, int] = {}
+    for name in body_names(model):
+        if name.startswith(gripper_prefixes):
+            assign[name] = GRIPPER_ID
+        elif name.startswith(mount_prefix):
+            assign[name] = 0
+        elif name.startswith(arm_prefix):
+            assign[name] = ARM_ID
+    known = set(body_names(model))
+    for k, (_, body) in enumerate(task_spec(task).objects):
+        if body not in known:
+            raise BuiltinError(f"{NAME}: robosuite's {task} has no body {body!r} (robosuite version?)")
+        assign[body] = FIRST_OBJECT_ID + k
+    return assign
+
+
+class Renderer:
+    """RGB + GT mask of a named model camera from one scene update, robosuite's visibility rules."""
+
+    def __init__(self, model: mujoco.MjModel, geom_lut: np.ndarray, camera: str) -> None:
+        self.renderer = make_renderer(model, HEIGHT, WIDTH)
+        self.geom_lut = geom_lut
+        self.camera = camera
+        self.option = mujoco.MjvOption()
+        self.option.geomgroup[:] = 0
+        self.option.geomgroup[VISUAL_GEOM_GROUP] = 1
+        self.option.sitegroup[:] = 0
+
+    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        r = self.renderer
+        r.update_scene(data, self.camera, scene_option=self.option)
+        rgb = r.render()
+        r.enable_segmentation_rendering()
+        try:
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        return rgb, seg_to_mask(seg, self.geom_lut)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+
+def camera_names(model: mujoco.MjModel) -> list[str]:
+    return [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, c) or "" for c in range(model.ncam)]
+
+
+def camera_id(model: mujoco.MjModel, task: str, camera: str) -> int:
+    """The model camera's id, or a BuiltinError naming the task's cameras."""
+    if camera not in camera_names(model):
+        raise BuiltinError(
+            f"{NAME}: robosuite's {task} has no camera {camera!r}; it has {', '.join(camera_names(model))}"
+        )
+    return mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+
+
+class Simulator:
+    """The robosuite env + renderer of one task and camera; reused across episodes."""
+
+    def __init__(self, task: str, camera: str) -> None:
+        self.task, self.spec = task, task_spec(task)
+        self.env = make_env(task)
+        self.model: mujoco.MjModel = self.env.sim.model._model
+        self.data: mujoco.MjData = self.env.sim.data._data
+        try:
+            self.cam_id = camera_id(self.model, task, camera)
+            lut = geom_gt_ids(self.model, gt_assignment(self.model, self.env, task))
+            self.renderer = Renderer(self.model, lut, camera)
+        except BaseException:
+            self.env.close()
+            raise
+        self.fovy = float(self.model.cam_fovy[self.cam_id])
+        self.object_bodies = [self.data.body(body).id for _, body in self.spec.objects]
+
+    def reset(self, seed: int, episode: int) -> dict[str, np.ndarray]:
+        """robosuite's randomised reset, seeded by (seed, episode) whatever ran before.
+
+        robosuite 1.5.1 samples from the global NumPy generator, 1.5.2 from ``env.rng``: both
+        are seeded here, and the global state is restored afterwards."""
+        saved = np.random.get_state()
+        rng = mw_hammer.episode_rng(seed, episode)
+        np.random.seed(rng.integers(2**32 - 1))
+        if isinstance(getattr(self.env, "rng", None), np.random.Generator):
+            self.env.rng.bit_generator.state = np.random.default_rng(rng.integers(2**63)).bit_generator.state
+        try:
+            return self.env.reset()
+        finally:
+            np.random.set_state(saved)
+
+    def grasp_point(self) -> np.ndarray:
+        if self.spec.grasp:
+            return self.data.site(self.spec.grasp).xpos.copy()
+        return self.data.xpos[self.object_bodies[0]].copy()
+
+    def observe(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.renderer.render(self.data)
+
+    def close(self) -> None:
+        self.renderer.close()
+        self.env.close()
+
+
+def state_of(obs: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([obs["robot0_eef_pos"], obs["robot0_eef_quat"], obs["robot0_gripper_qpos"]]).astype(
+        np.float32
+    )
+
+
+CLOSE_AT = 0.6  # fraction of the episode at which the gripper starts closing
+
+
+def scripted_action(t: int, frames: int, eef: np.ndarray, grasp: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """Action at step t of `frames`: above the grasp point, down to it, close, then move by `after`."""
+    phase = t / frames
+    if phase < 0.35:
+        target, grip = grasp + np.array([0.0, 0.0, 0.1]), -1.0
+    elif phase < CLOSE_AT:
+        target, grip = grasp, -1.0
+    elif phase < 0.75:
+        target, grip = grasp, 1.0
+    else:
+        target, grip = grasp + after, 1.0
+    delta = np.clip((target - eef) / 0.05 * 0.6, -1.0, 1.0)  # OSC_POSE: 1.0 = 5 cm per step
+    return np.concatenate([delta, np.zeros(3), [grip]]).astype(np.float32)
+
+
+def rollout(sim: Simulator, seed: int, episode: int, frames: int) -> writer.Item:
+    """One scripted episode; frame t is the observation before action t."""
+    obs = sim.reset(seed, episode)
+    grasp = sim.grasp_point()
+    after = np.asarray(sim.spec.after)
+    images, masks, actions, states, opos, cpos, cmat, ostate = ([] for _ in range(8))
+    for t in range(frames):
+        rgb, mask = sim.observe()
+        if t / frames < CLOSE_AT:
+            grasp = sim.grasp_point()  # follow the object until the gripper closes
+        action = scripted_action(t, frames, obs["robot0_eef_pos"], grasp, after)
+        images.append(rgb)
+        masks.append(mask)
+        actions.append(action)
+        states.append(state_of(obs))
+        opos.append(sim.data.xpos[sim.object_bodies].astype(np.float32))
+        cpos.append(sim.data.cam_xpos[sim.cam_id].astype(np.float32))
+        cmat.append(sim.data.cam_xmat[sim.cam_id].reshape(3, 3).astype(np.float32))
+        ostate.append(np.asarray(obs["object-state"], np.float32))
+        obs, _, _, _ = sim.env.step(action)
+    return writer.Item(
+        images=np.stack(images),
+        masks=np.stack(masks),
+        actions=np.stack(actions),
+        states=np.stack(states),
+        task=sim.spec.text,
+        extra={
+            "object_pos": np.stack(opos),
+            "camera_pos": np.stack(cpos),
+            "camera_xmat": np.stack(cmat),
+            "camera_fovy": np.full(len(images), sim.fovy, np.float32),
+            "object_state": np.stack(ostate),
+        },
+    )
+
+
+def project(points: np.ndarray, cam_pos: np.ndarray, cam_xmat: np.ndarray, fovy: float) -> np.ndarray:
+    """World points (n,3) -> pixel (row, col) (n,2) in a HEIGHTxWIDTH frame of a MuJoCo camera
+    at `cam_pos` with orientation `cam_xmat` (columns: image right, image up, backwards)."""
+    rel = (np.asarray(points, np.float64).reshape(-1, 3) - cam_pos) @ np.asarray(cam_xmat, np.float64)
+    f = (HEIGHT / 2) / np.tan(np.deg2rad(fovy) / 2)
+    depth = -rel[:, 2]
+    return np.stack([HEIGHT / 2 - f * rel[:, 1] / depth, WIDTH / 2 + f * rel[:, 0] / depth], axis=1)
+
+
+def spec(options: dict[str, Any]) -> writer.Spec:
+    return writer.Spec(
+        generator=NAME,
+        repo_id=f"soft/{NAME}",
+        fps=CONTROL_FREQ,
+        height=HEIGHT,
+        width=WIDTH,
+        action_names=ACTION_NAMES,
+        state_names=STATE_NAMES,
+        gt_names=gt_names(options["task"]),
+        options=options,
+        robot_type="panda",
+        gt_attrs={
+            "camera": {"name": options["camera"]},
+            "robosuite_version": importlib.metadata.version("robosuite"),
+            "object_pos": "world position (x,y,z) of each object's root body per frame, ids 3.. in order",
+            "camera_pos": "the camera's world position per frame",
+            "camera_xmat": "the camera's orientation per frame (MuJoCo: looks along -z, +y up)",
+            "camera_fovy": "the camera's vertical field of view per frame, degrees",
+            "object_state": "robosuite's object-state observation per frame",
+        },
+    )
+
+
+def generate(
+    root: Path,
+    *,
+    task: str = DEFAULTS["task"],
+    camera: str = DEFAULTS["camera"],
+    frames: int = DEFAULTS["frames"],
+    episodes: int = DEFAULTS["episodes"],
+    seed: int = DEFAULTS["seed"],
+    progress: bool = True,
+    force: bool = False,
+) -> Path:
+    """Write `episodes` scripted episodes of robosuite's `task` seen from `camera` to `root` (resumable)."""
+    task_spec(str(task))  # an unknown task fails before robosuite is even imported
+    if int(frames) < 1:
+        raise BuiltinError(f"{NAME}: frames must be >= 1, got {frames}")
+    camera = resolve_camera(str(task), str(camera))
+    options = {
+        "task": str(task),
+        "camera": camera,
+        "frames": int(frames),
+        "episodes": int(episodes),
+        "seed": int(seed),
+    }
+    sim: Simulator | None = None
+
+    def make_item(i: int) -> writer.Item:
+        nonlocal sim
+        sim = sim or Simulator(str(task), camera)
+        return rollout(sim, int(seed), i, int(frames))
+
+    try:
+        return writer.build(root, spec(options), make_item, int(episodes), progress=progress, force=force)
+    finally:
+        if sim is not None:
+            sim.close()
