@@ -28,12 +28,15 @@ from both reference sets, and are never kept in a frame.
 **Scenes.** A dataset may mix scenes (several tasks, lab set-ups, a moved camera), and a
 background learnt from all of them at once matches furniture of one scene to objects
 of another. The reference frames are therefore grouped by scene first: each frame's
-global descriptor is the mean of its unit keys, the descriptors are clustered
+background descriptor is the mean of its unit keys over the non-salient patches,
+the descriptors are clustered
 (Ward linkage) into 2..`max_scenes` groups, and the grouping with the best mean
 silhouette is taken when that silhouette reaches `scene_silhouette` (0.5, Kaufman and
 Rousseeuw's "reasonable structure"), else the dataset is one scene. Each scene gets
 its own fg/bg keys and its own held-out Otsu threshold, and every frame is scored
-against the scene whose mean descriptor is nearest (`background/scene`).
+against the scene of its nearest reference frame (`background/scene`). The grouping
+reads only the patches CLS attention does not single out (the furniture), so an arm
+in another pose is not another scene; the nearest reference is found by the whole view.
 
 Backbones without CLS attention (SOFT*, e.g. ConvNeXt) skip this stage, as the paper does.
 The paper also skips it for supervised ViTs (DeiT); those have CLS attention, so here
@@ -235,15 +238,13 @@ def held_out_scores(keys: np.ndarray, frame: np.ndarray, fg: np.ndarray, top_k: 
 MIN_SCENE_FRAMES = 2  # a scene's held-out threshold needs another frame to score against
 
 
-def frame_descriptors(keys: np.ndarray, artifact: np.ndarray | None = None) -> np.ndarray:
-    """(F, Dk) unit mean of each frame's unit keys (artifact tokens left out): what a scene looks like."""
+def frame_descriptors(keys: np.ndarray, leave_out: np.ndarray | None = None) -> np.ndarray:
+    """(F, Dk) unit mean of each frame's unit keys over the patches not in `leave_out` (F, N)."""
     unit = _unit(keys)
-    if artifact is not None:
-        unit = np.where(np.asarray(artifact, dtype=bool)[..., None], 0.0, unit)
-        count = np.maximum((~np.asarray(artifact, dtype=bool)).sum(-1, keepdims=True), 1)
-    else:
-        count = np.full((*unit.shape[:-2], 1), unit.shape[-2])
-    return _unit(unit.sum(-2) / count)
+    if leave_out is None:
+        return _unit(unit.mean(-2))
+    use = ~np.asarray(leave_out, dtype=bool)
+    return _unit((unit * use[..., None]).sum(-2) / np.maximum(use.sum(-1, keepdims=True), 1))
 
 
 def group_scenes(descriptors: np.ndarray, max_scenes: int, min_silhouette: float) -> np.ndarray:
@@ -267,7 +268,9 @@ def group_scenes(descriptors: np.ndarray, max_scenes: int, min_silhouette: float
         score = silhouette_score(descriptors, labels, metric="cosine")
         if score >= best_score:
             best, best_score = labels, score
-    return best
+    _, first = np.unique(best, return_index=True)
+    order = np.argsort(np.argsort(first))  # scenes numbered by their first reference frame
+    return order[best]
 
 
 def fit_scene(
@@ -309,8 +312,12 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     keys = np.asarray(inputs["attend/keys"])
     cls_attn = np.asarray(inputs["attend/cls_attn"])
     artifact = np.asarray(inputs["attend/artifact"], dtype=bool)
-    desc = frame_descriptors(keys, artifact)
-    scene = group_scenes(desc, p.max_scenes, p.scene_silhouette)
+    # Scenes are told apart by their furniture: the keys CLS attention does not single out, so an
+    # arm in another pose is the same scene. Frames are later assigned by their whole view.
+    salient = np.stack([saliency_foreground(c, a, p) for c, a in zip(cls_attn, artifact)]).reshape(
+        artifact.shape
+    )
+    scene = group_scenes(frame_descriptors(keys, salient | artifact), p.max_scenes, p.scene_silhouette)
     parts = [
         fit_scene(p, keys[scene == s], cls_attn[scene == s], artifact[scene == s]) for s in np.unique(scene)
     ]
@@ -321,7 +328,7 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
         out[f"{name[:2]}_scene"] = np.concatenate(
             [np.full(part[name].shape[0], s, np.int16) for s, part in enumerate(parts)]
         )
-    out["scene_centroids"] = _unit(np.stack([desc[scene == s].mean(0) for s in np.unique(scene)]))
+    out["reference_descriptors"] = frame_descriptors(keys, artifact).astype(np.float16)
     out["reference_scene"] = scene.astype(np.int16)
     return out
 
@@ -348,12 +355,12 @@ def backgroundness(
 
 
 def scene_of(keys: np.ndarray, artifact: np.ndarray | None, state: Arrays) -> np.ndarray:
-    """(F,) the fitted scene nearest each frame's descriptor (all 0 for a one-scene fit)."""
-    centroids = state.get("scene_centroids")
-    if centroids is None or np.asarray(centroids).shape[0] < 2:
+    """(F,) the scene of the reference frame nearest each frame (all 0 for a one-scene fit)."""
+    scenes = np.asarray(state.get("reference_scene", np.zeros(1, np.int16)))
+    if scenes.max(initial=0) < 1:
         return np.zeros(keys.shape[0], dtype=np.int64)
-    desc = frame_descriptors(keys, artifact)
-    return np.argmax(desc @ _unit(np.asarray(centroids)).T, axis=1)
+    refs = _unit(np.asarray(state["reference_descriptors"]))
+    return scenes[np.argmax(frame_descriptors(keys, artifact) @ refs.T, axis=1)].astype(np.int64)
 
 
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:

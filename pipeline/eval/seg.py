@@ -350,7 +350,7 @@ def background_kept(
         scene = np.zeros(rows.size, np.int16)
     grid = tuple(int(v) for v in arrays["attend/grid_shape"][0])
     gt = map_background(fs.rows(GT, rows), background_ids, merge_ids)
-    fg = patch_truth(gt, grid).fg.reshape(rows.size, -1)
+    fg = patch_truth(gt, grid).fg_fraction.reshape(rows.size, -1)
     return scene_keep(
         fg, arrays["background/keep"], arrays["background/score"], scene, np.asarray(thresholds).reshape(-1)
     )

@@ -271,7 +271,7 @@ def test_scene_grouping_separates_two_scenes_and_scores_each_against_its_own():
     ref, _ = _two_scenes(12, seed=0)
     state = fit(Params(), ref)
     np.testing.assert_array_equal(state["reference_scene"], np.repeat([0, 1], 12))
-    assert state["threshold"].shape == (2,) and state["scene_centroids"].shape == (2, DK)
+    assert state["threshold"].shape == (2,) and state["reference_descriptors"].shape == (24, DK)
     frames, objects = _two_scenes(4, seed=7)
     inputs = {"attend/keys": frames["attend/keys"], "attend/artifact": frames["attend/artifact"]}
     out = compute(Params(), inputs, state)

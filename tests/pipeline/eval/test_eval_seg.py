@@ -115,6 +115,8 @@ def test_outputs_and_table(seg_run):
     text = "\n".join(lines)
     assert "FG-ARI" in text and "MaskCut" in text and "wall time" in text
     assert "object IoU" in text and "shape_1" in text  # per-object table, names from the GT sidecar
+    assert "background, scene 0" in text and "of furniture patches" in text
+    assert (tmp / "out" / "seg_background.png").stat().st_size > 1000
     objects = list(csv.DictReader((tmp / "out" / "seg_objects.csv").open()))
     soft = [r for r in objects if r["method"] == "SOFT"]
     assert soft and all(0 <= float(r["mean_best_iou"]) <= 1 for r in soft)
