@@ -162,8 +162,11 @@ def merge_groups(tracks: list[Track], labels: np.ndarray, p: Params) -> np.ndarr
     return group
 
 
-def episode_track_ids(slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params) -> np.ndarray:
-    """(T, K) int16 track id (1.. in order of first appearance, 0 = no slot) of each slot of an episode."""
+def episode_track_ids(
+    slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params
+) -> tuple[np.ndarray, int]:
+    """(T, K) int16 track id (1.. in order of first appearance, 0 = no slot) of each slot of an episode,
+    and how many tracks co-motion merged into another."""
     tracks, slot_ids = link_episode(slots, valid, labels, p)
     groups = merge_groups(tracks, labels, p)
     first = {}
@@ -174,7 +177,7 @@ def episode_track_ids(slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, 
         for t, lab in tr.frames.items():
             s = int(np.flatnonzero(slot_ids[t] == lab)[0])
             out[t, s] = first[int(groups[i])]
-    return out
+    return out, len(tracks) - len(first)
 
 
 # --- stage ------------------------------------------------------------------------------------
@@ -197,11 +200,13 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     slots = np.asarray(inputs["describe/slots"])
     labels = np.asarray(inputs["cluster/labels"])
     ids = np.zeros(valid.shape, dtype=np.int16)
+    merged = 0
     for e in np.unique(episodes):
         rows = np.flatnonzero(episodes == e)
         rows = rows[np.argsort(frames[rows], kind="stable")]
-        ids[rows] = episode_track_ids(slots[rows], valid[rows], labels[rows], p)
-    return {"keys": frame_keys(episodes, frames), "ids": ids}
+        ids[rows], n = episode_track_ids(slots[rows], valid[rows], labels[rows], p)
+        merged += n
+    return {"keys": frame_keys(episodes, frames), "ids": ids, "merged": np.array([merged], np.int64)}
 
 
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
@@ -252,9 +257,11 @@ def summary(arrays: Arrays) -> str:
     keys = np.asarray(arrays["track/fit/keys"])
     episodes = keys >> 32
     per_episode = [int(ids[episodes == e].max(initial=0)) for e in np.unique(episodes)]
+    merged = int(np.asarray(arrays.get("track/fit/merged", np.zeros(1))).reshape(-1)[0])
     return (
         f"{sum(per_episode)} tracks over {len(per_episode)} episodes "
-        f"(median {np.median(per_episode) if per_episode else 0:.0f} per episode)"
+        f"(median {np.median(per_episode) if per_episode else 0:.0f} per episode), "
+        f"{merged} merged into another by co-motion"
     )
 
 
@@ -275,7 +282,7 @@ STAGE = Stage(
     select_fit_frames=select_fit_frames,
     enabled=describe_enabled,
     summary=summary,
-    summary_reads=("track/fit/ids", "track/fit/keys"),
+    summary_reads=("track/fit/ids", "track/fit/keys", "track/fit/merged"),
     helpers=("stages.describe",),
     doc="Segments linked across each episode's frames (slot cosine + overlap), co-moving fragments merged.",
 )

@@ -125,3 +125,14 @@ def test_declaration_and_parameters():
     for bad in ({"window": 0}, {"merge_min_frames": 1}, {"min_similarity": 2.0}):
         with pytest.raises(ConfigError):
             Params(**bad)
+
+
+def test_summary_counts_tracks_and_merges():
+    from stages.track import summary
+
+    feats = _features(2)
+    frames = [[(1, 2, 5, 1 + t, 5 + t), (2, 5, 8, 1 + t, 4 + t)] for t in range(5)]
+    inputs, _ = _episode(frames, feats)
+    state = fit(Params(), inputs)
+    line = summary({f"track/fit/{k}": v for k, v in state.items()})
+    assert line.startswith("1 tracks over 1 episodes") and "1 merged into another" in line
