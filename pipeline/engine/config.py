@@ -25,6 +25,11 @@ REGISTRY_DIR = Path(__file__).parents[1] / "datasets"
 SOURCE_KINDS = ("lerobot", "mcap", "builtin")
 # Short names users type, mapped onto the parameter they mean.
 ALIASES = {"backbone": "attend.backbone"}
+# `--set preset=NAME`: a named set of overrides, applied where it stands (later --set items win).
+PRESETS: dict[str, tuple[str, ...]] = {
+    # the paper's per-frame discovery: one background for the dataset, no splitting, no tracks
+    "paper": ("background.max_scenes=1", "cluster.split_gap=0", "track.enabled=false"),
+}
 
 
 @dataclass(frozen=True)
@@ -144,7 +149,7 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
     entry = load_dataset(dataset)
     params = {s.name: s.params() for s in stages}
     run = RunParams()
-    for item in overrides:
+    for item in expand_presets(overrides):
         key, value = split_override(item)
         head, _, rest = key.partition(".")
         if head in ALIASES:
@@ -165,6 +170,20 @@ def build_config(dataset: str, stages: list[Stage], overrides: list[str] = ()) -
                 f"--set {item!r}: unknown section {head!r}; sections: run, dataset, {', '.join(params)}"
             )
     return Config(dataset=entry, stage_params=params, run=run)
+
+
+def expand_presets(overrides: list[str] | tuple[str, ...]) -> list[str]:
+    """`preset=NAME` items replaced, in place, by the preset's overrides (PRESETS)."""
+    out: list[str] = []
+    for item in overrides:
+        key, value = split_override(item)
+        if key != "preset":
+            out.append(item)
+        elif value in PRESETS:
+            out.extend(PRESETS[value])
+        else:
+            raise ConfigError(f"--set {item!r}: unknown preset {value!r}; presets: {', '.join(PRESETS)}")
+    return out
 
 
 def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry:

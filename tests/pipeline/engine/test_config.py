@@ -122,3 +122,16 @@ def test_a_stage_device_of_backbone_follows_the_backbones_device(registry):
 def test_run_counts_below_one_are_refused(registry, key):
     with pytest.raises(ConfigError, match=f"run.{key} must be >= 1"):
         build_config("tiny", list(all_stages()), [f"run.{key}=0"])
+
+
+def test_paper_preset_sets_the_per_frame_pipeline_and_later_items_win(registry):
+    stages = list(all_stages())
+    c = build_config("tiny", stages, ["preset=paper", "cluster.k_max=5"])
+    assert c.params("background").max_scenes == 1
+    assert c.params("cluster").split_gap == 0 and c.params("cluster").k_max == 5
+    assert c.params("track").enabled is False
+    after = build_config("tiny", stages, ["preset=paper", "cluster.split_gap=3"])
+    assert after.params("cluster").split_gap == 3
+    assert build_config("tiny", stages, []).params("track").enabled is True
+    with pytest.raises(ConfigError, match="unknown preset 'fast'; presets: paper"):
+        build_config("tiny", stages, ["preset=fast"])
