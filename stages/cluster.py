@@ -163,14 +163,20 @@ def _resolve_small(labels: np.ndarray, k: int, a: np.ndarray, n_total: int, p: P
     return out
 
 
+SPLIT_FRACTION = 0.5  # a piece splits off only when at least this fraction of the cluster's largest
+
+
 def split_apart(labels: np.ndarray, gh: int, gw: int, gap: int, min_size: float) -> np.ndarray:
     """Labels (N,) in 0..n over the grid with each cluster's far-apart pieces made clusters of their own.
 
     Two look-alike objects (two arms, two cups) draw from the same inputs, so the rollout
     gives them one cluster; on the patch grid they are apart. Pieces within `gap` patches
     of each other (Chebyshev distance of their nearest patches; touching = 1) stay one
-    object, so a thin occluder (a gripper across a handle) does not cut it; pieces smaller
-    than `min_size` patches stay with the largest. A connected cluster is never split.
+    object, so a thin occluder (a gripper across a handle) does not cut it. A piece splits off
+    only when it is at least half the size of the largest (look-alike instances are of a size)
+    and at least `min_size` patches: on the tuning scenes, splitting every piece above min_area
+    cut the arm where background removal had left gaps in it (fragmentation 1.00 -> 1.35 on a
+    drawer scene). A connected cluster is never split.
     """
     if gap <= 0:
         return labels
@@ -193,7 +199,8 @@ def split_apart(labels: np.ndarray, gh: int, gw: int, gap: int, min_size: float)
         if ids.size < 2:
             continue
         for g in ids[np.argsort(-sizes, kind="stable")][1:]:
-            if sizes[ids == g][0] >= min_size:
+            # an object of its own is comparable to the piece it leaves: half its size or more
+            if sizes[ids == g][0] >= max(min_size, SPLIT_FRACTION * sizes.max()):
                 out[(pieces > 0) & (group == g)] = next_id
                 next_id += 1
     return out.reshape(-1)
