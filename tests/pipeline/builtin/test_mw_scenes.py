@@ -33,3 +33,22 @@ def test_unknown_task_names_the_problem(tmp_path):
         policy_for("make-coffee-v3")
     with pytest.raises(BuiltinError, match="no expert policy"):
         generate("mw_scenes", tmp_path / "ds", task="make-coffee-v3", episodes=1, progress=False)
+
+
+def test_mixed_tasks_alternate_and_number_their_objects_apart(tmp_path):
+    root = generate(
+        "mw_scenes", tmp_path / "mix", task="reach-v3, push-v3", episodes=2, seed=1, progress=False
+    )
+    gt = zarr.open_group(str(root / GT_STORE), mode="r")
+    names = gt.attrs["names"]
+    ids = sorted(int(k) for k in names)
+    assert ids == list(range(1, len(ids) + 1))  # one id per object, numbered on across the tasks
+    assert len(ids) > 3 and names["1"] == "gripper" and names["2"] == "robot_arm"
+    import pyarrow.parquet as pq
+
+    assert pq.read_table(root / "meta" / "tasks.parquet").num_rows == 2  # both tasks in the one dataset
+
+
+def test_empty_task_list_is_an_error(tmp_path):
+    with pytest.raises(BuiltinError, match="task is empty"):
+        generate("mw_scenes", tmp_path / "ds", task=" , ", episodes=1, progress=False)
