@@ -31,8 +31,11 @@ of another. The reference frames are therefore grouped by scene first: each fram
 background descriptor is the mean of its unit keys over the non-salient patches,
 the descriptors are clustered
 (Ward linkage) into 2..`max_scenes` groups, and the grouping with the best mean
-silhouette is taken when that silhouette reaches `scene_silhouette` (0.5, Kaufman and
-Rousseeuw's "reasonable structure"), else the dataset is one scene. Each scene gets
+silhouette is taken when that silhouette reaches `scene_silhouette` (0.7, Kaufman and
+Rousseeuw's "strong structure"), else the dataset is one scene. 0.5 ("reasonable") split
+every measured dataset, single scenes included (best silhouettes 0.40-0.66), into
+views rather than scenes, which cost 0.14 FG-ARI on one tuning scene and gained 0.21 on
+another (docs/discovery.md). Each scene gets
 its own fg/bg keys and its own held-out Otsu threshold, and every frame is scored
 against the scene of its nearest reference frame (`background/scene`). The grouping
 reads only the patches CLS attention does not single out (the furniture), so an arm
@@ -78,7 +81,7 @@ class Params:
     threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
     max_scenes: int = param(4, help="most scenes the reference frames are grouped into; 1 = one scene")
     scene_silhouette: float = param(
-        0.5, help="least mean silhouette for the reference frames to count as several scenes"
+        0.7, help="least mean silhouette for the reference frames to count as several scenes"
     )
     device: str = device_param("where the key similarities run")
 
