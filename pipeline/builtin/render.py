@@ -112,17 +112,26 @@ def geom_gt_ids(model: mujoco.MjModel, assign: Mapping[str, int]) -> np.ndarray:
 class MaskedRenderer:
     """Renders RGB and a GT instance mask (uint8 ids via a geom lookup table) from one scene update."""
 
-    def __init__(self, model: mujoco.MjModel, height: int, width: int, geom_lut: np.ndarray):
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        height: int,
+        width: int,
+        geom_lut: np.ndarray,
+        scene_option: mujoco.MjvOption | None = None,
+    ):
         self.model = model
         self.renderer = make_renderer(model, height, width)
         self.geom_lut = geom_lut
+        self.scene_option = scene_option  # which geom and site groups show (None: MuJoCo's default)
 
     def render(
-        self, data: mujoco.MjData, camera: FreeCamera | mujoco.MjvCamera, with_mask: bool = True
+        self, data: mujoco.MjData, camera: FreeCamera | mujoco.MjvCamera | str, with_mask: bool = True
     ) -> tuple[np.ndarray, np.ndarray | None]:
+        """`camera`: a free look-at camera, an MjvCamera, or the name of a model camera."""
         cam = camera.mjv() if isinstance(camera, FreeCamera) else camera
         r = self.renderer
-        r.update_scene(data, cam)
+        r.update_scene(data, cam, scene_option=self.scene_option)
         rgb = r.render()
         if not with_mask:
             return rgb, None

@@ -51,7 +51,7 @@ import numpy as np
 
 from pipeline.builtin import mw_hammer, writer
 from pipeline.builtin.errors import BuiltinError
-from pipeline.builtin.render import geom_gt_ids, make_renderer, seg_to_mask
+from pipeline.builtin.render import MaskedRenderer, geom_gt_ids
 
 NAME = "rs_scenes"
 HEIGHT, WIDTH = mw_hammer.HEIGHT, mw_hammer.WIDTH
@@ -184,31 +184,22 @@ def gt_assignment(model: mujoco.MjModel, env: Any, task: str) -> dict[str, int]:
     return assign
 
 
-class Renderer:
-    """RGB + GT mask of a named model camera from one scene update, robosuite's visibility rules."""
+class Renderer(MaskedRenderer):
+    """RGB + GT mask of a named model camera from one scene update, robosuite's visibility rules:
+    visual geoms only, no sites (collision geoms and the target markers stay hidden)."""
 
     def __init__(self, model: mujoco.MjModel, geom_lut: np.ndarray, camera: str) -> None:
-        self.renderer = make_renderer(model, HEIGHT, WIDTH)
-        self.geom_lut = geom_lut
+        option = mujoco.MjvOption()
+        option.geomgroup[:] = 0
+        option.geomgroup[VISUAL_GEOM_GROUP] = 1
+        option.sitegroup[:] = 0
+        super().__init__(model, HEIGHT, WIDTH, geom_lut, option)
         self.camera = camera
-        self.option = mujoco.MjvOption()
-        self.option.geomgroup[:] = 0
-        self.option.geomgroup[VISUAL_GEOM_GROUP] = 1
-        self.option.sitegroup[:] = 0
 
-    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
-        r = self.renderer
-        r.update_scene(data, self.camera, scene_option=self.option)
-        rgb = r.render()
-        r.enable_segmentation_rendering()
-        try:
-            seg = r.render()
-        finally:
-            r.disable_segmentation_rendering()
-        return rgb, seg_to_mask(seg, self.geom_lut)
-
-    def close(self) -> None:
-        self.renderer.close()
+    def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
+        rgb, mask = super().render(data, self.camera)
+        assert mask is not None
+        return rgb, mask
 
 
 def camera_names(model: mujoco.MjModel) -> list[str]:
