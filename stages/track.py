@@ -40,7 +40,7 @@ from scipy.optimize import linear_sum_assignment
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.stage import Arrays, FitContext, Stage, param
-from stages.describe import slot_label_ids
+from stages.describe import geometry, slot_label_ids
 
 EIGHT = np.ones((3, 3), dtype=bool)
 
@@ -126,11 +126,6 @@ def link_episode(
     return tracks, slot_ids
 
 
-def _centroid(mask: np.ndarray) -> np.ndarray:
-    rows, cols = np.nonzero(mask)
-    return np.array([rows.mean() / mask.shape[0], cols.mean() / mask.shape[1]])
-
-
 def co_moving(a: Track, b: Track, labels: np.ndarray, p: Params) -> bool:
     """Whether tracks a and b touch in every frame they share and move alike (module doc)."""
     shared = sorted(set(a.frames) & set(b.frames))
@@ -141,8 +136,8 @@ def co_moving(a: Track, b: Track, labels: np.ndarray, p: Params) -> bool:
         ma, mb = labels[t] == a.frames[t], labels[t] == b.frames[t]
         if not (scipy.ndimage.binary_dilation(ma, structure=EIGHT) & mb).any():
             return False  # they separate in this frame: two objects
-        ca.append(_centroid(ma))
-        cb.append(_centroid(mb))
+        ca.append(geometry(labels[t], [a.frames[t]])[0][0])
+        cb.append(geometry(labels[t], [b.frames[t]])[0][0])
     da, db = np.diff(np.array(ca), axis=0), np.diff(np.array(cb), axis=0)
     path_a, path_b = np.linalg.norm(da, axis=1).sum(), np.linalg.norm(db, axis=1).sum()
     if min(path_a, path_b) < p.merge_min_motion:

@@ -203,8 +203,23 @@ def eval_frames(n_frames: int, n: int = DEFAULT_FRAMES, exclude: Sequence[int] =
     pool = np.setdiff1d(np.arange(n_frames), np.asarray(exclude, dtype=np.int64))
     if pool.size == 0:
         raise ConfigError(f"all {n_frames} frames of the store are reference frames; none is left to score")
+    return evenly_spaced(pool, n)
+
+
+def evenly_spaced(pool: np.ndarray, n: int) -> np.ndarray:
+    """`n` items evenly spaced over `pool`, first and last included (all of them when fewer)."""
     pick = np.linspace(0, pool.size - 1, min(n, pool.size)).round().astype(np.int64)
     return np.unique(pool[pick])
+
+
+TRACK_INPUTS = frozenset({"refine/masks", "cluster/labels", "track/labels"})
+
+
+def tracked_prediction(arrays: dict[str, np.ndarray]) -> np.ndarray | None:
+    """The "SOFT tracked" labels (CRF masks with track ids) from loaded arrays; None without tracks."""
+    if not arrays.keys() >= TRACK_INPUTS:
+        return None
+    return tracked_masks(arrays["refine/masks"], arrays["cluster/labels"], arrays["track/labels"])
 
 
 def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS) -> np.ndarray:
@@ -292,8 +307,8 @@ def score_store(
             continue
         stored[name] = fs.rows(name, rows)
         scores.append(_score(method, name, gt, stored[name], False))
-    if {"refine/masks", "cluster/labels", "track/labels"} <= stored.keys():
-        tracked = tracked_masks(stored["refine/masks"], stored["cluster/labels"], stored["track/labels"])
+    tracked = tracked_prediction(stored)
+    if tracked is not None:
         scores.insert(1, _score(*TRACKED, gt, tracked, False))
     if params is None:
         return rows, scores, missing
@@ -361,7 +376,7 @@ def video_episodes(episode_from: np.ndarray, episode_to: np.ndarray, n: int) -> 
     long = np.flatnonzero(np.asarray(episode_to) - np.asarray(episode_from) >= 2)
     if long.size == 0 or n < 1:
         return np.zeros(0, dtype=np.int64)
-    return np.unique(long[np.linspace(0, long.size - 1, min(n, long.size)).round().astype(np.int64)])
+    return evenly_spaced(long, n)
 
 
 def score_video(
@@ -386,7 +401,7 @@ def score_video(
         except LoaderError:
             continue
     names = {n for _, n in present}
-    if {"refine/masks", "cluster/labels", "track/labels"} <= names:
+    if names >= TRACK_INPUTS:
         present.insert(1, TRACKED)
     scores = {m: VideoScore(m, 0, 0, [], 0) for m, _ in present}
     size = (VIDEO_SIZE, VIDEO_SIZE)
@@ -395,10 +410,7 @@ def score_video(
         gt = upsample_labels(map_background(fs.rows(GT, rows), background_ids, merge_ids), size)
         arrays = {n: fs.rows(n, rows) for n in names}
         for method, name in present:
-            if (method, name) == TRACKED:
-                pred = tracked_masks(arrays["refine/masks"], arrays["cluster/labels"], arrays["track/labels"])
-            else:
-                pred = arrays[name]
+            pred = tracked_prediction(arrays) if (method, name) == TRACKED else arrays[name]
             pred = upsample_labels(np.asarray(pred), size)
             kept, pairs = temporal_consistency(gt, pred)
             v = scores[method]
