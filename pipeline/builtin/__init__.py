@@ -21,6 +21,9 @@ from pipeline.builtin.errors import BuiltinError
 GENERATORS: dict[str, str] = {
     "mw_hammer": "mw_hammer",
     "mw_hammer_mcap": "mw_hammer_mcap",
+    "mw_hammer_hdf5": "mw_hammer_hdf5",
+    "mw_hammer_replay": "mw_hammer_replay",
+    "mw_hammer_bag": "mw_hammer_bag",
     "sim_pickupcup": "sim_pickupcup",
     "shapestacks_sim": "shapestacks",
     "mw_scenes": "mw_scenes",

@@ -20,12 +20,11 @@ from __future__ import annotations
 
 import io
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 
-from pipeline.builtin import mw_hammer, writer
+from pipeline.builtin import mw_hammer, mw_hammer_files, writer
 
 NAME = "mw_hammer_mcap"
 DEFAULTS = dict(mw_hammer.DEFAULTS)
@@ -88,61 +87,20 @@ def write_episode(path: Path, item: writer.Item, fps: int = mw_hammer.FPS) -> No
     tmp.replace(path)
 
 
+def write_all(stage: Path, items, spec: writer.Spec, frames: int) -> dict:
+    """One MCAP file per episode, and the GT sidecar indexed over the files in name order."""
+    gt = None
+    for ep, item in enumerate(items):
+        write_episode(stage / f"episode_{ep:06d}.mcap", item)
+        gt = gt or writer.GroundTruthWriter(stage / writer.GT_STORE, spec, frames, item)
+        gt.append(ep, item)
+    return {"topics": {"image": IMAGE_TOPIC, "action": ACTION_TOPIC, "state": STATE_TOPIC}}
+
+
 def generate(
     root: Path, *, seed: int = 0, episodes: int = 10, progress: bool = True, force: bool = False
 ) -> Path:
     """Simulate like mw_hammer (resumable cache), then write one MCAP file per successful episode."""
-    from tqdm.auto import tqdm
-
-    options = {"episodes": int(episodes), "seed": int(seed)}
-    spec = mw_hammer.spec(options, generator=NAME)
-    root, partial = writer.prepare(root, spec, force)
-    if partial is None:
-        return root
-    sim: mw_hammer.Simulator | None = None
-
-    def make_item(i: int) -> writer.Item:
-        nonlocal sim
-        sim = sim or mw_hammer.Simulator()
-        return mw_hammer.rollout(sim, seed, i)
-
-    t0 = time.perf_counter()
-    try:
-        paths, attempts = writer.simulate(
-            partial, spec, make_item, int(episodes), 2 * int(episodes) + 10, progress
-        )
-    finally:
-        if sim is not None:
-            sim.close()
-    t_sim = time.perf_counter() - t0
-    t1 = time.perf_counter()
-    stage = partial / "dataset"
-    stage.mkdir(parents=True, exist_ok=True)
-    lengths = writer.item_lengths(paths)
-    gt = None
-    sheet = writer.SheetSampler(len(paths))
-    for ep, p in enumerate(tqdm(paths, desc=f"{NAME}: write", unit="ep", disable=not progress)):
-        item = writer.load_item(p)
-        write_episode(stage / f"episode_{ep:06d}.mcap", item)
-        gt = gt or writer.GroundTruthWriter(stage / writer.GT_STORE, spec, sum(lengths), item)
-        gt.append(ep, item)
-        sheet.add(item)
-    sheet.write(
-        stage / writer.CONTACT_SHEET,
-        spec.gt_names,
-        f"{NAME}: {len(paths)} MCAP episodes, {sum(lengths)} frames",
+    return mw_hammer_files.generate(
+        NAME, root, write_all, seed=seed, episodes=episodes, progress=progress, force=force
     )
-    marker = {
-        "generator": NAME,
-        "options": options,
-        "episodes": len(paths),
-        "frames": sum(lengths),
-        "attempts": attempts,
-        "success_rate": len(paths) / attempts,
-        "seconds_simulate": round(t_sim, 2),
-        "seconds_write": round(time.perf_counter() - t1, 2),
-        "gt_names": {str(k): v for k, v in spec.gt_names.items()},
-        "topics": {"image": IMAGE_TOPIC, "action": ACTION_TOPIC, "state": STATE_TOPIC},
-        "frame_format": writer.FRAME_FORMAT,
-    }
-    return writer.finish(root, partial, stage, marker)

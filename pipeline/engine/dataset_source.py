@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from pipeline.engine.config import ConfigError, DatasetEntry
-from pipeline.sources import make_source
+from pipeline.sources import PATH_KINDS, make_source
 from pipeline.sources.base import Source
 
 PATH_KEYS = ("root", "path")
@@ -30,8 +30,8 @@ def open_source(entry: DatasetEntry, on_error: str = "raise", progress: bool = T
         )
         kind = settings.get("source", "lerobot")
         settings = {k: v for k, v in settings.items() if k not in BUILTIN_KEYS}
-        if kind == "mcap":
-            settings.pop("root", None)  # where the generator writes; the MCAP source reads `path`
+        if kind in PATH_KINDS:
+            settings.pop("root", None)  # where the generator writes; the source reads `path`
     else:
         kind = entry.kind
         where = next((settings[k] for k in PATH_KEYS if k in settings), None)

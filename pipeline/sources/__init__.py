@@ -42,7 +42,21 @@ SOURCE_KEYS: dict[str, tuple[str, ...]] = {
         "action_from_state",
     ),
     "rlbench": ("root", "camera", "action", "fps", "mask_background_fraction"),
+    "hdf5": (
+        "path",
+        "camera_key",
+        "action_key",
+        "state_key",
+        "mask_key",
+        "filter_key",
+        "episodes",
+        "fps",
+        "flip_vertical",
+    ),
+    "replay_buffer": ("path", "camera_key", "action_key", "state_key", "episodes", "fps"),
 }
+# Kinds that read one path (a file or a folder) rather than a dataset root.
+PATH_KINDS = ("mcap", "hdf5", "replay_buffer")
 LEROBOT_ONLY = ("repo_id", "camera_key", "action_key", "state_key", "episodes", "revision")
 _UNSET_VAR = re.compile(r"\$\{?([A-Za-z_][A-Za-z0-9_]*)\}?")
 
@@ -52,7 +66,7 @@ def _clean(kind: str, options: dict[str, Any]) -> dict[str, Any]:
         raise SourceError(f"unknown source kind {kind!r}; file sources: {', '.join(SOURCE_KEYS)}")
     allowed = SOURCE_KEYS[kind]
     if (
-        kind == "mcap" and "root" in options
+        kind in PATH_KINDS and "root" in options
     ):  # built-in entries name where they generate; path is what is read
         options = dict(options)
         root = options.pop("root")
@@ -85,7 +99,8 @@ def _rlbench_root(kind: str, options: dict[str, Any]) -> bool:
 
 
 def make_source(kind: str, options: dict[str, Any], on_error: str = "raise") -> Source:
-    """A Source for a registry entry's settings (kind 'lerobot', 'mcap' or 'rlbench').
+    """A Source for a registry entry's settings (kind 'lerobot', 'mcap', 'rlbench', 'hdf5' or
+    'replay_buffer').
 
     A 'lerobot' entry whose root holds RLBench's own layout instead of a LeRobot dataset is read
     as 'rlbench' (the LeRobot keys are then ignored), so `rlb_*` entries take either.
@@ -105,11 +120,26 @@ def make_source(kind: str, options: dict[str, Any], on_error: str = "raise") -> 
         if "episodes" in opts:
             opts["episodes"] = [int(e) for e in opts["episodes"]]
         return LeRobotSource(on_error=on_error, **opts)
+    if "path" not in opts:
+        raise SourceError(f"{kind} source: the entry needs path = '<{_PATH_WHAT[kind]}>'")
+    if kind == "hdf5":
+        from pipeline.sources.hdf5 import Hdf5Source
+
+        return Hdf5Source(on_error=on_error, **opts)
+    if kind == "replay_buffer":
+        from pipeline.sources.replay_buffer import ReplayBufferSource
+
+        return ReplayBufferSource(on_error=on_error, **opts)
     from pipeline.sources.mcap import McapSource
 
-    if "path" not in opts:
-        raise SourceError("mcap source: the entry needs path = '<file.mcap or directory>'")
     return McapSource(on_error=on_error, **opts)
+
+
+_PATH_WHAT = {
+    "mcap": "file.mcap, file.bag or directory",
+    "hdf5": "robomimic .hdf5 file or a directory of them",
+    "replay_buffer": "replay buffer .zarr directory or .zarr.zip",
+}
 
 
 def data_available(kind: str, options: dict[str, Any]) -> bool:
@@ -118,7 +148,7 @@ def data_available(kind: str, options: dict[str, Any]) -> bool:
         opts = _clean(kind, dict(options))
     except SourceError:
         return False
-    if kind == "mcap":
+    if kind in PATH_KINDS:
         return Path(str(opts.get("path", ""))).expanduser().exists()
     root = opts.get("root")
     if root and (kind == "rlbench" or _rlbench_root(kind, opts)):
@@ -152,11 +182,9 @@ def missing_data_message(name: str, entry: Any) -> str:
     file = getattr(entry, "file", None)
     where = f" (registry entry {file})" if file else ""
     lines = [f"dataset {name!r} is not on this machine{where}."]
-    if kind == "mcap":
+    if kind in PATH_KINDS:
         path = str(settings.get("path", ""))
-        lines.append(
-            f"  It reads MCAP from path = {path!r}; put the .mcap file or the ROS 2 bag directory there."
-        )
+        lines.append(f"  It reads path = {path!r}; put the {_PATH_WHAT[kind]} there.")
     else:
         root = str(settings.get("root", ""))
         m = _UNSET_VAR.search(root)

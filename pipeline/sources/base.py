@@ -146,3 +146,54 @@ class Source(Protocol):
         ``state`` (n,S) f32, and ``gt_masks`` (n,H,W) u8 when the source has
         ground truth. Raises SourceError naming file/episode/frame."""
         ...
+
+
+EPISODES_ACCEPTS = (
+    "a number N (the first N episodes) or a list of episode ids (episodes=4,5 or episodes=[4,5])"
+)
+
+
+def episodes_spec(value: Any, where: str) -> int | tuple[int, ...] | None:
+    """The `episodes` option of a source checked for form: None (all), N or episode ids. Sources check
+    it when made, so a wrong type fails before a store is touched, as one line."""
+    if value is None:
+        return None
+    if _is_int(value):
+        if value < 1:
+            raise SourceError(f"{where}: episodes={value}: takes {EPISODES_ACCEPTS}; N must be >= 1")
+        return int(value)
+    if isinstance(value, (list, tuple)) and value and all(_is_int(e) for e in value):
+        ids = tuple(int(e) for e in value)
+        dup = sorted({e for e in ids if ids.count(e) > 1})
+        if dup:
+            raise SourceError(f"{where}: episodes={list(ids)} names episodes {dup} more than once")
+        return ids
+    raise SourceError(f"{where}: episodes takes {EPISODES_ACCEPTS}, got {value!r}")
+
+
+def select_episodes(spec: Any, available_ids: list[int] | tuple[int, ...], where: str) -> list[int]:
+    """The episode ids that `episodes = spec` selects from `available_ids` (the source's order): all for
+    None, the first N for N, the given ids in the given order for a list. Every source reads the
+    option through this, so `--set episodes=...` means the same for each."""
+    spec = episodes_spec(spec, where)
+    ids = [int(e) for e in available_ids]
+    if spec is None:
+        return ids
+    if isinstance(spec, int):
+        if spec > len(ids):
+            raise SourceError(
+                f"{where}: episodes={spec} asks for the first {spec} episodes; it has {len(ids)}"
+            )
+        return ids[:spec]
+    have = set(ids)
+    missing = [e for e in spec if e not in have]
+    if missing:
+        raise SourceError(
+            f"{where}: episodes {missing} do not exist; the dataset has episodes "
+            f"{min(ids, default=0)}..{max(ids, default=-1)} ({len(ids)} in all)"
+        )
+    return list(spec)
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))

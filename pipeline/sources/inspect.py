@@ -1,5 +1,6 @@
-"""What is in a recording: topics, types, message counts and rates (MCAP, ROS 2 bags), or features and
-episodes (LeRobot).
+"""What is in a recording: topics, types, message counts and rates (MCAP, ROS 2 and ROS 1 bags),
+features and episodes (LeRobot), or demos, keys, cameras and filters (robomimic HDF5, diffusion_policy
+replay buffers).
 
 For MCAP files with a summary, log times come from the message index records
 next to each chunk, so no chunk is decompressed; files without a summary are
@@ -22,7 +23,7 @@ import numpy as np
 
 from pipeline.sources.align import align
 from pipeline.sources.base import SourceError
-from pipeline.sources.mcap import _bag_info, _bag_reader, episode_files, linear_survey
+from pipeline.sources.mcap import _bag_info, _bag_reader, episode_files, linear_survey, read_by_rosbags
 from pipeline.sources.mcap_decode import is_image_schema
 
 
@@ -92,17 +93,20 @@ def pairing_offsets(frames: np.ndarray, others: dict[str, np.ndarray]) -> list[P
 
 
 def inspect_bag(bag: Path) -> tuple[FileReport, dict[str, np.ndarray]]:
-    """A bag that rosbags reads (sqlite3 storage, or compressed): topics, counts, rates from log times."""
-    info = _bag_info(bag)
+    """A bag that rosbags reads (ROS 2 sqlite3 storage or compressed; ROS 1): topics, counts, rates
+    from log times."""
+    ros1 = bag.suffix == ".bag"
+    info = {"storage_identifier": "ROS 1"} if ros1 else _bag_info(bag)
     try:
         with _bag_reader(bag) as reader:
-            schema_enc = {c.topic: (c.msgtype, "cdr") for c in reader.connections}
+            schema_enc = {c.topic: (c.msgtype, "ros1" if ros1 else "cdr") for c in reader.connections}
             times: dict[str, list[int]] = {t: [] for t in schema_enc}
             for conn, t, _ in reader.messages():
                 times[conn.topic].append(int(t))
         error = None
     except Exception as e:
-        schema_enc, times, error = {}, {}, f"unreadable ROS 2 bag ({type(e).__name__}: {e})"
+        kind = "ROS 1" if ros1 else "ROS 2"
+        schema_enc, times, error = {}, {}, f"unreadable {kind} bag ({type(e).__name__}: {e})"
     per_topic = {k: np.sort(np.asarray(v, np.int64)) for k, v in times.items()}
     storage = str(info.get("storage_identifier") or "?")
     mode = info.get("compression_mode") or ""
@@ -201,19 +205,112 @@ def inspect_lerobot(root: Path) -> dict:
     }
 
 
+def _shape_of(node) -> dict:
+    return {"dtype": str(node.dtype), "shape": list(node.shape[1:])}
+
+
+def inspect_hdf5(path: Path) -> dict:
+    """A robomimic-layout file (or a directory of them): per file its demos, frames, env, filters; the
+    first demo's keys with their per-frame shape, which of them are cameras and segmentations."""
+    import h5py
+
+    from pipeline.sources.hdf5 import demo_names, file_fps, file_task, hdf5_files, image_keys, open_file
+
+    files, keys, cameras = [], {}, []
+    for p in hdf5_files(path):
+        with open_file(p) as f:
+            names = demo_names(f, p)
+            lengths = [
+                int(f["data"][n]["actions"].shape[0]) if "actions" in f["data"][n] else 0 for n in names
+            ]
+            files.append(
+                {
+                    "path": str(p),
+                    "demos": len(names),
+                    "frames": int(sum(lengths)),
+                    "task": file_task(f),
+                    "fps": file_fps(f),
+                    "filters": {k: len(v) for k, v in f["mask"].items()} if "mask" in f else {},
+                }
+            )
+            if not keys:
+                demo = f["data"][names[0]]
+                def add(key: str, node) -> None:  # visititems stops at a callback that returns a value
+                    if isinstance(node, h5py.Dataset):
+                        keys[key] = _shape_of(node)
+
+                demo.visititems(add)
+                cameras = image_keys(demo)
+    segs = sorted(k for k in keys if "_segmentation" in k)
+    return {
+        "kind": "hdf5",
+        "path": str(path),
+        "files": files,
+        "keys": keys,
+        "cameras": cameras,
+        "segmentations": segs,
+    }
+
+
+def inspect_replay_buffer(path: Path) -> dict:
+    """A diffusion_policy replay buffer: episodes, frames, and the data/ arrays with their per-frame shape."""
+    from pipeline.sources.replay_buffer import episode_ends, open_replay_buffer
+
+    root = open_replay_buffer(path)
+    ends = episode_ends(root, path)
+    arrays = {f"data/{k}": _shape_of(root["data"][k]) for k in sorted(root["data"].array_keys())}
+    lengths = np.diff(np.concatenate([[0], ends]))
+    return {
+        "kind": "replay_buffer",
+        "path": str(path),
+        "zarr_format": root.metadata.zarr_format,
+        "episodes": len(ends),
+        "frames": int(ends[-1]),
+        "episode_frames": {
+            "min": int(lengths.min()),
+            "median": float(np.median(lengths)),
+            "max": int(lengths.max()),
+        },
+        "arrays": arrays,
+        "cameras": [
+            k
+            for k, v in arrays.items()
+            if v["dtype"] == "uint8" and len(v["shape"]) == 3 and v["shape"][-1] == 3
+        ],
+    }
+
+
+def is_replay_buffer(path: Path) -> bool:
+    return path.suffix == ".zip" or (path / "meta" / "episode_ends").exists()
+
+
+def is_hdf5(path: Path) -> bool:
+    from pipeline.sources.hdf5 import SUFFIXES
+
+    return path.suffix in SUFFIXES or (path.is_dir() and any(p.suffix in SUFFIXES for p in path.iterdir()))
+
+
 def inspect_path(path: str | Path) -> dict:
-    """A JSON-able report of a LeRobot root, an MCAP file, a ROS 2 bag directory or a directory of them."""
+    """A JSON-able report of a LeRobot root, an MCAP file, a ROS 2 bag directory, a ROS 1 bag, a
+    directory of them, a robomimic HDF5 file (or a directory of them) or a replay buffer."""
     path = Path(path).expanduser()
     if (path / "meta" / "info.json").is_file():
         return inspect_lerobot(path)
+    if path.exists() and is_replay_buffer(path):
+        return inspect_replay_buffer(path)
+    if path.exists() and is_hdf5(path):
+        return inspect_hdf5(path)
     eps = episode_files(path)
     if not eps:
-        raise SourceError(f"{path}: neither a LeRobot dataset (meta/info.json) nor MCAP files / ROS 2 bags")
+        raise SourceError(
+            f"{path}: neither a LeRobot dataset (meta/info.json), MCAP files / ROS bags, robomimic HDF5 "
+            "files nor a replay buffer (meta/episode_ends)"
+        )
     episodes = []
     for name, files in eps:
         reports, times = [], {}
         for f in files:
-            rep, per_topic = inspect_bag(f) if f.is_dir() else _survey_mcap(f)
+            rep, per_topic = inspect_bag(f) if read_by_rosbags(f) else _survey_mcap(f)
             reports.append(asdict(rep))
             for topic, t in per_topic.items():
                 times[topic] = np.concatenate([times.get(topic, np.zeros(0, np.int64)), t])
@@ -240,6 +337,26 @@ def format_report(report: dict) -> str:
         ]
         for k, v in report["features"].items():
             lines.append(f"  {k:<36} {v['dtype']:<8} {v['shape']}")
+        return "\n".join(lines)
+    if report["kind"] == "hdf5":
+        lines = []
+        for f in report["files"]:
+            filters = ", ".join(f"{k} ({n})" for k, n in f["filters"].items()) or "none"
+            fps = f"{f['fps']:g} Hz" if f["fps"] else "rate not stored"
+            lines.append(f"{f['path']}: robomimic HDF5, {f['demos']} demos, {f['frames']} frames, {fps}")
+            lines.append(f"  task: {f['task'] or '-'}; filters: {filters}")
+        lines.append(f"  cameras: {', '.join(report['cameras']) or '(none: low-dim only)'}")
+        lines.append(f"  segmentations: {', '.join(report['segmentations']) or '(none)'}")
+        lines += [f"  {k:<44} {v['dtype']:<8} {v['shape']}" for k, v in report["keys"].items()]
+        return "\n".join(lines)
+    if report["kind"] == "replay_buffer":
+        e = report["episode_frames"]
+        lines = [
+            f"{report['path']}: replay buffer (zarr v{report['zarr_format']}), {report['episodes']} episodes, "
+            f"{report['frames']} frames (per episode {e['min']} / {e['median']:g} / {e['max']}, min / median / max)",
+            f"  cameras: {', '.join(report['cameras']) or '(none)'}",
+        ]
+        lines += [f"  {k:<36} {v['dtype']:<8} {v['shape']}" for k, v in report["arrays"].items()]
         return "\n".join(lines)
     lines = []
     for ep in report["episodes"]:

@@ -1,11 +1,14 @@
-"""MCAP logs and ROS 2 bags (`ros2 bag record`, in MCAP or sqlite3 storage, Foxglove tooling).
+"""MCAP logs, ROS 2 bags (`ros2 bag record`, in MCAP or sqlite3 storage, Foxglove tooling) and
+ROS 1 bags (`rosbag record`, `.bag`).
 
-Episodes: a single .mcap file is one episode; a ROS 2 bag directory (holding
-metadata.yaml) is one episode; any other directory holds episodes: its .mcap
-files and its bag sub-directories, sorted by name. An uncompressed MCAP bag is
+Episodes: a single .mcap or .bag file is one episode; a ROS 2 bag directory
+(holding metadata.yaml) is one episode; any other directory holds episodes:
+its .mcap and .bag files and its bag sub-directories, sorted by name. An uncompressed MCAP bag is
 read as its split files in order with mcap's reader; a bag in sqlite3 storage
 (`.db3`, the default before Jazzy) or with rosbag2's zstd compression (per
-file or per message) is read with `rosbags`.
+file or per message) is read with `rosbags`, and so is a ROS 1 bag (its
+message definitions come from the bag; header stamps and the pairing rules
+are the same as for ROS 2).
 
 Each image message on the image topic is a frame. Its time is its
 `header.stamp` (`time_base="header"`, the default; log time for a message
@@ -100,18 +103,25 @@ def _bag_reader(bag: Path):
     return AnyReader([bag], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
 
 
+def read_by_rosbags(p: Path) -> bool:
+    """Whether an episode file is read with rosbags: a ROS 2 bag directory or a ROS 1 .bag file."""
+    return p.is_dir() or p.suffix == ".bag"
+
+
 def _bag_topics(bag: Path) -> dict[str, tuple[str, str]]:
     try:
         with _bag_reader(bag) as reader:
-            return {c.topic: (c.msgtype, "cdr") for c in reader.connections}
+            return {
+                c.topic: (c.msgtype, "ros1" if bag.suffix == ".bag" else "cdr") for c in reader.connections
+            }
     except SourceError:
         raise
     except Exception as e:
-        raise SourceError(f"{bag}: unreadable ROS 2 bag ({type(e).__name__}: {e})") from e
+        raise SourceError(f"{bag}: unreadable {_storage_name(bag)} ({type(e).__name__}: {e})") from e
 
 
 class _Bag:
-    """One open ROS 2 bag directory (rosbags' AnyReader), kept open between reads like `_File`:
+    """One open bag, a ROS 2 directory or a ROS 1 file (rosbags' AnyReader), kept open between reads like `_File`:
     opening parses its metadata and indexes, which costs more than reading one chunk's frames."""
 
     def __init__(self, path: Path):
@@ -120,7 +130,7 @@ class _Bag:
             self.reader = _bag_reader(path)
             self.reader.open()
         except Exception as e:
-            raise SourceError(f"{path}: unreadable ROS 2 bag ({type(e).__name__}: {e})") from e
+            raise SourceError(f"{path}: unreadable {_storage_name(path)} ({type(e).__name__}: {e})") from e
 
     def close(self) -> None:
         self.reader.close()
@@ -159,7 +169,7 @@ def _mcap_records(triples, decoder: MessageDecoder):
 
 
 def _storage_name(p: Path) -> str:
-    return "ROS 2 bag" if p.is_dir() else "MCAP"
+    return "ROS 2 bag" if p.is_dir() else "ROS 1 bag" if p.suffix == ".bag" else "MCAP"
 
 
 def episode_files(path: Path) -> list[tuple[str, tuple[Path, ...]]]:
@@ -174,7 +184,7 @@ def episode_files(path: Path) -> list[tuple[str, tuple[Path, ...]]]:
         return [(path.name, files)] if files else []
     eps = []
     for child in sorted(path.iterdir()):
-        if child.is_file() and child.suffix == ".mcap":
+        if child.is_file() and child.suffix in (".mcap", ".bag"):
             eps.append((child.name, (child,)))
         elif child.is_dir() and (child / "metadata.yaml").is_file():
             files = _bag_files(child)
@@ -371,7 +381,7 @@ class McapSource(OpenFilesPerThread):
             return self._scanned[0]
         eps = episode_files(self.path)
         if not eps:
-            raise SourceError(f"{self.path}: no .mcap files (nor ROS 2 bag directories) found")
+            raise SourceError(f"{self.path}: no .mcap or .bag files (nor ROS 2 bag directories) found")
         kept: list[_Episode] = []
         skipped: list[str] = []
         dropped = 0
@@ -424,7 +434,7 @@ class McapSource(OpenFilesPerThread):
         """topic -> (schema name, message encoding) over the episode's files (summary, else a linear pass)."""
         topics: dict[str, tuple[str, str]] = {}
         for p in files:
-            if p.is_dir():
+            if read_by_rosbags(p):
                 for t, v in _bag_topics(p).items():
                     topics.setdefault(t, v)
                 continue
@@ -565,8 +575,8 @@ class McapSource(OpenFilesPerThread):
         return ep, int((~keep).sum()) + n_dup
 
     def _records(self, p: Path, topics: list[str], decoder: MessageDecoder):
-        """Messages of one file (or rosbags-read bag directory) on `topics`, in log time order."""
-        if p.is_dir():
+        """Messages of one file (or rosbags-read bag) on `topics`, in log time order."""
+        if read_by_rosbags(p):
             return _bag_records(p, topics)
         return _mcap_records(_messages_of(p, topics), decoder)
 
@@ -652,7 +662,7 @@ class McapSource(OpenFilesPerThread):
         for p in ep.files:
             path = Path(p)
             try:
-                if path.is_dir():
+                if read_by_rosbags(path):
                     records = self._open_cached(path, _Bag, _MAX_OPEN_BAGS).records([topic], t_lo, t_hi)
                 else:
                     records = _mcap_records(self._open(path).messages([topic], t_lo, t_hi), decoder)
