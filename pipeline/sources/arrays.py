@@ -23,11 +23,14 @@ def key_list(value: str | Sequence[str] | None, option: str) -> list[str]:
     raise SourceError(f"{option} must be a key or a list of keys, got {value!r}")
 
 
-def vector_block(get: Callable[[str], Any], keys: list[str], n: int, where: str, what: str) -> np.ndarray:
+def vector_block(
+    get: Callable[[str], Any], keys: list[str], n: int, where: str, what: str, finite: bool = True
+) -> np.ndarray:
     """(n, D) float32: the datasets `keys` (each (n,) or (n, d)) side by side, in order.
 
     `get(key)` returns an array-like or raises KeyError. A missing key, a length other than `n` or
-    a value that is not finite is a SourceError naming `where` and the frame.
+    a value that is not finite (unless `finite` is False: the caller checks per episode) is a
+    SourceError naming `where` and the frame.
     """
     if not keys:
         return np.zeros((n, 0), np.float32)
@@ -45,7 +48,7 @@ def vector_block(get: Callable[[str], Any], keys: list[str], n: int, where: str,
         parts.append(raw.reshape(n, -1).astype(np.float32))
     out = np.concatenate(parts, axis=1)
     bad = ~np.isfinite(out).all(axis=1)
-    if bad.any():
+    if finite and bad.any():
         k = int(np.flatnonzero(bad)[0])
         raise SourceError(
             f"{where}: frame {k}: {what} ({', '.join(keys)}) is not finite ({out[k].tolist()}); "

@@ -218,8 +218,9 @@ class Hdf5Source(OpenFilesPerThread):
         fps = self.fps
         for path in hdf5_files(self.path):
             with open_file(path) as f:
+                names = demo_names(f, path)
                 task = file_task(f)
-                listed += [(path, name, task) for name in demo_names(f, path)]
+                listed += [(path, name, task) for name in names]
                 if chosen is not None:
                     chosen |= {(path, n) for n in filter_names(f, path, self.filter_key)}
                 fps = fps or file_fps(f)
@@ -248,7 +249,7 @@ class Hdf5Source(OpenFilesPerThread):
             action_dim=kept[0].action.shape[1],
             state_dim=kept[0].state.shape[1],
             has_ground_truth=mask_key is not None,
-            ground_truth_names={i: f"instance {i}" for i in ref.get("gt_ids", ())},
+            ground_truth_names={i: f"instance {i}" for i in sorted(ref.get("gt_ids", ()))},
             skipped=tuple(skipped),
         )
         self._scanned = (index, kept, mask_key)
@@ -280,18 +281,15 @@ class Hdf5Source(OpenFilesPerThread):
 
     def _scan_mask(self, demo, where: str, n: int, size: tuple[int, int], ref: dict) -> None:
         """Settle the mask key on the first kept demo (explicit, or the camera's default where
-        present); every later demo must have it too. Names come from the first demo's ids."""
+        present); every later demo must have it too. Names come from each demo's first and last
+        frame's ids."""
         if "mask_key" not in ref:
             key = self.mask_key or default_mask_key(self.camera_key)
             if key is not None and key not in demo:
                 if self.mask_key:
                     raise SourceError(f"{where}: no mask_key {key!r}")
                 key = None
-            ref["mask_key"] = key
-            if key is not None:
-                first = gt_ids(demo[key][:1], key, where)
-                last = gt_ids(demo[key][-1:], key, where)
-                ref["gt_ids"] = tuple(int(v) for v in np.union1d(first, last) if v > 0)
+            ref["mask_key"], ref["gt_ids"] = key, set()
         key = ref["mask_key"]
         if key is None:
             return
@@ -302,6 +300,8 @@ class Hdf5Source(OpenFilesPerThread):
             raise SourceError(
                 f"{where}: {key!r} is {tuple(shape)}, the frames are ({n}, {size[0]}, {size[1]})"
             )
+        ends = gt_ids(demo[key][[0, n - 1] if n > 1 else [0]], key, where)
+        ref["gt_ids"] |= {int(v) for v in np.unique(ends) if v > 0}
 
     # ---- read
     def read(self, start: int, stop: int) -> dict[str, np.ndarray]:

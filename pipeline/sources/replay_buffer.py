@@ -173,15 +173,19 @@ class ReplayBufferSource(OpenFilesPerThread):
                     f"{self.path}: meta/episode_ends says {len(ends)} episodes of {n} frames in all, "
                     f"but {key} has {length} frames"
                 )
-        action_all = vector_block(lambda k: root[k][:], self.action_keys, n, str(self.path), "action")
-        state_all = vector_block(lambda k: root[k][:], self.state_keys, n, str(self.path), "state")
+        action_all = vector_block(lambda k: root[k][:], self.action_keys, n, str(self.path), "action", False)
+        state_all = vector_block(lambda k: root[k][:], self.state_keys, n, str(self.path), "state", False)
         starts = np.concatenate([[0], ends[:-1]])
         kept, skipped = [], []
         for i in select_episodes(self.episodes, list(range(len(ends))), str(self.path)):
             a, b = int(starts[i]), int(ends[i])
             bad = ~(np.isfinite(action_all[a:b]).all(1) & np.isfinite(state_all[a:b]).all(1))
             if bad.any():
-                msg = f"{self.path}: episode {i} frame {int(np.flatnonzero(bad)[0])}: action or state is not finite"
+                k = int(np.flatnonzero(bad)[0])
+                msg = (
+                    f"{self.path}: episode {i} frame {k} (data row {a + k}): action or state is not finite "
+                    f"(action {action_all[a + k].tolist()}, state {state_all[a + k].tolist()})"
+                )
                 if self.on_error == "raise":
                     raise SourceError(msg)
                 skipped.append(msg)
