@@ -22,7 +22,12 @@ STATE_STAMP_AFTER = 4_000_000  # joint state k is stamped 4 ms after frame k's s
 
 
 def write_ros1_bag(
-    path: Path, episode: int = 0, frames: int = 6, image: str = "raw", with_image: bool = True
+    path: Path,
+    episode: int = 0,
+    frames: int = 6,
+    image: str = "raw",
+    with_image: bool = True,
+    compression: str | None = None,
 ) -> Path:
     """/camera/image_raw (sensor_msgs/Image rgb8) or /camera/image/compressed (PNG), /cmd
     (std_msgs/Float64MultiArray, no header) and /joint_states (sensor_msgs/JointState)."""
@@ -77,7 +82,10 @@ def write_ros1_bag(
         )
         events.append((stamp + STATE_STAMP_AFTER + 1_000_000, "/joint_states", typ, msg))
     path.parent.mkdir(parents=True, exist_ok=True)
-    with Writer(path) as w:
+    w = Writer(path)
+    if compression:
+        w.set_compression(Writer.CompressionFormat[compression])
+    with w:
         conns = {}
         for t, topic, typ, msg in sorted(events, key=lambda e: e[0]):
             if topic not in conns:
@@ -92,9 +100,11 @@ def source(path: Path, **opts):
     )
 
 
-@pytest.mark.parametrize("image", ["raw", "compressed"])
-def test_frames_actions_and_states_pair_by_header_stamps(tmp_path, image):
-    path = write_ros1_bag(tmp_path / "ep.bag", episode=1, image=image)
+@pytest.mark.parametrize(
+    ("image", "compression"), [("raw", None), ("compressed", None), ("raw", "BZ2"), ("raw", "LZ4")]
+)
+def test_frames_actions_and_states_pair_by_header_stamps(tmp_path, image, compression):
+    path = write_ros1_bag(tmp_path / "ep.bag", episode=1, image=image, compression=compression)
     src = source(path)
     index = src.scan()
     assert index.n_frames == 6 and index.dropped_frames == 0
