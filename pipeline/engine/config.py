@@ -22,7 +22,7 @@ __all__ = ["ConfigError"]  # re-exported: callers of the engine catch it from he
 
 
 REGISTRY_DIR = Path(__file__).parents[1] / "datasets"
-SOURCE_KINDS = ("lerobot", "mcap", "builtin")
+SOURCE_KINDS = ("lerobot", "mcap", "rlbench", "hdf5", "replay_buffer", "builtin")
 # Short names users type, mapped onto the parameter they mean.
 ALIASES = {"backbone": "attend.backbone"}
 # `--set preset=NAME`: a named set of overrides, applied where it stands (later --set items win).
@@ -190,8 +190,35 @@ def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry
     """File sources take `dataset.KEY` as a source setting (root, camera_key, ...); built-in datasets
     as a generation option (episodes, seed), except where the data goes (root)."""
     if entry.kind != "builtin" or key == "root":
+        if key == "episodes":  # every file source reads it alike: check its form before any file
+            from pipeline.sources.base import episodes_spec
+
+            episodes_spec(value, f"--set episodes (dataset {entry.name!r})")
         return dataclasses.replace(entry, settings={**entry.settings, key: _expand(value)})
+    value = _generator_option(entry, key, value)
     return dataclasses.replace(entry, options={**entry.options, key: value})
+
+
+def _generator_option(entry: DatasetEntry, key: str, value: Any) -> Any:
+    """A built-in dataset's option checked against its generator's default: the name must be one the
+    generator takes, and the value of the default's type (generators call int() on it)."""
+    from pipeline.builtin import module_for
+
+    generator = entry.settings.get("generator")
+    if not generator:
+        return value
+    defaults = getattr(module_for(str(generator)), "DEFAULTS", {})
+    where = f"--set {key}: dataset {entry.name!r} (built-in, generator {generator})"
+    if key not in defaults:
+        raise ConfigError(f"{where} takes no option {key!r}; options: {', '.join(sorted(defaults))}")
+    kind = type(defaults[key])
+    if kind is str and isinstance(value, (str, int, float)) and not isinstance(value, bool):
+        return str(value)
+    if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if kind is int and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    raise ConfigError(f"{where}: {key} takes {_accepts(kind)}, got {value!r}")
 
 
 def override(obj: Any, section: str, path: str, value: str) -> Any:
@@ -214,10 +241,26 @@ def override(obj: Any, section: str, path: str, value: str) -> Any:
             )
         hint = typing.get_type_hints(type(obj)).get(name, type(current))
         new = parse_value(value, hint, f"{section}.{name}")
+        if name == "device":
+            _check_device(new, f"{section}.{name}")
     try:
         return dataclasses.replace(obj, **{name: new})
     except (ValueError, TypeError) as e:  # __post_init__ validation
         raise ConfigError(f"{section}.{name}={value}: {e}") from None
+
+
+def _check_device(device: Any, key: str) -> None:
+    """A `device` setting torch cannot read fails here, as one line, not in a worker mid-run."""
+    if device in ("auto", FOLLOW_BACKBONE, "cpu") or not isinstance(device, str):
+        return
+    import torch
+
+    try:
+        torch.device(device)
+    except (RuntimeError, ValueError, TypeError):
+        raise ConfigError(
+            f"{key}: {device!r} is not a device; it takes auto, backbone, cpu, cuda, cuda:1, mps, ..."
+        ) from None
 
 
 def valid_keys(obj: Any) -> list[str]:
@@ -231,59 +274,151 @@ def valid_keys(obj: Any) -> list[str]:
     return keys
 
 
+# ---- parsing `--set` values: numbers, booleans and lists are read as TOML reads them
+
+_NULLS = ("none", "null", "")
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+_PLAIN = (str, int, float, bool)  # TOML values a JSON-able config can hold (dates are not)
+
+
 def parse_value(text: str, hint: Any, key: str) -> Any:
-    """Parse a command-line string as the field's annotated type."""
-    origin = typing.get_origin(hint)
-    args = typing.get_args(hint)
+    """Parse a command-line string as the field's annotated type; a wrong type is a ConfigError whose
+    one line names the key and what it accepts."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
-        if text.lower() in ("none", "null", "") and type(None) in args:
-            return None
-        for a in args:
-            if a is type(None):
-                continue
+        return _parse_union(text, args, key)
+    if origin is typing.Literal:
+        return _parse_literal(text, args, key)
+    if origin in (tuple, list):
+        return _parse_sequence(text, origin, args, key)
+    if hint is bool:
+        return _parse_bool(text, key)
+    if hint in (int, float):
+        return _parse_number(text, hint, key)
+    if hint is str:
+        return _parse_text(text, key)
+    raise ConfigError(f"{key}: unsupported parameter type {_type_name(hint)}")
+
+
+def _parse_union(text: str, args: tuple, key: str) -> Any:
+    if type(None) in args and text.strip().lower() in _NULLS:
+        return None
+    for a in args:
+        if a is not type(None):
             try:
                 return parse_value(text, a, key)
             except ConfigError:
                 pass
-        raise ConfigError(f"{key}: cannot parse {text!r} as {_type_name(hint)}")
-    if origin is typing.Literal:
-        for a in args:
-            if str(a) == text:
-                return a
-        raise ConfigError(f"{key}: {text!r} is not one of {', '.join(map(str, args))}")
-    if origin in (tuple, list):
-        items = [t.strip() for t in text.split(",") if t.strip()]
-        inner = args[0] if args else str
-        return origin(parse_value(t, inner, key) for t in items)
+    accepted = [_accepts(a) for a in args if a is not type(None)] + ["none"] * (type(None) in args)
+    raise ConfigError(f"{key}: {text!r} is not {' or '.join(accepted)}")
+
+
+def _parse_literal(text: str, args: tuple, key: str) -> Any:
+    value = _toml(text)
+    for a in args:
+        if str(a) == text.strip() or (type(value) is type(a) and value == a):
+            return a
+    raise ConfigError(f"{key}: {text!r} is not one of {', '.join(map(str, args))}")
+
+
+def _parse_sequence(text: str, origin: type, args: tuple, key: str) -> Any:
+    """`1,2`, `[1, 2]` or a single `1`; a fixed-length tuple must get exactly its length."""
+    items = _list_items(text, key)
+    variadic = len(args) == 2 and args[1] is Ellipsis
+    inner = list(args[:1] * len(items)) if variadic or not args else list(args)
+    if len(inner) != len(items):
+        raise ConfigError(f"{key}: {text!r} has {len(items)} items; it takes {len(inner)}")
     try:
-        if hint is bool:
-            low = text.lower()
-            if low in ("true", "1", "yes", "on"):
-                return True
-            if low in ("false", "0", "no", "off"):
-                return False
-            raise ValueError(text)
-        if hint in (int, float, str):
-            return hint(text)
-    except ValueError:
-        raise ConfigError(f"{key}: {text!r} is not a valid {_type_name(hint)}") from None
-    raise ConfigError(f"{key}: unsupported parameter type {_type_name(hint)}")
+        return origin(parse_value(t, h, key) for t, h in zip(items, inner, strict=True))
+    except ConfigError:
+        what = " and ".join(sorted({_accepts(h) for h in inner}))
+        raise ConfigError(f"{key}: {text!r} is not a list of {what}, e.g. 1,2 or [1, 2]") from None
+
+
+def _list_items(text: str, key: str) -> list[str]:
+    body = text.strip()
+    if body.startswith("["):
+        if not body.endswith("]"):
+            raise ConfigError(f"{key}: {text!r} opens a list with '[' but does not close it")
+        body = body[1:-1]
+    if "[" in body or "]" in body:
+        raise ConfigError(f"{key}: {text!r} is not a flat list; write items as 1,2 or [1, 2]")
+    return [t.strip() for t in body.split(",") if t.strip()]
+
+
+def _parse_bool(text: str, key: str) -> bool:
+    low = text.strip().lower()
+    if low in _TRUE or low in _FALSE:
+        return low in _TRUE
+    raise ConfigError(f"{key}: {text!r} is not {_accepts(bool)}")
+
+
+def _parse_number(text: str, hint: type, key: str) -> int | float:
+    value = _toml(text)
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, (int, float))
+        or (hint is int and isinstance(value, float))
+    ):
+        raise ConfigError(f"{key}: {text!r} is not {_accepts(hint)}")
+    return hint(value)
+
+
+def _parse_text(text: str, key: str) -> str:
+    """Any text is a string, except what TOML reads as a list or a table; "quoted" is unquoted."""
+    value = _toml(text)
+    if isinstance(value, (list, dict)):
+        raise ConfigError(f"{key}: {text!r} is a {type(value).__name__}; it takes {_accepts(str)}")
+    return value if isinstance(value, str) and text.strip()[:1] in ("'", '"') else text
+
+
+def _accepts(hint: Any) -> str:
+    """What a type accepts, in the words of an error message."""
+    names = {bool: "a boolean (true/false)", int: "an integer (int)", float: "a number (float)", str: "text"}
+    if hint in names:
+        return names[hint]
+    if typing.get_origin(hint) is typing.Literal:
+        return "one of " + ", ".join(map(str, typing.get_args(hint)))
+    return _type_name(hint)
 
 
 def _type_name(hint: Any) -> str:
     return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
 
 
+def _toml(text: str) -> Any:
+    """`text` as a TOML value (2, 1.5, true, [4, 5], "s"), or `text` itself where TOML reads no plain
+    value (bare words, paths, dates, several lines)."""
+    if "\n" in text or "\r" in text:
+        return text
+    try:
+        doc = tomllib.loads(f"v = {text}")
+    except tomllib.TOMLDecodeError:
+        return text
+    value = doc.get("v", text) if len(doc) == 1 else text
+    return value if _is_plain(value) else text
+
+
+def _is_plain(value: Any) -> bool:
+    if isinstance(value, list):
+        return all(_is_plain(v) for v in value)
+    if isinstance(value, dict):
+        return all(_is_plain(v) for v in value.values())
+    return isinstance(value, _PLAIN)
+
+
 def _parse_loose(text: str) -> Any:
-    """Dataset options have no declared types: take the most specific reading."""
-    for conv in (int, float):
-        try:
-            return conv(text)
-        except ValueError:
-            pass
-    low = text.lower()
-    if low in ("true", "false"):
-        return low == "true"
+    """Dataset options have no declared types: TOML's reading (2, 1.5, true, [4, 5]); `4,5` (numbers
+    only, so comma-separated task names stay text) as a list; else the text."""
+    value = _toml(text)
+    if value is not text:
+        return value
+    if text.strip().lower() in ("true", "false"):
+        return text.strip().lower() == "true"
+    if "," in text:
+        items = [_toml(t.strip()) for t in text.split(",")]
+        if all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in items):
+            return items
     return text
 
 

@@ -91,20 +91,22 @@ def execute_graph(
     ("tcp://HOST:PORT").
     """
     bars = _Progress(frames_per_key, totals, progress)
+    # Tasks limit the (process-wide) BLAS pool to one thread. Whatever ran in this process (the
+    # threads scheduler, an in-process cluster) gives it back when the graph is done.
     try:
-        if scheduler == "threads":
-            # tasks limit the (process-wide) BLAS pool to one thread; give it back afterwards
-            with _Callback(bars), threadpool_limits(limits=None):
-                dask.threaded.get(graph, targets, num_workers=workers)
-        elif scheduler == "processes":
-            with _Callback(bars):
-                dask.multiprocessing.get(graph, targets, num_workers=workers)
-        elif scheduler == "distributed" or "://" in scheduler:
-            _run_distributed(graph, targets, bars, scheduler, workers, threads_per_worker)
-        else:
-            raise ValueError(
-                f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT"
-            )
+        with threadpool_limits(limits=None):
+            if scheduler == "threads":
+                with _Callback(bars):
+                    dask.threaded.get(graph, targets, num_workers=workers)
+            elif scheduler == "processes":
+                with _Callback(bars):
+                    dask.multiprocessing.get(graph, targets, num_workers=workers)
+            elif scheduler == "distributed" or "://" in scheduler:
+                _run_distributed(graph, targets, bars, scheduler, workers, threads_per_worker)
+            else:
+                raise ValueError(
+                    f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT"
+                )
     finally:
         seconds = bars.close()
     return seconds
@@ -115,6 +117,8 @@ def _run_distributed(
 ) -> None:
     from distributed import Client, LocalCluster, as_completed
 
+    from pipeline.engine.worker_plugin import WarmUpPlugin
+
     cluster = None
     if scheduler == "distributed":
         cluster = LocalCluster(
@@ -124,6 +128,8 @@ def _run_distributed(
     else:
         client = Client(scheduler, timeout="10s")
     try:
+        # before a worker's first task, and on every worker that joins later
+        client.register_plugin(WarmUpPlugin(), name="soft-warm-up")
         futures = client.get(graph, targets, sync=False)
         for fut in as_completed(futures):
             if fut.status == "error":

@@ -6,6 +6,8 @@ small picklable description and the stage is looked up by name on the worker.
 
 from __future__ import annotations
 
+import importlib
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -51,18 +53,32 @@ class FitJob:
     inputs: tuple[tuple[str, str], ...]
 
 
-def import_shared_modules() -> None:
-    """Finish importing, in this thread, the modules that a task may import lazily in another.
+# Modules a task may import lazily, in one thread, while another thread of the same worker uses them
+# without importing: scikit-learn's KMeans reads sys.modules["pandas"].DataFrame, and pandas arrives
+# with pyarrow.dataset, which the LeRobot reader's pq.read_table imports on first use.
+WARM_MODULES = ("pandas", "pyarrow.dataset", "pipeline.engine.registry")
+_warm_lock = threading.Lock()
+_warm_done = False
 
-    A worker runs tasks in threads. The LeRobot reader's ``pq.read_table`` imports
-    ``pyarrow.dataset`` and with it pandas (0.5 s or more in a fresh worker), while
-    scikit-learn's KMeans reads ``sys.modules["pandas"].DataFrame`` without importing it, and so
-    can see a half-initialised module ("partially initialized module 'pandas' has no attribute
-    'DataFrame'"). ``import`` blocks until a module another thread is importing is complete, so
-    importing both here, before any stage code, closes that window.
+
+def warm_up() -> None:
+    """Import, once per process and under a lock, every module a task may import lazily.
+
+    ``import`` blocks until a module another thread is importing is complete, but a reader of
+    ``sys.modules`` does not: KMeans then sees a half-initialised pandas ("partially initialized
+    module 'pandas' has no attribute 'DataFrame'"). Importing them before any stage code runs
+    closes that window. The runner also calls this from a Dask worker plugin, before a worker's
+    first task (pipeline/engine/scheduling.py); the call at the top of each task covers the
+    threads and processes schedulers and is a flag check after the first.
     """
-    import pandas  # noqa: F401
-    import pyarrow.dataset  # noqa: F401
+    global _warm_done
+    if _warm_done:
+        return
+    with _warm_lock:
+        if not _warm_done:
+            for name in WARM_MODULES:
+                importlib.import_module(name)
+            _warm_done = True
 
 
 def one_thread_pools() -> None:
@@ -99,7 +115,7 @@ def read_fit_state(fit_root: str | None, stage: str) -> dict[str, np.ndarray]:
 
 
 def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int]:
-    import_shared_modules()
+    warm_up()
     stage = lookup_stage(job.stage)
     inputs = read_inputs(job.inputs, np.asarray(job.frames, dtype=np.int64), stage.optional_reads)
     one_thread_pools()
@@ -143,7 +159,7 @@ def call_stage(
 
 
 def run_chunk(job: ChunkJob, *_deps: Any) -> tuple[str, int, int]:
-    import_shared_modules()
+    warm_up()
     stage = lookup_stage(job.stage)
     rows = slice(job.start, job.stop)
     if job.source is not None:

@@ -117,8 +117,6 @@ def make_source(kind: str, options: dict[str, Any], on_error: str = "raise") -> 
     if kind == "lerobot":
         from pipeline.sources.lerobot import LeRobotSource
 
-        if "episodes" in opts:
-            opts["episodes"] = [int(e) for e in opts["episodes"]]
         return LeRobotSource(on_error=on_error, **opts)
     if "path" not in opts:
         raise SourceError(f"{kind} source: the entry needs path = '<{_PATH_WHAT[kind]}>'")

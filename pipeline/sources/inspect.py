@@ -235,6 +235,7 @@ def inspect_hdf5(path: Path) -> dict:
             )
             if not keys:
                 demo = f["data"][names[0]]
+
                 def add(key: str, node) -> None:  # visititems stops at a callback that returns a value
                     if isinstance(node, h5py.Dataset):
                         keys[key] = _shape_of(node)

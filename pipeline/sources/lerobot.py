@@ -28,7 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.engine.fingerprints import folder_files, tree_digest
-from pipeline.sources.base import EpisodeInfo, OpenFilesPerThread, SourceError, SourceIndex, read_by_episode
+from pipeline.sources.base import (
+    EpisodeInfo,
+    OpenFilesPerThread,
+    SourceError,
+    SourceIndex,
+    episodes_spec,
+    read_by_episode,
+    select_episodes,
+)
 
 GT_SIDECAR = "soft_ground_truth.zarr"
 _MAX_OPEN_VIDEOS = 4  # per thread
@@ -170,7 +178,7 @@ class LeRobotSource(OpenFilesPerThread):
         camera_key: str | None = None,
         action_key: str = "action",
         state_key: str | None = "observation.state",
-        episodes: list[int] | tuple[int, ...] | None = None,
+        episodes: int | list[int] | tuple[int, ...] | None = None,
         on_error: str = "raise",
         revision: str | None = None,
     ):
@@ -183,7 +191,8 @@ class LeRobotSource(OpenFilesPerThread):
         self.camera_key = camera_key
         self.action_key = action_key
         self.state_key = state_key
-        self.episodes = tuple(int(e) for e in episodes) if episodes is not None else None
+        # None: all; N: the first N; ids: those (base.select_episodes)
+        self.episodes = episodes_spec(episodes, f"lerobot source {root or repo_id}")
         self.on_error = on_error
         self.revision = revision
         self._scanned: tuple[SourceIndex, tuple[_Episode, ...], str, dict] | None = None
@@ -285,6 +294,10 @@ class LeRobotSource(OpenFilesPerThread):
                 eps.append(_Episode(ep, int(r["length"]), task, data_file, video_file, from_ts))
         return features, eps, float(meta.fps)
 
+    def _chosen_ids(self, root: Path) -> list[int]:
+        """Ids of the episodes the `episodes` option selects, in the order they are read."""
+        return select_episodes(self.episodes, [e.index for e in self._load_meta(root)[2]], str(root))
+
     # ---- Source protocol
     def describe(self) -> dict:
         root = self._resolve_root()
@@ -295,7 +308,7 @@ class LeRobotSource(OpenFilesPerThread):
             "camera_key": self.camera_key,
             "action_key": self.action_key,
             "state_key": self.state_key,
-            "episodes": list(self.episodes) if self.episodes is not None else None,
+            "episodes": self._chosen_ids(root) if self.episodes is not None else None,
             "on_error": self.on_error,
             # bytes of every file the chosen episodes read (meta, their parquet and videos, the GT
             # sidecar), cached by size and mtime
@@ -308,7 +321,7 @@ class LeRobotSource(OpenFilesPerThread):
         files = folder_files(root)
         if self.episodes is None:
             return files
-        chosen = set(self.episodes)
+        chosen = set(self._chosen_ids(root))
         used = {
             f
             for ep in self._load_meta(root)[2]
@@ -336,16 +349,7 @@ class LeRobotSource(OpenFilesPerThread):
                     f"{info_path}: {what} {key!r} is not a feature; features: {sorted(features)}"
                 )
         by_id = {e.index: e for e in all_eps}
-        if self.episodes is not None:
-            missing = [e for e in self.episodes if e not in by_id]
-            if missing:
-                raise SourceError(
-                    f"{root}: episodes {missing} do not exist; the dataset has episodes "
-                    f"{min(by_id, default=0)}..{max(by_id, default=-1)} ({len(by_id)} in all)"
-                )
-            chosen = [by_id[e] for e in self.episodes]
-        else:
-            chosen = all_eps
+        chosen = [by_id[e] for e in self._chosen_ids(root)]
         if not chosen:
             raise SourceError(f"{root}: the dataset has no episodes")
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 from safetensors.torch import save_file
 
 from pipeline.models.backbones import backbone_info, create_model, load_backbone
@@ -71,18 +72,54 @@ def test_writes_every_array_in_its_spec_dtype(weights) -> None:
         np.testing.assert_allclose(out[name].astype(np.float32), whole[name].astype(np.float32), atol=2e-3)
 
 
+IMAGENET_MEAN = np.array([0.485, 0.456, 0.406])  # torchvision's ImageNet statistics, RGB
+IMAGENET_STD = np.array([0.229, 0.224, 0.225])
+
+
+def reference_input(x: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """(F,H,W,3) uint8 -> (F,3,h,w): Pillow's antialiased bilinear resize of each RGB channel in float,
+    then ImageNet normalisation written out (a preprocessing independent of the stage's)."""
+    h, w = size
+    out = []
+    for frame in x:
+        chans = [
+            np.asarray(
+                Image.fromarray(frame[..., c].astype(np.float32) / 255, mode="F").resize(
+                    (w, h), Image.BILINEAR
+                )
+            )
+            for c in range(3)
+        ]
+        out.append((np.stack(chans) - IMAGENET_MEAN[:, None, None]) / IMAGENET_STD[:, None, None])
+    return torch.from_numpy(np.stack(out).astype(np.float32))
+
+
+def test_preprocess_is_resize_then_imagenet_normalisation() -> None:
+    x = frames(2, 70, 90)  # to 64x96 for 16 px patches: shrinks rows, stretches columns
+    info = backbone_info("dino_vits16")
+    ours = preprocess(x, info, 0, torch.device("cpu"))
+    assert ours.shape == (2, 3, 64, 96)
+    ref = reference_input(x, (64, 96))
+    np.testing.assert_allclose(ours.numpy(), ref.numpy(), atol=1e-4)
+    # no resize at a patch multiple: each pixel only normalised; a mid-grey pixel by hand
+    grey = np.full((1, 32, 48, 3), 128, np.uint8)
+    want = (128 / 255 - IMAGENET_MEAN) / IMAGENET_STD  # about (0.0741, 0.2052, 0.4265)
+    got = preprocess(grey, info, 0, torch.device("cpu"))[0, :, 5, 7].numpy()
+    np.testing.assert_allclose(got, want, atol=1e-5)
+
+
 def test_features_follow_layer_and_facet(weights) -> None:
     bp = BackboneParams(name="dino_vits16", weights=str(weights("dino_vits16")))
-    x = frames(2, 64, 64)
+    x = frames(2, 70, 90)
     last_key = run(Params(backbone=bp, facet="key"), x)
     np.testing.assert_array_equal(last_key["attend/feats"], last_key["attend/keys"])
     token = run(Params(backbone=bp, facet="token"), x)
-    model, info = load_backbone(bp.name, weights=bp.weights)
+    model, _ = load_backbone(bp.name, weights=bp.weights)
     with torch.inference_mode():
-        ref = model.forward_features(preprocess(x, info, 0, torch.device("cpu")))[:, 1:]
+        ref = model.forward_features(reference_input(x, (64, 96)))[:, 1:]
     np.testing.assert_allclose(token["attend/feats"].astype(np.float32), ref.numpy(), rtol=2e-3, atol=2e-3)
     v0 = run(Params(backbone=bp, facet="value", layer=0), x)["attend/feats"]
-    assert v0.shape == (2, 16, 384)
+    assert v0.shape == (2, 24, 384)
     assert not np.allclose(v0, token["attend/feats"])
 
 

@@ -63,22 +63,37 @@ def test_bad_input_and_params():
 
 
 def test_k_rule_is_softs_own():
-    """ODIN's k comes from the same rule and defaults as SOFT's cluster stage (a fair baseline)."""
+    """ODIN's k comes from the same rule and defaults as SOFT's cluster stage (a fair baseline):
+    keys of 4 well-separated groups give k = 4 and those 4 groups; k_min and k_max bound it."""
     from stages.cluster import Params as ClusterParams
-    from stages.odin import OdinParams, frame_labels, unit_rows
-    from stages.spectral import choose_k
+    from stages.odin import frame_labels
 
     p, c = OdinParams(), ClusterParams()
     assert (p.k_min, p.k_max, p.knn_fraction) == (c.k_min, c.k_max, c.knn_fraction)
+    assert p.k_min <= 4 <= p.k_max
     rng = np.random.default_rng(0)
-    keys = (rng.normal(size=(4, 16))[np.repeat(np.arange(4), 16)] + 0.3 * rng.normal(size=(64, 16))).astype(
-        np.float32
-    )
-    u = unit_rows(keys)
-    a = np.clip(u @ u.T, 0.0, None).astype(np.float64)
-    np.fill_diagonal(a, 0.0)
-    k, _, _ = choose_k(a, c.k_min, c.k_max, c.knn_fraction)
-    assert frame_labels(p, keys).max() == k
+    truth = np.repeat(np.arange(4), 16)
+    keys = (rng.normal(size=(4, 16))[truth] + 0.3 * rng.normal(size=(64, 16))).astype(np.float32)
+    labels = frame_labels(p, keys)
+    assert labels.min() == 1 and labels.max() == 4
+    assert adjusted_rand_score(truth, labels) == 1.0  # the 4 groups built, each its own label
+    # the same rule on 2 and 3 groups: k follows the data, not a constant
+    for n in (2, 3):
+        sub = truth < n
+        assert adjusted_rand_score(truth[sub], frame_labels(p, keys[sub])) == 1.0
+        assert frame_labels(p, keys[sub]).max() == n
+    # groups sharing one strong direction: cluster's kNN graph still separates the 4 (a dense graph merges
+    # some), so the knn_fraction default is the one in use
+    rng = np.random.default_rng(1)
+    shared = 3 * rng.normal(size=(1, 16)) + rng.normal(size=(4, 16))[truth] + 0.3 * rng.normal(size=(64, 16))
+    shared = shared.astype(np.float32)
+    assert adjusted_rand_score(truth, frame_labels(p, shared)) == 1.0
+    assert frame_labels(OdinParams(knn_fraction=0.0), shared).max() < 4
+    # the params bound it: a range holding one k gives that k, whatever the data
+    assert frame_labels(OdinParams(k_min=5, k_max=5), keys).max() == 5
+    assert frame_labels(OdinParams(k_min=3, k_max=3), keys).max() == 3
+    out = compute(OdinParams(), _inputs(keys, gh=8, gw=8), {})
+    assert out["odin/n_objects"].tolist() == [4]
 
 
 def test_torch_backend_gives_the_numpy_labels():

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import os
+import re
 import shutil
 
-import numpy as np
 import pytest
 
 from pipeline.cli import main
@@ -14,21 +16,35 @@ from pipeline.store import Store
 pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
 
 
-def _disk(path) -> int:
-    return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+def _files_bytes(top) -> int:
+    """A second count of what a folder holds on disk (os.walk and lstat, `du --apparent-size` style)."""
+    total = 0
+    for folder, _, files in os.walk(top):
+        total += sum(os.lstat(os.path.join(folder, f)).st_size for f in files)
+    return total
 
 
 def test_sizes_add_up_to_the_files_on_disk(tiny_store, capsys):
     n_frames, groups = store_info(tiny_store)
-    assert n_frames == Store(tiny_store).attrs()["n_frames"] > 0
+    # tiny_lerobot: 2 episodes of 10 frames, ingested at 56 px (fixtures_data.FAST_STORE)
+    assert n_frames == Store(tiny_store).attrs()["n_frames"] == 20
     by_name = {g.name: g for g in groups}
     assert {"frames", "attend", "bind"} <= set(by_name)
     for g in groups:
-        assert g.disk_bytes == _disk(tiny_store / g.name), g.name
+        folder = tiny_store / g.name
+        assert g.disk_bytes == _files_bytes(folder), g.name
+        # a group is its arrays (stage fits included) plus its own metadata
+        assert g.disk_bytes == sum(a.disk_bytes for a in g.arrays) + (folder / "zarr.json").stat().st_size
+        for a in g.arrays:
+            sub = a.name.split("/", 1)[1].removesuffix("/*")
+            assert a.disk_bytes == _files_bytes(folder / sub) > 0, a.name
         if g.stage is not None:
             assert g.status == "current", (g.name, g.status)
     image = next(a for a in by_name["frames"].arrays if a.name == "frames/image")
-    assert image.raw_bytes == n_frames * int(np.prod(image.shape[1:])) and image.disk_bytes > 0
+    assert image.shape == (20, 56, 56, 3) and image.dtype == "uint8"
+    assert image.raw_bytes == 20 * 56 * 56 * 3
+    token = next(a for a in by_name["attend"].arrays if a.name == "attend/cls_token")
+    assert token.raw_bytes == 20 * 384 * 4  # float32 ViT-S CLS tokens
     # the default retention (compact) dropped the backbone's tensors, and info says so
     assert set(by_name["attend"].dropped) == {
         "attend/feats",
@@ -36,14 +52,45 @@ def test_sizes_add_up_to_the_files_on_disk(tiny_store, capsys):
         "attend/cls_attn",
         "attend/rollout",
     }
+    assert not any((tiny_store / name).exists() for name in by_name["attend"].dropped)
     assert main(["info", str(tiny_store)]) == 0
-    assert "retention compact: dropped attend/" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "retention compact: dropped attend/" in out
+    total = sum(_files_bytes(tiny_store / g.name) for g in groups)
+    shown = re.search(r": 20 frames, ([\d.]+) (B|KB|MB) on disk", out)
+    assert shown, out
+    unit = {"B": 1, "KB": 2**10, "MB": 2**20}[shown[2]]
+    assert float(shown[1]) * unit == pytest.approx(total, abs=0.05 * unit)  # printed to 0.1 of its unit
+
+
+def test_sizes_follow_the_bytes_written(tiny_store, tmp_path):
+    """Known answers: a file of 12345 bytes added to bind's fit folder, a chunk of frames/image cut to 7."""
+    store = tmp_path / "s.zarr"
+    shutil.copytree(tiny_store, store)
+    _, before = store_info(store)
+    (store / "bind" / "fit" / "extra.bin").write_bytes(b"x" * 12345)
+    chunk = next(
+        p for p in sorted((store / "frames" / "image").rglob("*")) if p.is_file() and p.name != "zarr.json"
+    )
+    cut = chunk.stat().st_size - 7
+    chunk.write_bytes(b"0123456")
+    _, after = store_info(store)
+    old = {g.name: g for g in before}
+    new = {g.name: g for g in after}
+    want = {name: g.disk_bytes for name, g in old.items()}
+    want["bind"] += 12345
+    want["frames"] -= cut
+    assert {name: g.disk_bytes for name, g in new.items()} == want
+    arrays = {a.name: a.disk_bytes for g in new.values() for a in g.arrays}
+    assert arrays["bind/fit/*"] == {a.name: a.disk_bytes for a in old["bind"].arrays}["bind/fit/*"] + 12345
+    assert (
+        arrays["frames/image"] == {a.name: a.disk_bytes for a in old["frames"].arrays}["frames/image"] - cut
+    )
 
 
 def test_a_group_built_by_other_code_is_flagged(tiny_store, tmp_path, capsys):
     store = tmp_path / "s.zarr"
     shutil.copytree(tiny_store, store)
-    import json
 
     meta = store / "bind" / "zarr.json"
     doc = json.loads(meta.read_text())

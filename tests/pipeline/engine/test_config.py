@@ -1,12 +1,16 @@
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import pytest
 
+from pipeline.cli import main
 from pipeline.engine.config import ConfigError, build_config, fingerprint_params, known_datasets, parse_value
+from pipeline.engine.dataset_source import open_source
 from pipeline.engine.registry import all_stages
 from pipeline.engine.stage import param
+from pipeline.sources.base import SourceError, select_episodes
 
 
 def test_unknown_dataset_lists_known(registry):
@@ -135,3 +139,120 @@ def test_paper_preset_sets_the_per_frame_pipeline_and_later_items_win(registry):
     assert build_config("tiny", stages, []).params("track").enabled is True
     with pytest.raises(ConfigError, match="unknown preset 'fast'; presets: paper"):
         build_config("tiny", stages, ["preset=fast"])
+
+
+# ---- `--set` values read as TOML reads them (issue 25)
+
+
+def test_parse_value_reads_toml_lists_and_strings():
+    assert parse_value("[1, 2]", tuple[int, ...], "k") == (1, 2)
+    assert parse_value("3", tuple[int, ...], "k") == (3,)
+    assert parse_value("", tuple[int, ...], "k") == ()
+    assert parse_value('"a b"', str, "k") == "a b"
+    assert parse_value("1_000", int, "k") == 1000
+    assert parse_value("2", float, "k") == 2.0 and isinstance(parse_value("2", float, "k"), float)
+    assert parse_value("1.5", str, "k") == "1.5"  # any text is a string
+
+
+@pytest.mark.parametrize(
+    ("text", "hint", "says"),
+    [
+        ("1.5", int, "'1.5' is not an integer"),
+        ("true", float, "'true' is not a number"),
+        ("[1, 2]", str, "is a list; it takes text"),
+        ("a,b", tuple[int, ...], "'a,b' is not a list of an integer"),
+        ("[1, 2", tuple[int, ...], "does not close it"),
+        ("1,2,3", tuple[int, int], "has 3 items; it takes 2"),
+        ("x", int | None, "'x' is not an integer (int) or none"),
+    ],
+)
+def test_parse_value_wrong_type_says_what_it_takes(text, hint, says):
+    with pytest.raises(ConfigError, match=re.escape(f"k: {text!r}"[:6])) as e:
+        parse_value(text, hint, "k")
+    assert says in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_device_torch_cannot_read_is_a_config_error(registry):
+    with pytest.raises(ConfigError, match="refine.device: 'gpu0' is not a device"):
+        build_config("tiny", list(all_stages()), ["refine.device=gpu0"])
+    assert (
+        build_config("tiny", list(all_stages()), ["refine.device=cuda:1"]).params("refine").device == "cuda:1"
+    )
+
+
+@pytest.mark.parametrize(
+    ("item", "key", "parsed"),
+    [
+        ("episodes=2", "episodes", 2),
+        ("episodes=4,5", "episodes", [4, 5]),
+        ("episodes=[4,5]", "episodes", [4, 5]),
+        ("dataset.episodes=[4, 5,]", "episodes", [4, 5]),
+        ("dataset.root=/data/x", "root", "/data/x"),
+        ("dataset.camera_key=observation.images.front", "camera_key", "observation.images.front"),
+    ],
+)
+def test_dataset_options_read_numbers_and_lists_as_toml(registry, item, key, parsed):
+    assert build_config("tiny", list(all_stages()), [item]).dataset.settings[key] == parsed
+
+
+def test_generator_options_are_checked_and_comma_separated_names_stay_text(registry):
+    registry("scenes", 'kind = "builtin"\ngenerator = "mw_scenes"\nroot = "data/x"\n')
+    cfg = build_config(
+        "scenes", list(all_stages()), ["task=drawer-open-v3,hammer-v3", "distance=2", "azimuth=-50"]
+    )
+    assert cfg.dataset.options == {"task": "drawer-open-v3,hammer-v3", "distance": 2.0, "azimuth": -50}
+    with pytest.raises(ConfigError, match=r"episodes takes an integer \(int\), got \[4, 5\]"):
+        build_config("scenes", list(all_stages()), ["episodes=[4,5]"])
+    with pytest.raises(ConfigError, match="takes no option 'frames'; options: azimuth, distance"):
+        build_config("scenes", list(all_stages()), ["frames=3"])
+
+
+def test_select_episodes_first_n_or_ids():
+    assert select_episodes(None, [3, 1, 2], "w") == [3, 1, 2]
+    assert select_episodes(2, [3, 1, 2], "w") == [3, 1]  # the first N in the source's order
+    assert select_episodes([2, 3], [3, 1, 2], "w") == [2, 3]  # the ids, in the order given
+    assert select_episodes((1,), [3, 1, 2], "w") == [1]
+
+
+@pytest.mark.parametrize(
+    ("spec", "says"),
+    [
+        (4, "w: episodes=4 asks for the first 4 episodes; it has 3"),
+        ([5, 1], "w: episodes [5] do not exist; the dataset has episodes 1..3 (3 in all)"),
+        ([1, 1], "names episodes [1] more than once"),
+        (0, "N must be >= 1"),
+        (True, "episodes takes a number N (the first N episodes) or a list of episode ids"),
+        ("4,5", "got '4,5'"),
+        ([1.5], "got [1.5]"),
+        ([], "got []"),
+    ],
+)
+def test_select_episodes_errors_are_one_line(spec, says):
+    with pytest.raises(SourceError) as e:
+        select_episodes(spec, [1, 2, 3], "w")
+    assert says in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize(
+    ("item", "ids"), [("episodes=1", [0]), ("episodes=1,0", [1, 0]), ("episodes=[1]", [1])]
+)
+def test_set_episodes_selects_lerobot_episodes(registry, item, ids):
+    """The README's `--set episodes=N` (the first N) and `episodes=4,5` / `[4,5]` (those ids)."""
+    cfg = build_config("tiny", list(all_stages()), [item])
+    assert [e.index for e in open_source(cfg.dataset, progress=False).scan().episodes] == ids
+
+
+def test_set_episodes_past_the_end_is_one_line_from_the_cli(registry, tmp_path, capsys):
+    argv = [
+        "features",
+        "--dataset",
+        "tiny",
+        "--store",
+        str(tmp_path / "s.zarr"),
+        "--dry-run",
+        "--no-progress",
+    ]
+    assert main([*argv, "--set", "episodes=3"]) == 2
+    err = capsys.readouterr().err
+    assert "episodes=3 asks for the first 3 episodes; it has 2" in err and len(err.splitlines()) == 1
+    assert main([*argv, "--set", "episodes=2"]) == 0

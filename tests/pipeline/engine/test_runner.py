@@ -82,51 +82,61 @@ def test_force_and_from(registry, tmp_path):
         features("tiny", store, from_stage="nosuch")
 
 
+# The child of the kill -9 test: `soft features`, with the chunk marker wrapped so that the worker
+# stops after its KILL_AT-th chunk is marked done and says so on stdout; the test kills it on that
+# line (an event, not a polling deadline), so the kill always lands between two chunks.
+KILL_AT = 5
+KILLABLE_FEATURES = """
+import sys, time
+from pipeline.engine import tasks
+marked = tasks.mark_chunk_done
+done = []
+
+def mark_then_wait(root, chunk):
+    marked(root, chunk)
+    done.append(chunk)
+    if len(done) == int(sys.argv[1]):
+        print("marked", len(done), flush=True)
+        time.sleep(600)
+
+tasks.mark_chunk_done = mark_then_wait
+from pipeline.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
 def test_sigkill_mid_stage_then_rerun_runs_only_missing_chunks(registry, tmp_path, tiny_lerobot_long):
     """Kill `soft features` with SIGKILL while it writes chunks; the re-run finishes the rest."""
     import os
     import signal
     import subprocess
     import sys
-    import time
 
     registry("long", f'kind = "lerobot"\nroot = "{tiny_lerobot_long}"\nrepo_id = "test/soft_long"\n')
     store = tmp_path / "s.zarr"
     sets = ["run.chunk_frames=2", "run.workers=1", "ingest.size=224"]
-    cmd = [
-        sys.executable,
-        "-m",
-        "pipeline.cli",
-        "features",
-        "--dataset",
-        "long",
-        "--store",
-        str(store),
-        "--no-progress",
-    ]
+    args = ["features", "--dataset", "long", "--store", str(store), "--no-progress", "--only", "ingest"]
     for s_ in sets:
-        cmd += ["--set", s_]
-    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    markers = Store(store).work / "building"
-    n_chunks = 100
-    done_at_kill = 0
-    deadline = time.time() + 120
-    while time.time() < deadline and proc.poll() is None:
-        done_at_kill = sum(1 for _ in markers.glob("ingest-*/chunks/[0-9]*")) if markers.exists() else 0
-        if done_at_kill >= 5:
-            proc.send_signal(signal.SIGKILL)
-            break
-        time.sleep(0.001)
+        args += ["--set", s_]
+    cmd = [sys.executable, "-c", KILLABLE_FEATURES, str(KILL_AT), *args]
+    proc = subprocess.Popen(
+        cmd, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
+    line = proc.stdout.readline()  # blocks until the worker has marked KILL_AT chunks (or the run died)
+    proc.send_signal(signal.SIGKILL)
     proc.wait()
-    assert proc.returncode == -signal.SIGKILL, proc.stderr.read().decode()[-2000:]
-    assert 5 <= done_at_kill < n_chunks
+    assert line.strip() == f"marked {KILL_AT}", proc.stderr.read()[-2000:]
+    assert proc.returncode == -signal.SIGKILL
+    markers = Store(store).work / "building"
+    assert sum(1 for _ in markers.glob("ingest-*/chunks/[0-9]*")) == KILL_AT
     assert not (store / "frames").exists()  # nothing half-built was published
 
     config = build_config("long", list(all_stages()), sets)
     source = open_source(config.dataset, progress=False)
     report = run(config, store, source, only="ingest", progress=False, echo=lambda s: None)
+    n_chunks = 100  # 4 episodes x 50 frames, 2 frames a chunk
     assert report.status("ingest") == "resumed"
-    assert done_at_kill <= n_chunks - report.chunks_run("ingest") <= done_at_kill + 2
+    assert report.chunks_run("ingest") == n_chunks - KILL_AT
 
     reference = tmp_path / "ref.zarr"
     run(config, reference, source, only="ingest", progress=False, echo=lambda s: None)
@@ -170,31 +180,120 @@ def test_missing_source_path_named(registry, tmp_path):
     assert not (tmp_path / "s.zarr").exists()
 
 
+@pytest.fixture(scope="module")
+def threaded_store(tmp_path_factory, tiny_lerobot):
+    """The tiny dataset's store from the threads scheduler: what every other scheduler must write."""
+    tmp = tmp_path_factory.mktemp("threaded")
+    (tmp / "tiny.toml").write_text(
+        f'kind = "lerobot"\nroot = "{tiny_lerobot}"\nrepo_id = "test/soft_fixture"\n'
+    )
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFT_DATASETS", str(tmp))
+        features("tiny", tmp / "threads.zarr", scheduler="threads")
+    return arrays(tmp / "threads.zarr")
+
+
+def assert_same_arrays(expected: dict[str, np.ndarray], store) -> None:
+    got = arrays(store)
+    assert got.keys() == expected.keys()
+    for k in expected:
+        np.testing.assert_array_equal(got[k], expected[k], err_msg=k)
+
+
+def test_the_processes_scheduler_gives_the_threaded_arrays(registry, tmp_path, threaded_store):
+    features("tiny", tmp_path / "p.zarr", sets=["run.workers=2"], scheduler="processes")
+    assert_same_arrays(threaded_store, tmp_path / "p.zarr")
+
+
 @pytest.mark.parametrize("threads_per_worker", [1, 2])
-def test_threads_and_a_two_process_local_cluster_give_identical_arrays(
-    registry, tmp_path, threads_per_worker
+def test_a_two_process_local_cluster_gives_the_threaded_arrays(
+    registry, tmp_path, threaded_store, threads_per_worker
 ):
     """--scheduler distributed: a LocalCluster of 2 worker processes writes the threaded run's store."""
-    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
-    features("tiny", a, scheduler="threads")
     sets = ["run.workers=2", f"run.threads_per_worker={threads_per_worker}"]
-    features("tiny", b, sets=sets, scheduler="distributed")
-    xa, xb = arrays(a), arrays(b)
-    assert xa.keys() == xb.keys()
-    for k in xa:
-        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+    features("tiny", tmp_path / "d.zarr", sets=sets, scheduler="distributed")
+    assert_same_arrays(threaded_store, tmp_path / "d.zarr")
 
 
-def test_existing_cluster_address(registry, tmp_path):
+def test_a_dask_scheduler_and_two_workers_over_tcp_give_the_threaded_arrays(
+    registry, tmp_path, threaded_store
+):
+    """`dask scheduler` and two `dask worker` processes on 127.0.0.1, reached at their tcp:// address."""
+    import json as json_
+    import os
+    import subprocess
+    import sys
+
+    from distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    env = dict(os.environ)
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "distributed.cli.dask_scheduler",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--no-dashboard",
+                "--scheduler-file",
+                str(info),
+            ],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+    ]
+    try:
+        for _ in range(2):
+            procs.append(
+                subprocess.Popen(
+                    [
+                        sys.executable,
+                        "-m",
+                        "distributed.cli.dask_worker",
+                        "--scheduler-file",
+                        str(info),
+                        "--nthreads",
+                        "1",
+                        "--no-dashboard",
+                        "--local-directory",
+                        str(tmp_path / "workers"),
+                    ],
+                    env=env,
+                    stdout=subprocess.DEVNULL,
+                    stderr=subprocess.DEVNULL,
+                )
+            )
+        with Client(scheduler_file=str(info), timeout="120s") as client:
+            client.wait_for_workers(2, timeout=120)
+        address = json_.loads(info.read_text())["address"]
+        assert address.startswith("tcp://127.0.0.1:")
+        features("tiny", tmp_path / "t.zarr", scheduler=address)
+        assert_same_arrays(threaded_store, tmp_path / "t.zarr")
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=60)
+
+
+def test_a_run_leaves_the_blas_pool_as_it_found_it(registry, tmp_path):
+    """Tasks pin BLAS to one thread; an in-process cluster's tasks run in this process, and the
+    run must give the pool back for whatever runs next."""
     from distributed import LocalCluster
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    a, b = tmp_path / "a.zarr", tmp_path / "b.zarr"
-    features("tiny", a, scheduler="processes")
-    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as cluster:
-        features("tiny", b, scheduler=cluster.scheduler_address)
-    xa, xb = arrays(a), arrays(b)
-    for k in xa:
-        np.testing.assert_array_equal(xa[k], xb[k], err_msg=k)
+    with threadpool_limits(limits=2):
+        before = [p["num_threads"] for p in threadpool_info()]
+        with LocalCluster(
+            n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None
+        ) as cluster:
+            features("tiny", tmp_path / "b.zarr", scheduler=cluster.scheduler_address)
+        assert [p["num_threads"] for p in threadpool_info()] == before
 
 
 def test_unknown_scheduler(registry, tmp_path):

@@ -3,19 +3,21 @@
 from __future__ import annotations
 
 import csv
+from math import comb
 
 import numpy as np
 import pytest
 import zarr
 from fixtures_data import register_builtin
+from PIL import Image
 
 from pipeline.cli import main
 from pipeline.engine.errors import ConfigError
-from pipeline.eval.metrics import frame_scores
 from pipeline.eval.seg import (
     BOUNDED,
     CRF_BASELINES,
     METHODS,
+    METRICS,
     TRACKED,
     eval_frames,
     eval_seg,
@@ -48,6 +50,57 @@ def seg_run(tmp_path_factory):
             echo=lines.append,
         )
         yield report, tmp, lines, mp
+
+
+def _upsample(labels: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Patch labels to pixels, one block per patch (the grids here divide the masks evenly)."""
+    (gh, gw), (h, w) = labels.shape, shape
+    if (gh, gw) == (h, w):
+        return labels
+    assert h % gh == 0 and w % gw == 0, (labels.shape, shape)
+    return np.repeat(np.repeat(labels, h // gh, axis=0), w // gw, axis=1)
+
+
+def _ari(a: np.ndarray, b: np.ndarray) -> float:
+    """Adjusted Rand index by pair counting (Hubert & Arabie 1985), written out."""
+    n = a.size
+    pairs = sum(comb(int(((a == i) & (b == j)).sum()), 2) for i in np.unique(a) for j in np.unique(b))
+    rows = sum(comb(int((a == i).sum()), 2) for i in np.unique(a))
+    cols = sum(comb(int((b == j).sum()), 2) for j in np.unique(b))
+    expected = rows * cols / comb(n, 2)
+    top = (rows + cols) / 2
+    return 1.0 if top == expected else (pairs - expected) / (top - expected)
+
+
+def _best_iou(gt: np.ndarray, pred: np.ndarray, obj: int) -> float:
+    """The best IoU of GT object `obj` with a whole predicted segment."""
+    mask = gt == obj
+    return max(((mask & (pred == j)).sum() / (mask | (pred == j)).sum()) for j in np.unique(pred))
+
+
+def _fg_scores(gt: np.ndarray, pred: np.ndarray) -> tuple[list[float], list[float]]:
+    """Per frame with foreground: (FG-ARI, FG-MSC), recomputed by hand."""
+    ari, msc = [], []
+    for g, p in zip(gt, pred):
+        p = _upsample(p, g.shape)
+        fg = g != 0
+        if not fg.any():
+            continue
+        ari.append(_ari(g[fg], p[fg]))
+        msc.append(np.mean([_best_iou(g, p, obj) for obj in np.unique(g[fg])]))
+    return ari, msc
+
+
+def test_hand_written_scores_agree_with_a_known_case():
+    """The helpers above on a frame scored by hand: object 1 found exactly, object 2 cut in half."""
+    gt = np.array([[0, 0, 1, 1], [0, 0, 1, 1], [2, 2, 2, 2], [2, 2, 2, 2]])
+    pred = np.array([[5, 1], [2, 3]])  # 2x2 patches of 2x2 pixels
+    [ari], [msc] = _fg_scores(gt[None], pred[None])
+    # 12 FG pixels, cells (1,1) (2,2) (2,3) of 4 each: index 3 * C(4,2) = 18, rows C(4,2) + C(8,2) = 34,
+    # columns 3 * C(4,2) = 18, expected 34 * 18 / C(12,2) = 102/11: (18 - 102/11) / (26 - 102/11) = 12/23
+    assert ari == pytest.approx(12 / 23)
+    assert msc == pytest.approx((1.0 + 0.5) / 2)
+    assert _ari(np.array([1, 1, 2, 2]), np.array([7, 7, 3, 3])) == 1.0  # a relabelling
 
 
 def test_eval_frames_evenly_spaced():
@@ -93,12 +146,14 @@ def test_scores_match_metrics_on_the_store(seg_run):
     assert "SOFT oracle k + CRF" in calibration and "GT patches (patch)" in calibration
     g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
     gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
+    assert (gt != 0).any(axis=(1, 2)).all()  # every scored frame has objects to score
     for s in report.scores[: len(METHODS) + 1]:
         if s.method == TRACKED[0]:
             continue
         pred = g[s.array].get_orthogonal_selection((report.frames,))
-        expect = np.nanmean([frame_scores(a, b)["fg_ari"] for a, b in zip(gt, pred)])
-        assert s.mean["fg_ari"] == pytest.approx(expect)
+        ari, msc = _fg_scores(gt, pred)
+        assert s.mean["fg_ari"] == pytest.approx(np.mean(ari)), s.method
+        assert s.mean["fg_msc"] == pytest.approx(np.mean(msc)), s.method
     for s in report.scores:
         assert all(-1 <= s.mean[m] <= 1 for m in BOUNDED), s.method
         assert np.isnan(s.mean["fragmentation"]) or s.mean["fragmentation"] >= 1, s.method
@@ -110,17 +165,31 @@ def test_outputs_and_table(seg_run):
     report, tmp, lines, _ = seg_run
     rows = list(csv.DictReader((tmp / "out" / "seg.csv").open()))
     assert [r["method"] for r in rows if r["calibration"] == "0"] == ROWS
-    assert float(rows[0]["fg_ari"]) == pytest.approx(report.scores[0].mean["fg_ari"], abs=1e-4)
-    assert (tmp / "out" / "seg.png").stat().st_size > 1000
+    assert [r["method"] for r in rows] == [s.method for s in report.scores]
+    for r, s in zip(rows, report.scores):  # every row and metric, as the report has them (4 decimals)
+        assert int(r["frames"]) == len(report.frames) and r["calibration"] == str(int(s.calibration))
+        for m in METRICS:
+            assert float(r[m]) == pytest.approx(s.mean[m], abs=1e-4, nan_ok=True), (s.method, m)
+    with Image.open(tmp / "out" / "seg.png") as png:
+        assert png.size == (840, 420)  # 7 x 3.5 in at 120 dpi
     text = "\n".join(lines)
     assert "FG-ARI" in text and "MaskCut" in text and "wall time" in text
     assert "object IoU" in text and "shape_1" in text  # per-object table, names from the GT sidecar
     assert "background, scene 0" in text and "of furniture patches" in text
     assert (tmp / "out" / "seg_background.png").stat().st_size > 1000
     objects = list(csv.DictReader((tmp / "out" / "seg_objects.csv").open()))
-    soft = [r for r in objects if r["method"] == "SOFT"]
-    assert soft and all(0 <= float(r["mean_best_iou"]) <= 1 for r in soft)
-    assert {r["object"] for r in soft} <= {f"shape_{k}" for k in range(1, 7)}
+    soft = {int(r["object_id"]): r for r in objects if r["method"] == "SOFT"}
+    assert {r["object"] for r in soft.values()} <= {f"shape_{k}" for k in range(1, 7)}
+    # each object's mean best IoU over the scored frames that show it, recomputed by hand
+    g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
+    gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
+    pred = g["refine/masks"].get_orthogonal_selection((report.frames,))
+    seen = {int(i) for i in np.unique(gt) if i != 0}
+    assert set(soft) == seen
+    for obj, r in soft.items():
+        ious = [_best_iou(a, b, obj) for a, b in zip(gt, pred) if (a == obj).any()]
+        assert int(r["frames"]) == len(ious)
+        assert float(r["mean_best_iou"]) == pytest.approx(np.mean(ious), abs=1e-4), r["object"]
 
 
 def test_cli_reuses_the_fresh_store(seg_run, capsys):
@@ -133,7 +202,19 @@ def test_cli_reuses_the_fresh_store(seg_run, capsys):
     out = capsys.readouterr().out
     assert "fresh" in out and "2 frames evenly spaced" in out and "reference frames excluded" in out
     assert "paper's Table I ARI is FG-ARI" in out
-    assert (tmp / "cli" / "seg.csv").exists()
+    rows = list(csv.DictReader((tmp / "cli" / "seg.csv").open()))
+    assert [r["method"] for r in rows] == ROWS  # --no-calibration: no oracle rows
+    # the first and last of the frames left after the reference frames, GT id 4 scored as background
+    pool = sorted(set(range(6)) - set(reference_frames(tmp / "s.zarr").tolist()))
+    frames = [pool[0], pool[-1]]
+    assert {int(r["frames"]) for r in rows} == {2}
+    g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
+    gt = g["ground_truth/masks"].get_orthogonal_selection((frames,))
+    assert (gt == 4).any()  # so --background-ids changes what is scored
+    pred = g["refine/masks"].get_orthogonal_selection((frames,))
+    ari, msc = _fg_scores(np.where(gt == 4, 0, gt), pred)
+    assert float(rows[0]["fg_ari"]) == pytest.approx(np.mean(ari), abs=1e-4)
+    assert float(rows[0]["fg_msc"]) == pytest.approx(np.mean(msc), abs=1e-4)
 
 
 def test_store_without_ground_truth_is_refused(tmp_path, registry):

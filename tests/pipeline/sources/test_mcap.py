@@ -228,5 +228,5 @@ def test_mixed_resolution_and_nan_action(tmp_path):
 def test_missing_path(tmp_path):
     with pytest.raises(SourceError, match="no such MCAP file or directory"):
         McapSource(tmp_path / "nope.mcap").scan()
-    with pytest.raises(SourceError, match="no .mcap files"):
+    with pytest.raises(SourceError, match=r"no \.mcap or \.bag files \(nor ROS 2 bag directories\)"):
         McapSource(tmp_path).scan()

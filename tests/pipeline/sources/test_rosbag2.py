@@ -98,9 +98,17 @@ def test_action_derived_from_the_state_stream(tmp_path, how, storage):
     ix = src.scan()
     assert ix.n_frames == FRAMES and ix.action_dim == 3
     d = src.read(0, FRAMES)
-    nxt = np.concatenate([d["state"][1:], d["state"][-1:]])
-    np.testing.assert_array_equal(d["action"], nxt if how == "next" else nxt - d["state"])
-    assert np.all(d["action"][-1] == (d["state"][-1] if how == "next" else 0))
+    # from what the bag holds: frame k's state is joint sample 5k (the one nearest its stamp), so the
+    # derived action of frame k is sample 5(k+1)'s position (or the step to it); the last frame holds still
+    states = [bag_joint_position(_joint_stamp(5 * k)) for k in range(FRAMES)]
+    np.testing.assert_array_equal(d["state"], np.stack(states).astype(np.float32))
+    targets = states[1:] + states[-1:]
+    want = [t if how == "next" else t - s for s, t in zip(states, targets)]
+    np.testing.assert_allclose(d["action"], np.stack(want), rtol=0, atol=1e-6)
+    if how == "delta":  # 100 ms plus the jitter difference, along (1, 2, -1)
+        dt = [(_joint_stamp(5 * k + 5) - _joint_stamp(5 * k)) / 1e9 for k in range(FRAMES - 1)]
+        np.testing.assert_allclose(d["action"][:-1], np.outer(dt, [1, 2, -1]), atol=1e-6)
+    np.testing.assert_array_equal(d["action"][-1], want[-1].astype(np.float32))
 
 
 def test_compressed_png_frames_from_sqlite3(tmp_path):

@@ -1,0 +1,79 @@
+"""The first-import race between a task that imports pandas and one that runs KMeans, made
+deterministic: an import hook holds pandas half-initialised until the KMeans thread has run."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+
+# Runs in a fresh interpreter. Thread A imports pandas through a hook that, once pandas is in
+# sys.modules but before its body runs, waits until thread B has finished its KMeans (or 20 s).
+# Thread B runs stages.spectral.kmeans_labels while pandas is half-initialised, the window a
+# worker's first tasks hit. argv[1] == "warm": call tasks.warm_up() before the threads start.
+SCRIPT = textwrap.dedent(
+    """
+    import importlib.abc, importlib.util, sys, threading
+    import numpy as np
+
+    half_loaded = threading.Event()
+    kmeans_done = threading.Event()
+
+    class Hold(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name != "pandas":
+                return None
+            sys.meta_path.remove(self)
+            spec = importlib.util.find_spec("pandas")
+            run = spec.loader.exec_module
+            def exec_module(module):
+                half_loaded.set()
+                kmeans_done.wait(20)
+                run(module)
+            spec.loader.exec_module = exec_module
+            return spec
+
+    from stages.spectral import kmeans_labels
+    from pipeline.engine import tasks
+    assert "pandas" not in sys.modules, "pandas already imported: the script tests nothing"
+    if sys.argv[1] == "warm":
+        tasks.warm_up()
+    sys.meta_path.insert(0, Hold())
+    errors = []
+
+    def import_pandas():
+        import pandas  # noqa: F401
+
+    def cluster():
+        half_loaded.wait(0 if "pandas" in sys.modules and sys.argv[1] == "warm" else 20)
+        try:
+            kmeans_labels(np.random.default_rng(0).normal(size=(40, 3)), 3, seed=0)
+        except Exception as e:
+            errors.append(f"{type(e).__name__}: {e}")
+        finally:
+            kmeans_done.set()
+
+    threads = [threading.Thread(target=import_pandas), threading.Thread(target=cluster)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    print(errors[0] if errors else "ok")
+    """
+)
+
+
+def run_script(mode: str) -> str:
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, timeout=120, check=True
+    )
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_warm_up_closes_the_pandas_first_import_race():
+    assert run_script("warm") == "ok"
+
+
+def test_without_warm_up_the_script_reproduces_the_race():
+    """The hook makes the race certain, so the warm run above is a test that can fail."""
+    assert "partially initialized module 'pandas'" in run_script("cold")
