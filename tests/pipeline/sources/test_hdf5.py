@@ -202,3 +202,19 @@ def test_segmentation_ids_above_u8_are_refused(tmp_path):
     src.scan()  # names come from the first and last frames; frame 1 holds the bad id
     with pytest.raises(SourceError, match=r"episode 0 \(demo_0\) frames 0\.\.2: .*holds ids 0\.\.300"):
         src.read(0, 3)
+
+
+def test_inspect_lists_demos_filters_cameras_and_segmentations(tmp_path):
+    from pipeline.sources.inspect import format_report, inspect_path
+
+    path = write_robomimic(tmp_path / "d.hdf5", {0: 2, 1: 3, 2: 4}, filters={"valid": [2], "train": [0, 1]})
+    report = inspect_path(path)
+    (f,) = report["files"]
+    assert (f["demos"], f["frames"], f["fps"], f["task"]) == (3, 9, 15.0, "Lift")
+    assert f["filters"] == {"train": 2, "valid": 1}
+    assert report["cameras"] == ["obs/agentview_image"]
+    assert report["segmentations"] == ["obs/agentview_segmentation_instance"]
+    assert report["keys"]["obs/eef_pos"] == {"dtype": "float32", "shape": [3]}
+    assert report["keys"]["states"]["shape"] == [7]
+    text = format_report(report)
+    assert "robomimic HDF5, 3 demos, 9 frames, 15 Hz" in text and "train (2), valid (1)" in text

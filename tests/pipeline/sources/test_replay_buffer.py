@@ -123,3 +123,14 @@ def test_a_non_finite_action_is_named_and_can_be_skipped(tmp_path):
         source(path).scan()
     index = make_source("replay_buffer", {"path": str(path)}, on_error="skip").scan()
     assert [e.index for e in index.episodes] == [0, 2] and "episode 1" in index.skipped[0]
+
+
+def test_inspect_lists_episodes_and_arrays(tmp_path):
+    from pipeline.sources.inspect import format_report, inspect_path
+
+    report = inspect_path(write_replay_buffer(tmp_path / "rb.zarr"))
+    assert (report["episodes"], report["frames"], report["zarr_format"]) == (3, 10, 2)
+    assert report["episode_frames"] == {"min": 2, "median": 3.0, "max": 5}
+    assert report["cameras"] == ["data/img"]
+    assert report["arrays"]["data/keypoint"] == {"dtype": "float32", "shape": [2, 2]}
+    assert "3 episodes, 10 frames (per episode 2 / 3 / 5" in format_report(report)
