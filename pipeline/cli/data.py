@@ -10,14 +10,17 @@ import argparse
 from pathlib import Path
 
 
-def _parse_sets(items: list[str]) -> dict[str, str]:
-    from pipeline.engine.config import split_override
+def _with_sets(dataset: str, items: list[str]):
+    """The registry entry with the `--set` generator options applied by the one KEY=VALUE parser
+    (`soft features` reads the same items alike: typed as TOML reads them, checked against the
+    generator's options). `options.KEY` and `dataset.options.KEY` are accepted too."""
+    from pipeline.engine.config import build_config, split_override
 
-    out = {}
+    sets = []
     for item in items:
         key, value = split_override(item, "episodes=5")
-        out[key.removeprefix("options.").removeprefix("dataset.options.")] = value
-    return out
+        sets.append(f"{key.removeprefix('options.').removeprefix('dataset.options.')}={value}")
+    return build_config(dataset, [], sets).dataset
 
 
 def _data(args: argparse.Namespace) -> int:
@@ -31,8 +34,9 @@ def _data(args: argparse.Namespace) -> int:
             f"dataset {args.dataset!r} ({entry.file}) is kind {entry.kind!r}, not generated here; "
             f"built-in datasets: {', '.join(known())}"
         )
+    entry = _with_sets(args.dataset, args.set)
     root = Path(args.out) if args.out else Path(entry.settings["root"]).expanduser()
-    options = {**entry.options, **_parse_sets(args.set)}
+    options = entry.options
     path = ensure_generated(entry.settings["generator"], root, options=options, force=args.force)
     info = read_marker(path) or {}
     print(f"{args.dataset}: {path}")

@@ -1,8 +1,9 @@
 """`soft show masks` and the contact sheet: what the discovery stages found, side by side per frame.
 
-One PNG per frame, panels in a row: the frame; SOFT's patch labels (`cluster/labels`,
-upsampled, nearest); the CRF masks (`refine/masks`); the `odin` and `maskcut`
-baselines' patch labels; the ground truth when the source has it. Each label map is
+One PNG per frame, panels in a row, in the order of schemas.specs.SEGMENTATIONS: the frame;
+SOFT's CRF masks (`refine/masks`, captioned SOFT); its patch labels (`cluster/labels`,
+upsampled, nearest) and tracks (`track/labels`); the `odin` and `maskcut` baselines' patch
+labels; the ground truth when the source has it. Each label map is
 drawn over a dimmed copy of the frame, label 0 (background) left uncoloured, with
 the object count in the panel's header. A stage that did not run simply has no panel.
 
