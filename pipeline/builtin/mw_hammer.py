@@ -85,6 +85,7 @@ class Simulator:
         self.renderer = MaskedRenderer(self.env.model, HEIGHT, WIDTH, geom_gt_ids(self.env.model, BODY_IDS))
         self.renderer.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SKYBOX] = True
         self.fovy = float(self.env.model.vis.global_.fovy)
+        self.camera = CAMERA  # what observe renders from (eval-bc's camera shift moves it)
 
     def reset(self, rng: np.random.Generator) -> np.ndarray:
         _set_hammer_start(self.env, rng)
@@ -92,7 +93,7 @@ class Simulator:
         return obs
 
     def observe(self, with_mask: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
-        return self.renderer.render(self.env.data, CAMERA, with_mask=with_mask)
+        return self.renderer.render(self.env.data, self.camera, with_mask=with_mask)
 
     def hammer_pos(self) -> np.ndarray:
         return self.env.data.body("hammer").xpos.astype(np.float32).copy()

@@ -124,6 +124,9 @@ class MaskedRenderer:
         self.renderer = make_renderer(model, height, width)
         self.geom_lut = geom_lut
         self.scene_option = scene_option  # which geom and site groups show (None: MuJoCo's default)
+        # drawn into the scene after each update, outside the physics: shifts.Distractor-like objects
+        # with shape (mjtGeom), size, pos and rgba; they are background (0) in the mask
+        self.extra_geoms: tuple = ()
 
     def render(
         self, data: mujoco.MjData, camera: FreeCamera | mujoco.MjvCamera | str, with_mask: bool = True
@@ -132,6 +135,7 @@ class MaskedRenderer:
         cam = camera.mjv() if isinstance(camera, FreeCamera) else camera
         r = self.renderer
         r.update_scene(data, cam, scene_option=self.scene_option)
+        add_geoms(r.scene, self.extra_geoms)
         rgb = r.render()
         if not with_mask:
             return rgb, None
@@ -144,6 +148,22 @@ class MaskedRenderer:
 
     def close(self) -> None:
         self.renderer.close()
+
+
+def add_geoms(scene: mujoco.MjvScene, geoms) -> None:
+    """Append visual-only geoms (shape, size, pos, rgba) to a rendered scene, upright."""
+    for g in geoms:
+        if scene.ngeom >= scene.maxgeom:
+            raise RuntimeError(f"scene holds {scene.maxgeom} geoms; no room for another")
+        mujoco.mjv_initGeom(
+            scene.geoms[scene.ngeom],
+            type=int(g.shape),
+            size=np.asarray(g.size, np.float64),
+            pos=np.asarray(g.pos, np.float64),
+            mat=np.eye(3).ravel(),
+            rgba=np.asarray(g.rgba, np.float32),
+        )
+        scene.ngeom += 1
 
 
 def seg_to_mask(seg: np.ndarray, geom_lut: np.ndarray) -> np.ndarray:

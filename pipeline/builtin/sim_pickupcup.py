@@ -135,6 +135,7 @@ class PickupCupEnv(gym.Env):
         self.model = mujoco.MjModel.from_xml_string(_xml())
         self.data = mujoco.MjData(self.model)
         self.renderer = MaskedRenderer(self.model, HEIGHT, WIDTH, geom_gt_ids(self.model, BODY_IDS))
+        self.camera = CAMERA  # what observations render from (eval-bc's camera shift moves it)
         self.max_steps = max_steps
         self.render_mode = "rgb_array"
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
@@ -175,7 +176,7 @@ class PickupCupEnv(gym.Env):
         return np.array([*self.hand_pos(), self.grip_closed()], dtype=np.float32)
 
     def _obs(self) -> dict[str, np.ndarray]:
-        self._last_rgb, _ = self.renderer.render(self.data, CAMERA, with_mask=False)
+        self._last_rgb, _ = self.renderer.render(self.data, self.camera, with_mask=False)
         return {"observation.image": self._last_rgb, "observation.state": self._state()}
 
     def success(self) -> bool:
@@ -226,7 +227,7 @@ class PickupCupEnv(gym.Env):
         return self._last_rgb
 
     def render_with_mask(self) -> tuple[np.ndarray, np.ndarray]:
-        rgb, mask = self.renderer.render(self.data, CAMERA)
+        rgb, mask = self.renderer.render(self.data, self.camera)
         assert mask is not None
         return rgb, mask
 

@@ -44,6 +44,8 @@ def bc_protocol(args: argparse.Namespace):
         "horizon": args.horizon,
         "envs": args.envs,
         "scene_offset": args.scene_offset,
+        "shifts": tuple(s.strip() for s in args.shift.split(",") if s.strip()) if args.shift else None,
+        "shift_strength": args.shift_strength,
     }
     protocol = dataclasses.replace(
         base, with_state=not args.no_state, **{k: v for k, v in given.items() if v is not None}
@@ -157,6 +159,13 @@ def add_parser(subparsers) -> None:
         help="shift the screening and fresh scene bases by N (default 0): a confirmation on scenes "
         "no earlier run saw",
     )
+    b.add_argument(
+        "--shift",
+        metavar="NAMES",
+        help="also roll the chosen checkpoint out on the fresh scenes under visual shifts: any of "
+        "distractors,texture,lighting,camera (docs/eval.md)",
+    )
+    b.add_argument("--shift-strength", type=float, help="scales every shift's range, in (0, 1] (default 1)")
     b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
     b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 3; --quick 2)")
     b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")

@@ -54,7 +54,7 @@ from pipeline.eval.bc_rollout import (
     supported_datasets,
 )
 from pipeline.eval.common import up_to_date_store
-from pipeline.eval.intervals import wilson
+from pipeline.eval.intervals import mcnemar_exact, wilson
 
 __all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_datasets", "train_policy"]
 
@@ -80,6 +80,10 @@ class Protocol:
     scene_offset: int = 0
     with_state: bool = True
     train: TrainSettings = field(default_factory=TrainSettings)
+    # Visual shifts (pipeline/builtin/shifts.py): the chosen checkpoint is also rolled out on the same
+    # fresh scenes under each, so every shifted episode has its in-distribution twin (a paired test).
+    shifts: tuple[str, ...] = ()
+    shift_strength: float = 1.0
 
     @classmethod
     def quick(cls, **kw: Any) -> Protocol:
@@ -101,6 +105,16 @@ class Protocol:
             )
         if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
             raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
+        if not 0 < self.shift_strength <= 1:
+            raise ConfigError(f"eval-bc: --shift-strength must be in (0, 1], got {self.shift_strength}")
+        if self.shifts:
+            from pipeline.builtin.errors import BuiltinError
+            from pipeline.builtin.shifts import parse_shifts
+
+            try:
+                parse_shifts(self.shifts)
+            except BuiltinError as e:
+                raise ConfigError(f"eval-bc: {e}") from None
 
 
 @dataclass
@@ -116,6 +130,9 @@ class SeedResult:
     success_steps: list[int]  # steps to success of the fresh successes
     train_loss: float  # of the chosen checkpoint
     seconds_per_step: float
+    # per shift: the fresh scenes' outcomes under it, in scene order (paired with fresh_outcomes)
+    shift_outcomes: dict[str, list[bool]] = field(default_factory=dict)
+    fresh_outcomes: list[bool] = field(default_factory=list)
 
     @property
     def best_screen(self) -> int:
@@ -137,6 +154,7 @@ class BCReport:
     seconds: float = 0.0
     seconds_pipeline: float = 0.0
     seconds_train: float = 0.0
+    cpu_seconds: float = 0.0  # process CPU time (all threads): wall times swing with the machine's load
 
     def feature_sets(self) -> list[str]:
         return list(dict.fromkeys(r.feature_set for r in self.results))
@@ -150,6 +168,56 @@ class BCReport:
         k, n = sum(r.fresh_successes for r in rs), sum(r.fresh_episodes for r in rs)
         lo, hi = wilson(k, n)
         return 100 * k / max(1, n), 100 * lo, 100 * hi
+
+    def outcomes(self, feature_set: str, shift: str | None) -> list[bool]:
+        """Fresh-scene outcomes in (seed, scene) order, in distribution (None) or under a shift
+        ("pooled": every shift, one after another): paired across feature sets."""
+        out: list[bool] = []
+        for r in sorted(self.of(feature_set), key=lambda r: r.seed):
+            if shift is None:
+                out += r.fresh_outcomes
+            elif shift == "pooled":
+                out += [o for n in self.protocol.shifts for o in r.shift_outcomes.get(n, [])]
+            else:
+                out += r.shift_outcomes.get(shift, [])
+        return out
+
+    def rate(self, feature_set: str, shift: str | None) -> tuple[float, float, float, int]:
+        """(rate, low, high) in percent with the Wilson 95% interval, and the episode count."""
+        o = self.outcomes(feature_set, shift)
+        lo, hi = wilson(sum(o), len(o))
+        return 100 * sum(o) / max(1, len(o)), 100 * lo, 100 * hi, len(o)
+
+    def shift_table(self) -> str:
+        """Fresh-scene success per feature set: in distribution, per shift and pooled, side by side;
+        then SOFT's best set against the best flat set on the pooled shifts (paired exact test)."""
+        shifts = [None, *self.protocol.shifts, "pooled"]
+        head = ["feature set", *("in distribution" if s is None else s for s in shifts)]
+        rows = [tuple(head)]
+        for fs in self.feature_sets():
+            cells = []
+            for s in shifts:
+                rate, lo, hi, n = self.rate(fs, s)
+                cells.append(f"{rate:.0f} [{lo:.0f}, {hi:.0f}]" if n else "-")
+            rows.append((fs, *cells))
+        lines = [
+            f"Under visual shifts (strength {self.protocol.shift_strength:g}; the chosen checkpoint, the same "
+            "fresh scenes as in distribution): success % [Wilson 95% CI]",
+            *aligned(rows),
+        ]
+        soft = [f for f in self.feature_sets() if f.startswith("soft")]
+        flat = [f for f in self.feature_sets() if f.startswith("flat")]
+        if soft and flat:
+            best_soft = max(soft, key=lambda f: self.rate(f, "pooled")[0])
+            best_flat = max(flat, key=lambda f: self.rate(f, "pooled")[0])
+            a, b = self.outcomes(best_soft, "pooled"), self.outcomes(best_flat, "pooled")
+            only_a, only_b, p = mcnemar_exact(a, b)
+            lines.append(
+                f"pooled shifts: {best_soft} {self.rate(best_soft, 'pooled')[0]:.1f}% vs {best_flat} "
+                f"{self.rate(best_flat, 'pooled')[0]:.1f}% over {len(a)} paired episodes; only {best_soft} "
+                f"won {only_a}, only {best_flat} won {only_b}; exact McNemar p = {p:.3g}"
+            )
+        return "\n".join(lines)
 
     def best_of_checkpoints(self, feature_set: str) -> tuple[float, float, float]:
         rs = self.of(feature_set)
@@ -209,9 +277,11 @@ class BCReport:
                 f"WARNING: the oracle-state policy succeeds only {self.fresh('oracle')[0]:.0f}% of the time: "
                 "the harness (horizon, training, simulator) is broken, these rates say little about the features"
             )
+        if p.shifts:
+            lines.append(self.shift_table())
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.0f} s, training {self.seconds_train:.0f} s, "
-            f"total {self.seconds:.0f} s"
+            f"total {self.seconds:.0f} s; CPU {self.cpu_seconds:.0f} s"
         )
         return "\n".join(lines)
 
@@ -332,8 +402,15 @@ def evaluate_feature_set(
     wins = {c.step: sum(o.success for o in done if o.job.key == ("screen", c.step)) for c in checkpoints}
     chosen = max(checkpoints, key=lambda c: (wins[c.step], c.step))
     fresh = [Job(("fresh", chosen.step), chosen.policy, Scene(fresh_base, e)) for e in range(protocol.fresh)]
-    fresh_done = run_lockstep(envs, fresh, featurize, lambda o: log(feature_set, o))
+    shifted = [
+        Job(("fresh", chosen.step, name), chosen.policy, Scene(fresh_base, e, name))
+        for name in protocol.shifts
+        for e in range(protocol.fresh)
+    ]
+    fresh_done = run_lockstep(envs, fresh + shifted, featurize, lambda o: log(feature_set, o))
+    by_scene = {(o.job.scene.shift, o.job.scene.index): o.success for o in fresh_done}
     steps = sum(o.steps for o in done + fresh_done)
+    fresh_done = [o for o in fresh_done if o.job.scene.shift is None]
     return SeedResult(
         feature_set=feature_set,
         seed=seed,
@@ -346,6 +423,8 @@ def evaluate_feature_set(
         success_steps=sorted(o.steps for o in fresh_done if o.success),
         train_loss=chosen.loss,
         seconds_per_step=(time.perf_counter() - t0) / max(1, steps),
+        shift_outcomes={n: [by_scene[(n, e)] for e in range(protocol.fresh)] for n in protocol.shifts},
+        fresh_outcomes=[by_scene[(None, e)] for e in range(protocol.fresh)],
     )
 
 
@@ -368,7 +447,7 @@ def eval_bc(
     from pipeline.engine.config import build_config
     from pipeline.engine.registry import all_stages
 
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     protocol = protocol or Protocol()
     protocol.check()
     config = build_config(dataset, list(all_stages()), list(overrides))
@@ -397,13 +476,15 @@ def eval_bc(
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
     n_ckpt = len(protocol.train.checkpoint_steps())
-    per_set = n_ckpt * protocol.screen + protocol.fresh
+    per_set = n_ckpt * protocol.screen + protocol.fresh * (1 + len(protocol.shifts))
     echo(
         f"eval-bc {dataset}: {len(sets)} feature sets x {protocol.seeds} seeds x {per_set} episodes "
         f"(horizon {horizon}, {protocol.envs} environments in lockstep"
         + (f", scene bases shifted by {protocol.scene_offset})" if protocol.scene_offset else ")")
     )
-    envs = [RolloutEnv(simulator, horizon) for _ in range(min(protocol.envs, per_set))]
+    envs = [
+        RolloutEnv(simulator, horizon, protocol.shift_strength) for _ in range(min(protocol.envs, per_set))
+    ]
     all_frames = store_data(fs, config, sets)
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
     with (out_dir / "bc_episodes.csv").open("w", newline="") as log_file:
@@ -416,6 +497,7 @@ def eval_bc(
                 "checkpoint_step",
                 "scene_base",
                 "scene",
+                "shift",
                 "success",
                 "steps",
                 "seconds",
@@ -424,9 +506,19 @@ def eval_bc(
         seed_now = [0]
 
         def log(name: str, o: Outcome) -> None:
-            phase, step = o.job.key
+            phase, step = o.job.key[:2]
             scene = o.job.scene
-            row = [name, seed_now[0], phase, step, scene.base, scene.index, int(o.success), o.steps]
+            row = [
+                name,
+                seed_now[0],
+                phase,
+                step,
+                scene.base,
+                scene.index,
+                scene.shift or "",
+                int(o.success),
+                o.steps,
+            ]
             log_w.writerow([*row, f"{o.seconds:.2f}"])
             log_file.flush()
             bar.update(1)
@@ -459,6 +551,7 @@ def eval_bc(
             for env in envs:
                 env.close()
     report.seconds = time.perf_counter() - t0
+    report.cpu_seconds = time.process_time() - cpu0
     csv_path, png_path = write_outputs(report, out_dir)
     echo(report.table())
     echo(f"wrote {csv_path}, {out_dir / 'bc_episodes.csv'} and {png_path}")
@@ -488,6 +581,24 @@ def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:
                     *(f"{r.train_loss:.5f}", f"{r.seconds_per_step:.4f}"),
                 ]
             )
+    if report.protocol.shifts:
+        with (out_dir / "bc_shifts.csv").open("w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["dataset", "feature_set", "seed", "shift", "strength", "successes", "episodes"])
+            for r in report.results:
+                for shift in (None, *report.protocol.shifts):
+                    o = r.fresh_outcomes if shift is None else r.shift_outcomes[shift]
+                    w.writerow(
+                        [
+                            report.dataset,
+                            r.feature_set,
+                            r.seed,
+                            shift or "none",
+                            report.protocol.shift_strength,
+                            sum(o),
+                            len(o),
+                        ]
+                    )
     import matplotlib
 
     matplotlib.use("Agg")

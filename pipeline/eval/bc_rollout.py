@@ -61,17 +61,25 @@ def simulator_for(entry: DatasetEntry) -> str:
     return ROLLOUT_GENERATORS[gen]
 
 
+SHIFT_SEED = 7000  # shift draws: rng((SHIFT_SEED, base, index, shift)), apart from every scene base
+
+
 @dataclass(frozen=True)
 class Scene:
+    """A scene (base, index), optionally seen under a visual shift (pipeline/builtin/shifts.py):
+    the same physics, objects and start state as the unshifted scene, another picture."""
+
     base: int
     index: int
+    shift: str | None = None
 
 
 class RolloutEnv:
     """One simulator with the dataset's observations; `reset(scene)` draws that scene."""
 
-    def __init__(self, simulator: str, horizon: int):
-        self.simulator, self.horizon = simulator, horizon
+    def __init__(self, simulator: str, horizon: int, shift_strength: float = 1.0):
+        self.simulator, self.horizon, self.shift_strength = simulator, horizon, shift_strength
+        self._shifter: Any = None
         if simulator == "mw_hammer":
             from pipeline.builtin.mw_hammer import HammerImageEnv
 
@@ -86,15 +94,45 @@ class RolloutEnv:
             )
 
     def reset(self, scene: Scene) -> dict[str, np.ndarray]:
+        shifter = self.shifter()
+        shifter.apply(None)
         if self.simulator == "mw_hammer":
             from pipeline.builtin.mw_hammer import episode_rng
 
             raw = self.env.sim.reset(episode_rng(scene.base, scene.index))
             self.env._t, self.env._raw = 0, raw
-            return self.env._obs(raw)
-        s = int(np.random.SeedSequence((scene.base, scene.index)).generate_state(1)[0])
-        obs, _ = self.env.reset(seed=s)
-        return obs
+        else:
+            s = int(np.random.SeedSequence((scene.base, scene.index)).generate_state(1)[0])
+            self.env.reset(seed=s)
+        if scene.shift is not None:
+            from pipeline.builtin.shifts import SHIFTS
+
+            rng = np.random.default_rng((SHIFT_SEED, scene.base, scene.index, SHIFTS.index(scene.shift)))
+            shifter.apply(shifter.draw(scene.shift, rng, self._data(), self.task_xy(), self.shift_strength))
+        return self.env._obs(self.env._raw) if self.simulator == "mw_hammer" else self.env._obs()
+
+    def shifter(self) -> Any:
+        if self._shifter is None:
+            from pipeline.builtin.shifts import Shifter
+
+            holder = self.env.sim if self.simulator == "mw_hammer" else self.env
+            self._shifter = Shifter(self._data_model(), holder.renderer, holder)
+        return self._shifter
+
+    def _data_model(self) -> Any:
+        return self.env.sim.env.model if self.simulator == "mw_hammer" else self.env.model
+
+    def _data(self) -> Any:
+        return self.env.sim.env.data if self.simulator == "mw_hammer" else self.env.data
+
+    def task_xy(self) -> np.ndarray:
+        """(n, 2) table-plane positions distractors keep away from: the task objects and the hand."""
+        d = self._data()
+        if self.simulator == "mw_hammer":
+            bodies = ("hammer", "box", "hand")
+        else:
+            bodies = ("target_cup", "distractor_cup", "hand")
+        return np.stack([d.body(b).xpos[:2] for b in bodies])
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], bool, bool]:
         """(observation, success, episode over)."""

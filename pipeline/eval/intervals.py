@@ -36,3 +36,16 @@ def t_interval(values: Sequence[float], confidence: float = 0.95) -> tuple[float
     sd = math.sqrt(sum((v - mean) ** 2 for v in values) / (n - 1))
     half = float(stats.t.ppf(0.5 + confidence / 2, n - 1)) * sd / math.sqrt(n)
     return mean - half, mean + half
+
+
+def mcnemar_exact(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int, float]:
+    """(episodes only a won, episodes only b won, two-sided exact p) over paired outcomes: the same
+    scenes rolled out by two policies. Ties carry no information; the discordant pairs are
+    binomial(n, 1/2) under the hypothesis that the two succeed equally often."""
+    if len(a) != len(b):
+        raise ValueError(f"mcnemar_exact: {len(a)} and {len(b)} outcomes are not paired")
+    only_a = sum(1 for x, y in zip(a, b) if x and not y)
+    only_b = sum(1 for x, y in zip(a, b) if y and not x)
+    n = only_a + only_b
+    p = 1.0 if n == 0 else float(stats.binomtest(only_a, n, 0.5).pvalue)
+    return only_a, only_b, p

@@ -181,3 +181,73 @@ def test_protocol_refuses_what_cannot_run():
     Protocol(scene_offset=997).check()  # 3 seeds: screening bases up to 1999, fresh from 2997
     with pytest.raises(ConfigError, match="scene-offset must be in 0..997"):
         Protocol(scene_offset=998).check()
+
+
+def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
+    """--shift: the chosen checkpoint also runs the same fresh scenes under each shift; the report
+    has a column per shift and pooled, and bc_shifts.csv one row per set, seed and shift."""
+    tmp = hammer_registry
+    lines: list[str] = []
+    protocol = Protocol(
+        demos=1,
+        seeds=1,
+        screen=1,
+        fresh=2,
+        horizon=2,
+        envs=2,
+        train=TrainSettings(steps=10, checkpoints=1),
+        shifts=("distractors", "camera"),
+    )
+    report = eval_bc(
+        "bc_hammer",
+        store=tmp / "s.zarr",
+        protocol=protocol,
+        feature_sets=["soft_geom", "flat_cls"],
+        calibration=False,
+        overrides=SETS,
+        out_dir=tmp / "out_shift",
+        progress=False,
+        echo=lines.append,
+    )
+    for r in report.results:
+        assert sorted(r.shift_outcomes) == ["camera", "distractors"]
+        assert all(len(v) == 2 for v in r.shift_outcomes.values()) and len(r.fresh_outcomes) == 2
+    episodes = list(csv.DictReader((tmp / "out_shift" / "bc_episodes.csv").open()))
+    fresh = [
+        (e["feature_set"], e["shift"], e["scene_base"], e["scene"]) for e in episodes if e["phase"] == "fresh"
+    ]
+    for fs in ("soft_geom", "flat_cls"):
+        scenes = {
+            shift: {(b, s) for f, sh, b, s in fresh if f == fs and sh == shift}
+            for shift in ("", "camera", "distractors")
+        }
+        assert scenes[""] == scenes["camera"] == scenes["distractors"] and len(scenes[""]) == 2
+    rows = list(csv.DictReader((tmp / "out_shift" / "bc_shifts.csv").open()))
+    assert len(rows) == 2 * 3 and {r["shift"] for r in rows} == {"none", "camera", "distractors"}
+    text = "\n".join(lines)
+    assert "Under visual shifts" in text and "pooled" in text and "McNemar" in text
+    assert report.rate("soft_geom", "pooled")[3] == 4
+
+
+def test_mcnemar_exact_on_a_hand_case():
+    from pipeline.eval.intervals import mcnemar_exact
+
+    a = [True, True, True, True, True, False, True]
+    b = [False, False, False, False, False, False, True]
+    only_a, only_b, p = mcnemar_exact(a, b)
+    assert (only_a, only_b) == (5, 0)
+    assert p == pytest.approx(2 * 0.5**5)  # two-sided: 1/16
+    with pytest.raises(ValueError, match="not paired"):
+        mcnemar_exact(a, b[:-1])
+
+
+def test_command_line_shift_protocol():
+    from pipeline.cli import parser
+    from pipeline.cli.eval import bc_protocol
+
+    p = bc_protocol(
+        parser().parse_args(["eval-bc", "--shift", "lighting,texture", "--shift-strength", "0.5"])
+    )
+    assert p.shifts == ("lighting", "texture") and p.shift_strength == 0.5
+    with pytest.raises(ConfigError, match="unknown shift"):
+        bc_protocol(parser().parse_args(["eval-bc", "--shift", "fog"])).check()
