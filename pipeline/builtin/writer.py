@@ -171,7 +171,7 @@ def _check_root(root: Path, spec: Spec, force: bool) -> bool:
     if not force:
         raise DatasetExistsError(
             f"{root} holds {marker.get('generator')} with options {marker.get('options')}, "
-            f"not the requested {spec.generator} {spec.options}; remove it, pass force=True, or use --out"
+            f"not the requested {spec.generator} {spec.options}; remove it, add --force (soft data) to replace it, or write elsewhere with --out"
         )
     shutil.rmtree(root)
     return False

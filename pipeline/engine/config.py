@@ -194,9 +194,24 @@ def _override_dataset(entry: DatasetEntry, key: str, value: Any) -> DatasetEntry
             from pipeline.sources.base import episodes_spec
 
             episodes_spec(value, f"--set episodes (dataset {entry.name!r})")
-        return dataclasses.replace(entry, settings={**entry.settings, key: _expand(value)})
+        settings = {**entry.settings, key: _expand(value)}
+        if entry.kind == "builtin" and key == "root":
+            settings = _rebase_path(entry.settings, settings)
+        return dataclasses.replace(entry, settings=settings)
     value = _generator_option(entry, key, value)
     return dataclasses.replace(entry, options={**entry.options, key: value})
+
+
+def _rebase_path(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """A built-in entry whose source reads `path` inside its `root` (mw_hammer_mcap, _hdf5, ...):
+    moving the root with `--set dataset.root=X` moves the path with it."""
+    path, root = old.get("path"), old.get("root")
+    if not isinstance(path, str) or not isinstance(root, str):
+        return new
+    rel = os.path.relpath(path, root)
+    if rel.startswith(".."):
+        return new
+    return {**new, "path": str(Path(new["root"]) / rel) if rel != "." else new["root"]}
 
 
 def _generator_option(entry: DatasetEntry, key: str, value: Any) -> Any:

@@ -37,8 +37,9 @@ from pipeline.sources.base import (
     read_by_episode,
     select_episodes,
 )
+from pipeline.sources.sidecar import GT_SIDECAR
+from pipeline.sources.sidecar import open_ground_truth as _open_ground_truth
 
-GT_SIDECAR = "soft_ground_truth.zarr"
 _MAX_OPEN_VIDEOS = 4  # per thread
 
 
@@ -585,23 +586,6 @@ class LeRobotSource(OpenFilesPerThread):
                 f"{root / ep.data_file}: episode {ep.index}: {len(imgs)} images for {n} frames from {a}"
             )
         return np.stack(imgs)
-
-
-def _open_ground_truth(root: Path):
-    """(masks zarr array, {id: name}) from the sidecar, or None when there is none."""
-    path = root / GT_SIDECAR
-    if not path.exists():
-        return None
-    import zarr
-
-    try:
-        group = zarr.open_group(str(path), mode="r")
-        masks = group["masks"]
-    except Exception as e:
-        raise SourceError(f"{path}: ground-truth sidecar cannot be opened ({type(e).__name__}: {e})") from e
-    raw = dict(group.attrs).get("names") or dict(masks.attrs).get("names") or {}
-    names = {int(k): str(v) for k, v in raw.items()}
-    return masks, names
 
 
 def _meta_v2(root: Path, info: dict, camera: tuple[str, str]) -> tuple[dict, list[_Episode], float]:

@@ -22,6 +22,10 @@ without a command topic can derive the action from the state stream
 (`action_from_state="next"` or `"delta"`). Frame timestamps are seconds since
 the episode's first frame, in the chosen time base.
 
+A directory of episodes may hold the built-in generators' ground-truth sidecar
+(``soft_ground_truth.zarr``, pipeline/sources/sidecar.py; mw_hammer_mcap writes one): its rows are
+the image frames of the files in name order, ingested as ground truth when the scan kept them all.
+
 Files are read through the summary and chunk indexes when they have them
 (mcap's SeekingReader: reads of a time range touch only their chunks), with a
 linear scan otherwise; a linear read continues where the previous read of
@@ -53,6 +57,7 @@ from pipeline.sources.mcap_decode import (
     schema_name,
     to_vector,
 )
+from pipeline.sources.sidecar import GT_SIDECAR, open_ground_truth
 
 _MAX_OPEN_FILES = 8  # per thread
 # rosbags decompresses a file-compressed bag into a temporary folder it keeps while open: one per
@@ -408,17 +413,43 @@ class McapSource(OpenFilesPerThread):
         dts = dts[dts > 0]
         fps = float(1e9 / np.median(dts)) if dts.size else 0.0
         h, w = ref["size"]
+        names = self._check_ground_truth(kept, len(eps), dropped, (h, w))
         index = SourceIndex(
             episodes=tuple(EpisodeInfo(e.index, len(e.log_times), "") for e in kept),
             fps=fps,
             image_shape=(h, w, 3),
             action_dim=ref.get("action_dim", 0),
             state_dim=ref.get("state_dim", 0),
+            has_ground_truth=names is not None,
+            ground_truth_names=names or {},
             skipped=tuple(skipped),
             dropped_frames=int(dropped),
         )
         self._scanned = (index, tuple(kept), {"image_topic": ref["image_topic"], "schema": ref["schema"]})
         return index
+
+    def _check_ground_truth(
+        self, kept: list[_Episode], n_episodes: int, dropped: int, size: tuple[int, int]
+    ) -> dict[int, str] | None:
+        """Names of the ground-truth sidecar beside a directory of episodes (the built-in
+        mw_hammer_mcap writes one), or None without one. Its rows are every image frame of the
+        files in name order, so it applies only when the scan kept every frame of every episode."""
+        if not self.path.is_dir():
+            return None
+        gt = open_ground_truth(self.path)
+        if gt is None:
+            return None
+        masks, names = gt
+        where = self.path / GT_SIDECAR
+        if dropped or len(kept) != n_episodes:
+            raise SourceError(
+                f"{where}: ground truth has a row per image frame, but the scan left out "
+                f"{dropped} frames and {n_episodes - len(kept)} episodes; remove the sidecar or fix the input"
+            )
+        n = sum(len(e.log_times) for e in kept)
+        if masks.shape[0] != n or tuple(masks.shape[1:]) != size:
+            raise SourceError(f"{where}: masks {tuple(masks.shape)} do not match the {n} frames of {size} px")
+        return names
 
     def pairing_offsets(self) -> dict[str, np.ndarray]:
         """signal -> ns from each kept frame to the message paired with it, over all episodes."""
@@ -637,9 +668,11 @@ class McapSource(OpenFilesPerThread):
         index = self.scan()
         _, kept, info = self._scanned
 
+        lo, _ = index.episode_bounds()
+
         def segment(i: int, a: int, b: int) -> dict[str, np.ndarray]:
             ep = kept[i]
-            return {
+            seg = {
                 "image": self._images(ep, a, b, info),
                 "episode_index": np.full(b - a, ep.index, np.int64),
                 "frame_index": np.arange(a, b, dtype=np.int64),
@@ -647,6 +680,10 @@ class McapSource(OpenFilesPerThread):
                 "action": ep.action[a:b],
                 "state": ep.state[a:b],
             }
+            if index.has_ground_truth:
+                masks, _ = open_ground_truth(self.path)
+                seg["gt_masks"] = np.asarray(masks[int(lo[i]) + a : int(lo[i]) + b], dtype=np.uint8)
+            return seg
 
         return read_by_episode(index, start, stop, segment)
 

@@ -285,12 +285,6 @@ def test_builtin_mw_hammer_mcap_equals_mw_hammer(hammer_stores):
 
 
 @pytest.mark.integration
-@pytest.mark.xfail(
-    strict=True,
-    raises=KeyError,
-    reason="the MCAP source ignores <root>/soft_ground_truth.zarr, which the mw_hammer_mcap generator "
-    "writes for it (pipeline/builtin/mw_hammer_mcap.py), so its store has no ground_truth/masks",
-)
 def test_builtin_mw_hammer_mcap_has_mw_hammers_ground_truth(hammer_stores):
     lr = read_store(hammer_stores["mw_hammer"], ["ground_truth/masks"])
     assert lr["ground_truth/masks"].any()

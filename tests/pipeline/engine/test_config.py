@@ -256,3 +256,12 @@ def test_set_episodes_past_the_end_is_one_line_from_the_cli(registry, tmp_path, 
     err = capsys.readouterr().err
     assert "episodes=3 asks for the first 3 episodes; it has 2" in err and len(err.splitlines()) == 1
     assert main([*argv, "--set", "episodes=2"]) == 0
+
+
+def test_moving_a_builtin_root_moves_the_path_read_inside_it():
+    """mw_hammer_mcap reads `path` = its root; mw_hammer_hdf5 a file inside its root."""
+    stages = list(all_stages())
+    mcap = build_config("mw_hammer_mcap", stages, ["dataset.root=/data/elsewhere"]).dataset.settings
+    assert mcap["root"] == "/data/elsewhere" and mcap["path"] == "/data/elsewhere"
+    hdf5 = build_config("mw_hammer_hdf5", stages, ["dataset.root=/data/h"]).dataset.settings
+    assert hdf5["path"] == "/data/h/mw_hammer.hdf5"

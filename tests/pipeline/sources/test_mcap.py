@@ -230,3 +230,31 @@ def test_missing_path(tmp_path):
         McapSource(tmp_path / "nope.mcap").scan()
     with pytest.raises(SourceError, match=r"no \.mcap or \.bag files \(nor ROS 2 bag directories\)"):
         McapSource(tmp_path).scan()
+
+
+def test_a_ground_truth_sidecar_beside_the_episodes_is_ingested(tmp_path):
+    """The built-in generators' sidecar (rows = image frames of the files in name order) becomes
+    gt_masks; when the scan drops frames the rows no longer line up, and the scan says so."""
+    import zarr
+
+    folder = tmp_path / "eps"
+    folder.mkdir()
+    make_json_mcap(folder / "a.mcap", frames=3)
+    make_json_mcap(folder / "b.mcap", frames=2)
+
+    def source() -> McapSource:
+        return McapSource(folder, action_topic="/act", state_topic="/st")
+
+    src = source()
+    size = src.scan().image_shape[:2]
+    masks = np.arange(5, dtype=np.uint8)[:, None, None] * np.ones((1, *size), np.uint8)
+    g = zarr.open_group(str(folder / "soft_ground_truth.zarr"), mode="w")
+    g.create_array("masks", data=masks)
+    g.attrs["names"] = {"1": "cup"}
+    src = source()
+    index = src.scan()
+    assert index.has_ground_truth and index.ground_truth_names == {1: "cup"}
+    np.testing.assert_array_equal(src.read(2, 4)["gt_masks"][:, 0, 0], [2, 3])
+    g.create_array("masks", data=masks[:4], overwrite=True)
+    with pytest.raises(SourceError, match=r"soft_ground_truth.zarr: masks \(4, .*do not match the 5 frames"):
+        source().scan()
