@@ -55,6 +55,7 @@ from pipeline.eval.bc_rollout import (
 )
 from pipeline.eval.common import up_to_date_store
 from pipeline.eval.intervals import mcnemar_exact, wilson
+from pipeline.store import Store
 
 __all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_datasets", "train_policy"]
 
@@ -155,6 +156,7 @@ class BCReport:
     seconds_pipeline: float = 0.0
     seconds_train: float = 0.0
     cpu_seconds: float = 0.0  # process CPU time (all threads): wall times swing with the machine's load
+    rows_reused: int = 0  # (feature set, seed) rows an earlier run had finished
 
     def feature_sets(self) -> list[str]:
         return list(dict.fromkeys(r.feature_set for r in self.results))
@@ -282,6 +284,7 @@ class BCReport:
         lines.append(
             f"wall time: pipeline {self.seconds_pipeline:.0f} s, training {self.seconds_train:.0f} s, "
             f"total {self.seconds:.0f} s; CPU {self.cpu_seconds:.0f} s"
+            + (f"; {self.rows_reused} finished row(s) reused from earlier runs" if self.rows_reused else "")
         )
         return "\n".join(lines)
 
@@ -428,6 +431,72 @@ def evaluate_feature_set(
     )
 
 
+# --- finished rows on disk: a killed or time-limited suite carries on where it stopped ------------
+
+ROWS_DIR = "rows"
+ROW_VERSION = 1  # bump when a row's meaning changes (what is measured, how scenes are drawn)
+
+
+def row_key(
+    dataset: str,
+    stages: dict[str, str],
+    protocol: Protocol,
+    demos: int,
+    horizon: int,
+    feature_set: str,
+    seed: int,
+) -> str:
+    """Everything that defines one (feature set, seed) row: the dataset, every stage's fingerprint
+    in the store, the protocol (not `seeds`, which only says how many rows, nor `envs`, which only
+    batches the same episodes), the demos and the horizon."""
+    import hashlib
+    import json
+
+    spec = dataclasses.asdict(protocol)
+    spec.pop("seeds")
+    spec.pop("envs")
+    spec.update(demos=demos, horizon=horizon)
+    body = {
+        "version": ROW_VERSION,
+        "dataset": dataset,
+        "stages": dict(sorted(stages.items())),
+        "protocol": spec,
+        "feature_set": feature_set,
+        "seed": seed,
+    }
+    return hashlib.sha256(json.dumps(body, sort_keys=True, default=list).encode()).hexdigest()[:16]
+
+
+def row_path(out_dir: Path, key: str) -> Path:
+    return out_dir / ROWS_DIR / f"{key}.json"
+
+
+def save_row(out_dir: Path, key: str, result: SeedResult) -> None:
+    """One finished row, written to a temporary name and renamed: a kill leaves no half row."""
+    import json
+
+    path = row_path(out_dir, key)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps({"key": key, **dataclasses.asdict(result)}, indent=1))
+    tmp.replace(path)
+
+
+def load_row(out_dir: Path, key: str) -> SeedResult | None:
+    import json
+
+    path = row_path(out_dir, key)
+    if not path.is_file():
+        return None
+    try:
+        raw = json.loads(path.read_text())
+        raw.pop("key", None)
+        return SeedResult(**raw)
+    except (ValueError, TypeError) as e:  # unreadable: computed again
+        print(f"eval-bc: ignoring unreadable row {path} ({e})")
+        return None
+
+
 def eval_bc(
     dataset: str,
     *,
@@ -487,28 +556,35 @@ def eval_bc(
     ]
     all_frames = store_data(fs, config, sets)
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
-    with (out_dir / "bc_episodes.csv").open("w", newline="") as log_file:
+    stage_fingerprints = dict(Store(store).attrs().get("stages", {}))
+    episodes_csv = out_dir / "bc_episodes.csv"
+    fresh_log = not episodes_csv.exists()
+    # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
+    with episodes_csv.open("a", newline="") as log_file:
         log_w = csv.writer(log_file)
-        log_w.writerow(
-            [
-                "feature_set",
-                "seed",
-                "phase",
-                "checkpoint_step",
-                "scene_base",
-                "scene",
-                "shift",
-                "success",
-                "steps",
-                "seconds",
-            ]
-        )
-        seed_now = [0]
+        if fresh_log:
+            log_w.writerow(
+                [
+                    "row",
+                    "feature_set",
+                    "seed",
+                    "phase",
+                    "checkpoint_step",
+                    "scene_base",
+                    "scene",
+                    "shift",
+                    "success",
+                    "steps",
+                    "seconds",
+                ]
+            )
+        seed_now, row_now = [0], [""]
 
         def log(name: str, o: Outcome) -> None:
             phase, step = o.job.key[:2]
             scene = o.job.scene
             row = [
+                row_now[0],
                 name,
                 seed_now[0],
                 phase,
@@ -530,6 +606,17 @@ def eval_bc(
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
                 data = all_frames.select(episode_rows(fs, chosen))
                 for name in sets:
+                    key = row_key(dataset, stage_fingerprints, protocol, demos, horizon, name, seed)
+                    done = load_row(out_dir, key)
+                    if done is not None:  # finished by an earlier run with the same definition
+                        report.results.append(done)
+                        report.rows_reused += 1
+                        bar.update(per_set)
+                        bar.write(
+                            f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
+                        )
+                        continue
+                    row_now[0] = key
                     t1 = time.perf_counter()
                     ckpts = train_policy(
                         data.inputs(name, protocol.with_state), data.action, seed, protocol.train
@@ -540,6 +627,7 @@ def eval_bc(
                         + ", ".join(f"{c.step}: {c.loss:.4f}" for c in ckpts)
                     )
                     r = evaluate_feature_set(name, seed, ckpts, envs, featurizers[name], protocol, log)
+                    save_row(out_dir, key, r)
                     report.results.append(r)
                     bar.write(
                         f"{name} seed {seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 
 import numpy as np
 import pytest
@@ -251,3 +252,58 @@ def test_command_line_shift_protocol():
     assert p.shifts == ("lighting", "texture") and p.shift_strength == 0.5
     with pytest.raises(ConfigError, match="unknown shift"):
         bc_protocol(parser().parse_args(["eval-bc", "--shift", "fog"])).check()
+
+
+def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registry, monkeypatch):
+    """The run stops (Ctrl-C) during its second row; the re-run reuses the first row from disk,
+    computes only the others, and a changed protocol computes everything again."""
+    import pipeline.eval.bc as bc
+
+    tmp = hammer_registry
+    out = tmp / "out_resume"
+    protocol = Protocol(
+        demos=1, seeds=1, screen=1, fresh=2, horizon=2, envs=2, train=TrainSettings(steps=10, checkpoints=1)
+    )
+    real = bc.evaluate_feature_set
+    calls: list[str] = []
+
+    def interrupted(name, *a, **kw):
+        calls.append(name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(name, *a, **kw)
+
+    def counted(name, *a, **kw):
+        calls.append(name)
+        return real(name, *a, **kw)
+
+    def run(p: Protocol):
+        return eval_bc(
+            "bc_hammer",
+            store=tmp / "s.zarr",
+            protocol=p,
+            feature_sets=["soft_geom", "flat_cls"],
+            calibration=False,
+            overrides=SETS,
+            out_dir=out,
+            progress=False,
+            echo=lambda s: None,
+        )
+
+    monkeypatch.setattr(bc, "evaluate_feature_set", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run(protocol)
+    assert calls == ["soft_geom", "flat_cls"] and len(list((out / "rows").glob("*.json"))) == 1
+    first = bc.load_row(out, next(iter(sorted((out / "rows").glob("*.json")))).stem)
+
+    calls.clear()
+    monkeypatch.setattr(bc, "evaluate_feature_set", counted)
+    report = run(protocol)
+    assert calls == ["flat_cls"] and report.rows_reused == 1
+    assert report.of("soft_geom")[0] == first
+    episodes = list(csv.DictReader((out / "bc_episodes.csv").open()))
+    assert {e["feature_set"] for e in episodes} == {"soft_geom", "flat_cls"}  # the reused row's kept
+
+    calls.clear()
+    run(dataclasses.replace(protocol, fresh=3))
+    assert calls == ["soft_geom", "flat_cls"]
