@@ -40,6 +40,7 @@ import numpy as np
 
 from pipeline.engine.errors import ConfigError
 from pipeline.engine.tables import aligned
+from pipeline.eval.bc_inputs import COMPONENTS, FITTED_SETS, ProjectedPolicy, SlotProjection
 from pipeline.eval.bc_policy import Checkpoint, TrainSettings, train_policy
 from pipeline.eval.bc_rollout import (
     FRESH_BASE,
@@ -339,13 +340,28 @@ class TrainingData:
         return np.concatenate([f, self.state], 1) if with_state else f
 
 
+def fit_policies(
+    name: str, data: TrainingData, seed: int, protocol: Protocol, slots: int
+) -> list[Checkpoint]:
+    """The policy's checkpoints for one feature set and seed. A fitted set (bc_inputs.FITTED_SETS)
+    first fits its projection on these training frames, and its checkpoints apply it."""
+    x = data.inputs(name, protocol.with_state)
+    if name not in FITTED_SETS:
+        return train_policy(x, data.action, seed, protocol.train)
+    raw = data.features[name]
+    projection = SlotProjection.fit(raw, slots)
+    projected = np.concatenate([projection.transform(raw), x[:, raw.shape[1] :]], 1)
+    ckpts = train_policy(projected, data.action, seed, protocol.train)
+    return [Checkpoint(c.step, ProjectedPolicy(projection, c.policy, raw.shape[1]), c.loss) for c in ckpts]
+
+
 def store_data(fs: Any, config: Any, feature_sets: Sequence[str]) -> TrainingData:
     """Every frame's policy inputs and actions, read from the store once per evaluation."""
     objects = np.zeros((fs.n_frames, 0), np.float32)
     if "oracle" in feature_sets:
         objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))
     feats = {
-        n: np.asarray(fs.array(n), np.float32).reshape(fs.n_frames, -1)
+        n: np.asarray(fs.array(FITTED_SETS.get(n, n)), np.float32).reshape(fs.n_frames, -1)
         for n in feature_sets
         if n not in CALIBRATION_SETS
     }
@@ -463,6 +479,7 @@ def row_key(
         "protocol": spec,
         "feature_set": feature_set,
         "seed": seed,
+        "projection": {"components": COMPONENTS} if feature_set in FITTED_SETS else None,
     }
     return hashlib.sha256(json.dumps(body, sort_keys=True, default=list).encode()).hexdigest()[:16]
 
@@ -529,7 +546,7 @@ def eval_bc(
     fs = FeatureStore(store)
     for name in sets:
         if name not in CALIBRATION_SETS:
-            fs.array_name(name)  # LoaderError listing what is present
+            fs.array_name(FITTED_SETS.get(name, name))  # LoaderError listing what is present
     demos = protocol.demos or DEFAULT_DEMOS[simulator]
     if demos > len(fs.episode_ids):
         raise ConfigError(
@@ -541,7 +558,9 @@ def eval_bc(
     # stage overrides reach the online features too: execution-only ones (attend.backbone.device=cuda)
     # change how they run, result-defining ones must equal the store's (OnlineFeatures checks)
     online_overrides = [o for o in overrides if o.split(".", 1)[0].strip() in config.stage_params]
-    featurizers = {n: featurizer(store, n, protocol.with_state, online_overrides) for n in sets}
+    featurizers = {
+        n: featurizer(store, FITTED_SETS.get(n, n), protocol.with_state, online_overrides) for n in sets
+    }
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
     n_ckpt = len(protocol.train.checkpoint_steps())
@@ -555,6 +574,7 @@ def eval_bc(
         RolloutEnv(simulator, horizon, protocol.shift_strength) for _ in range(min(protocol.envs, per_set))
     ]
     all_frames = store_data(fs, config, sets)
+    bound_slots = np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
     stage_fingerprints = dict(Store(store).attrs().get("stages", {}))
     episodes_csv = out_dir / "bc_episodes.csv"
@@ -618,9 +638,7 @@ def eval_bc(
                         continue
                     row_now[0] = key
                     t1 = time.perf_counter()
-                    ckpts = train_policy(
-                        data.inputs(name, protocol.with_state), data.action, seed, protocol.train
-                    )
+                    ckpts = fit_policies(name, data, seed, protocol, slots=bound_slots)
                     report.seconds_train += time.perf_counter() - t1
                     bar.write(
                         f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "

@@ -186,7 +186,8 @@ def test_protocol_refuses_what_cannot_run():
 
 def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
     """--shift: the chosen checkpoint also runs the same fresh scenes under each shift; the report
-    has a column per shift and pooled, and bc_shifts.csv one row per set, seed and shift."""
+    has a column per shift and pooled, and bc_shifts.csv one row per set, seed and shift. The set is
+    soft_compact, whose projection is fitted on the training demos and runs in front of the policy."""
     tmp = hammer_registry
     lines: list[str] = []
     protocol = Protocol(
@@ -203,7 +204,7 @@ def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
         "bc_hammer",
         store=tmp / "s.zarr",
         protocol=protocol,
-        feature_sets=["soft_geom", "flat_cls"],
+        feature_sets=["soft_compact", "flat_cls"],
         calibration=False,
         overrides=SETS,
         out_dir=tmp / "out_shift",
@@ -211,13 +212,14 @@ def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
         echo=lines.append,
     )
     for r in report.results:
+        assert r.train_loss > 0
         assert sorted(r.shift_outcomes) == ["camera", "distractors"]
         assert all(len(v) == 2 for v in r.shift_outcomes.values()) and len(r.fresh_outcomes) == 2
     episodes = list(csv.DictReader((tmp / "out_shift" / "bc_episodes.csv").open()))
     fresh = [
         (e["feature_set"], e["shift"], e["scene_base"], e["scene"]) for e in episodes if e["phase"] == "fresh"
     ]
-    for fs in ("soft_geom", "flat_cls"):
+    for fs in ("soft_compact", "flat_cls"):
         scenes = {
             shift: {(b, s) for f, sh, b, s in fresh if f == fs and sh == shift}
             for shift in ("", "camera", "distractors")
@@ -227,7 +229,7 @@ def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
     assert len(rows) == 2 * 3 and {r["shift"] for r in rows} == {"none", "camera", "distractors"}
     text = "\n".join(lines)
     assert "Under visual shifts" in text and "pooled" in text and "McNemar" in text
-    assert report.rate("soft_geom", "pooled")[3] == 4
+    assert report.rate("soft_compact", "pooled")[3] == 4
 
 
 def test_mcnemar_exact_on_a_hand_case():
