@@ -171,7 +171,7 @@ class SegReport:
         for i, s in enumerate(self.scores):
             if s.calibration and (i == 0 or not self.scores[i - 1].calibration):
                 rows.append(["calibration (oracles):", *([""] * len(METRICS))])
-            rows.append([s.method, *(f"{s.mean[m]:.3f} ± {s.sem[m]:.3f}" for m in METRICS)])
+            rows.append([s.method, *(_cell(s.mean[m], s.sem[m]) for m in METRICS)])
         lines = [
             f"Segmentation, {self.dataset}: {len(self.frames)} frames evenly spaced over the store, "
             "reference frames excluded (mean ± standard error)",
@@ -253,6 +253,14 @@ def map_background(
     for group in merge_ids:
         out = np.where(np.isin(out, np.asarray(group[1:], dtype=np.int64)), group[0], out)
     return np.asarray(out).astype(gt.dtype)
+
+
+def _cell(mean: float, sem: float) -> str:
+    """mean ± SE; a metric defined on no frame is '-', on one frame has no SE (fragmentation is
+    defined only where some segment lies mostly on an object)."""
+    if not np.isfinite(mean):
+        return "-"
+    return f"{mean:.3f} ± {sem:.3f}" if np.isfinite(sem) else f"{mean:.3f} (1 frame)"
 
 
 def _score(method: str, array: str, gt: np.ndarray, pred: np.ndarray, calibration: bool) -> MethodScore:

@@ -15,7 +15,15 @@ FRAMES = 8
 def test_unknown_task_names_the_known_ones(tmp_path):
     with pytest.raises(BuiltinError, match="unknown task 'Lfit'") as e:
         generate("rs_scenes", tmp_path / "ds", task="Lfit", episodes=1, progress=False)
-    for task in ("Lift", "Stack", "PickPlaceCan", "NutAssemblySquare", "Door"):
+    for task in (
+        "Lift",
+        "Stack",
+        "PickPlaceCan",
+        "NutAssemblySquare",
+        "Door",
+        "TwoArmLift",
+        "TwoArmPegInHole",
+    ):
         assert task in str(e.value)
     assert not (tmp_path / "ds").exists()
 
@@ -117,3 +125,149 @@ def test_episodes_are_seeded_and_independent_of_order():
         assert np.array_equal(getattr(a, key), getattr(c, key)), key
     assert not np.allclose(a.extra["object_pos"][0], b.extra["object_pos"][0])  # another placement
     assert set(np.unique(a.masks).tolist()) == {0, 1, 2, 3, 4}  # both cubes are in view
+
+
+# ---- two arms (issue 22, failure 4: look-alike instances must stay apart)
+
+TWO_ARM_FRAMES = 10
+
+
+def test_two_arm_tasks_number_each_robots_parts_then_the_objects():
+    assert rs_scenes.gt_names("TwoArmLift") == {
+        1: "gripper0",
+        2: "robot_arm0",
+        3: "gripper1",
+        4: "robot_arm1",
+        5: "pot",
+    }
+    # robosuite's peg-in-hole arms have no gripper: the hands hold the peg and the hole
+    assert rs_scenes.gt_names("TwoArmPegInHole") == {1: "robot_arm0", 2: "robot_arm1", 3: "peg", 4: "hole"}
+    assert len(rs_scenes.state_names("TwoArmLift")) == 18 and len(rs_scenes.action_names("TwoArmLift")) == 14
+    assert len(rs_scenes.state_names("TwoArmPegInHole")) == 14
+    assert rs_scenes.action_names("TwoArmPegInHole")[6] == "robot1_dx"
+    assert rs_scenes.resolve_camera("TwoArmLift", "default") == "frontview"
+    # the single-arm tasks keep their names, so their datasets stay as they were
+    assert rs_scenes.state_names("Lift") == rs_scenes.STATE_NAMES
+    assert rs_scenes.action_names("Door") == rs_scenes.ACTION_NAMES
+
+
+def test_two_arm_action_is_in_each_robots_base_frame():
+    # a base turned by +90 degrees about z (robosuite's opposed robot 0): its x axis is world +y
+    turned = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # world <- base
+    start, afters = np.zeros((2, 3)), np.zeros((2, 3))
+    goals = np.array([[0.0, 0.01, -0.1], [0.0, 0.01, -0.1]])
+    # t=0: both sways are 0; arm 0 heads above its goal (1 cm along world y), arm 1 has not started
+    a = rs_scenes.two_arm_action(0, 10, start, start, goals, afters, [turned, np.eye(3)], True)
+    assert a.shape == (14,)
+    assert np.allclose(a[:3], [0.12, 0.0, 0.0]) and a[6] == -1.0  # world +y is base +x; gripper open
+    assert np.allclose(a[7:13], 0.0) and a[13] == -1.0  # arm 1 holds its start
+    # pushed 1 cm off its start along world -y, arm 1 (unturned base) steers back along +y
+    b = rs_scenes.two_arm_action(
+        0, 10, start - [[0, 0, 0], [0, 0.01, 0]], start, goals, afters, [turned, np.eye(3)], True
+    )
+    assert np.allclose(b[7:10], [0.0, 0.12, 0.0])
+    # without grippers each arm has 6 numbers
+    assert rs_scenes.two_arm_action(0, 10, start, start, goals, afters, [turned, turned], False).shape == (
+        12,
+    )
+
+
+@pytest.fixture(scope="module")
+def peg_ds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rs2") / "peg"
+    return generate(
+        "rs_scenes", root, task="TwoArmPegInHole", frames=TWO_ARM_FRAMES, episodes=1, seed=0, progress=False
+    )
+
+
+@pytest.mark.integration
+def test_two_arm_dataset_is_lerobot_with_both_robots_state_and_action(peg_ds):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    marker = read_marker(peg_ds)
+    assert marker["options"] == {
+        "task": "TwoArmPegInHole",
+        "camera": "frontview",
+        "frames": TWO_ARM_FRAMES,
+        "episodes": 1,
+        "seed": 0,
+    }
+    ds = LeRobotDataset("soft/rs_scenes", root=peg_ds, video_backend="pyav")
+    assert len(ds) == TWO_ARM_FRAMES
+    assert tuple(ds[0]["observation.image"].shape) == (3, 224, 224)
+    assert tuple(ds[0]["observation.state"].shape) == (14,) and tuple(ds[0]["action"].shape) == (12,)
+    assert ds.meta.features["action"]["names"][:2] == ["robot0_dx", "robot0_dy"]
+
+
+@pytest.mark.integration
+def test_two_arm_masks_keep_each_arm_its_own_id_where_its_hand_projects(peg_ds):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    gt = zarr.open_group(str(peg_ds / GT_STORE), mode="r")
+    masks = gt["masks"][:]
+    names = {int(k): v for k, v in gt.attrs["names"].items()}
+    assert names == rs_scenes.gt_names("TwoArmPegInHole")
+    assert set(np.unique(masks).tolist()) == {0, *names}  # every named id is seen, no other
+    arm0, arm1, peg, hole = 1, 2, 3, 4
+    counts = np.stack([(masks == k).sum(axis=(1, 2)) for k in range(5)], axis=1)
+    assert (counts[:, [arm0, arm1]] > 2000).all()  # both arms in full view, each its own id
+    assert ((counts[:, peg] > 100) & (counts[:, peg] < 1000)).all() and (counts[:, hole] > 1000).all()
+    cols = np.arange(224)
+    for f in range(TWO_ARM_FRAMES):
+        # robot 0 stands on the left of frontview's picture, robot 1 on the right
+        c0, c1 = ((masks[f] == k).sum(0) @ cols / counts[f, k] for k in (arm0, arm1))
+        assert c0 < 112 < c1, f
+        # each hand projects onto its own arm or what it holds, never onto the other arm
+        for hand, own in ((0, {arm0, peg}), (1, {arm1, hole})):
+            row, col = rs_scenes.project(
+                gt["hand_pos"][f, hand], gt["camera_pos"][f], gt["camera_xmat"][f], gt["camera_fovy"][f]
+            )[0]
+            r, c = round(row), round(col)
+            window = set(np.unique(masks[f, r - 3 : r + 4, c - 3 : c + 4]).tolist())
+            assert window & own and not window & ({arm0, arm1} - own), (f, hand, window)
+    # the image agrees with the mask: Panda links are grey, the hole plate red, the peg green
+    ds = LeRobotDataset("soft/rs_scenes", root=peg_ds, video_backend="pyav")
+    for f in (0, TWO_ARM_FRAMES - 1):
+        img = (np.asarray(ds[f]["observation.image"]).transpose(1, 2, 0) * 255).astype(np.float32)
+        red = img[..., 0] - img[..., 1:].mean(-1)
+        green = img[..., 1] - img[..., [0, 2]].mean(-1)
+        chroma = img.max(-1) - img.min(-1)
+        assert red[masks[f] == hole].mean() > 50 and green[masks[f] == peg].mean() > 15, f
+        for arm in (arm0, arm1):
+            # exactly grey where the mask says arm; the same place upside down is floor and pedestal
+            assert chroma[masks[f] == arm].mean() < 1 and chroma[(masks[f] == arm)[::-1]].mean() > 3, (f, arm)
+
+
+@pytest.mark.integration
+def test_two_arms_move_independently(peg_ds):
+    gt = zarr.open_group(str(peg_ds / GT_STORE), mode="r")
+    hands = gt["hand_pos"][:]  # (F, 2, 3)
+    path = hands - hands[:1]
+    assert (np.linalg.norm(path[-1], axis=1) > 0.03).all()  # both hands travel
+    assert np.linalg.norm(path[:, 0] - path[:, 1], axis=1).max() > 0.05  # along different paths
+    steps = np.diff(hands, axis=0)
+    # the second arm starts its script later: early on the first hand moves further
+    early = TWO_ARM_FRAMES // 4
+    assert (
+        np.linalg.norm(steps[:early, 0], axis=-1).sum() > 2 * np.linalg.norm(steps[:early, 1], axis=-1).sum()
+    )
+
+
+@pytest.mark.integration
+def test_two_arm_lift_keeps_both_grippers_apart_from_their_arms():
+    sim = rs_scenes.Simulator("TwoArmLift", "frontview")
+    try:
+        item = rs_scenes.rollout(sim, 0, 0, 4)
+    finally:
+        sim.close()
+    assert item.states.shape == (4, 18) and item.actions.shape == (4, 14)
+    assert set(np.unique(item.masks).tolist()) == {0, 1, 2, 3, 4, 5}
+    for f in range(4):
+        for gripper, arm in ((1, 2), (3, 4)):
+            g = np.argwhere(item.masks[f] == gripper)
+            assert len(g) > 30, (f, gripper)
+            # the gripper is at the arm's tip: its own arm borders it, the other arm is far off
+            r, c = np.round(g.mean(0)).astype(int)
+            window = set(np.unique(item.masks[f, r - 12 : r + 13, c - 12 : c + 13]).tolist())
+            other = 4 if arm == 2 else 2
+            assert arm in window and other not in window, (f, gripper, window)
