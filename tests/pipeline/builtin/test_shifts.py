@@ -69,7 +69,9 @@ def test_distractors_and_texture_leave_the_object_pixels_alone(env, scene):
         image, _, _ = picture(env, Scene(scene.base, scene.index, name))
         changed = (image != plain).any(axis=2)
         assert changed.any(), name
-        assert (changed & objects).sum() <= allowed, f"{name} changed {int((changed & objects).sum())} object pixels"
+        assert (changed & objects).sum() <= allowed, (
+            f"{name} changed {int((changed & objects).sum())} object pixels"
+        )
 
 
 def test_distractors_keep_their_distance_on_the_table(env):
