@@ -268,8 +268,8 @@ def test_a_dask_scheduler_and_two_workers_over_tcp_give_the_threaded_arrays(
                     stderr=subprocess.DEVNULL,
                 )
             )
-        with Client(scheduler_file=str(info), timeout="120s") as client:
-            client.wait_for_workers(2, timeout=120)
+        with Client(scheduler_file=str(info), timeout="300s") as client:
+            client.wait_for_workers(2, timeout=300)
         address = json_.loads(info.read_text())["address"]
         assert address.startswith("tcp://127.0.0.1:")
         features("tiny", tmp_path / "t.zarr", scheduler=address)

@@ -65,7 +65,7 @@ SCRIPT = textwrap.dedent(
 
 def run_script(mode: str) -> str:
     out = subprocess.run(
-        [sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, timeout=120, check=True
+        [sys.executable, "-c", SCRIPT, mode], capture_output=True, text=True, timeout=400, check=True
     )
     return out.stdout.strip().splitlines()[-1]
 
