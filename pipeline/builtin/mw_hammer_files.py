@@ -69,17 +69,6 @@ def generate(
     sheet.write(
         stage / writer.CONTACT_SHEET, spec.gt_names, f"{name}: {len(paths)} episodes, {frames} frames"
     )
-    marker = {
-        "generator": name,
-        "options": options,
-        "episodes": len(paths),
-        "frames": frames,
-        "attempts": attempts,
-        "success_rate": len(paths) / attempts,
-        "seconds_simulate": round(t_sim, 2),
-        "seconds_write": round(time.perf_counter() - t1, 2),
-        "gt_names": {str(k): v for k, v in spec.gt_names.items()},
-        "frame_format": writer.FRAME_FORMAT,
-        **extra,
-    }
+    marker = writer.completion_marker(spec, len(paths), frames, attempts, t_sim, time.perf_counter() - t1)
+    marker.update(extra)
     return writer.finish(root, partial, stage, marker)

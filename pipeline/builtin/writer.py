@@ -265,20 +265,27 @@ def build(
     if stage.exists():
         shutil.rmtree(stage)
     n_frames = write_lerobot(stage, spec, paths, progress)
-    marker = {
+    marker = completion_marker(spec, len(paths), n_frames, attempts, t_sim, time.perf_counter() - t1)
+    marker["repo_id"] = spec.repo_id
+    return finish(root, partial, stage, marker)
+
+
+def completion_marker(
+    spec: Spec, episodes: int, frames: int, attempts: int, seconds_simulate: float, seconds_write: float
+) -> dict:
+    """What a finished generation records in its marker (every generator's common part)."""
+    return {
         "generator": spec.generator,
         "options": spec.options,
-        "repo_id": spec.repo_id,
-        "episodes": len(paths),
-        "frames": n_frames,
+        "episodes": episodes,
+        "frames": frames,
         "attempts": attempts,
-        "success_rate": len(paths) / attempts,
-        "seconds_simulate": round(t_sim, 2),
-        "seconds_write": round(time.perf_counter() - t1, 2),
+        "success_rate": episodes / attempts,
+        "seconds_simulate": round(seconds_simulate, 2),
+        "seconds_write": round(seconds_write, 2),
         "gt_names": {str(k): v for k, v in spec.gt_names.items()},
         "frame_format": FRAME_FORMAT,
     }
-    return finish(root, partial, stage, marker)
 
 
 def item_lengths(paths: list[Path]) -> list[int]:

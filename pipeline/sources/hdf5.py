@@ -257,26 +257,27 @@ class Hdf5Source(OpenFilesPerThread):
 
     def _scan_demo(self, i: int, path: Path, name: str, task: str, ref: dict) -> _Demo:
         where = f"{path}: episode {i} ({name})"
-        with open_file(path) as f:
-            demo = f["data"][name]
-            if self.camera_key not in demo:
-                found = image_keys(demo)
-                if found:
-                    raise SourceError(f"{where}: no {self.camera_key!r}; image keys here: {', '.join(found)}")
-                raise SourceError(f"{where}: holds no images (low-dim observations only); {RENDER_HINT}")
-            images = demo[self.camera_key]
-            size = check_images(images.shape, images.dtype, self.camera_key, where)
-            n = int(images.shape[0])
-            if n == 0:
-                raise SourceError(f"{where}: {self.camera_key!r} has zero frames")
-            if ref.setdefault("size", size) != size:
-                raise SourceError(f"{where}: frames are {size}, earlier episodes' {ref['size']}")
-            action = vector_block(demo.__getitem__, self.action_keys, n, where, "action")
-            state = vector_block(demo.__getitem__, self.state_keys, n, where, "state")
-            dims = (action.shape[1], state.shape[1])
-            if ref.setdefault("dims", dims) != dims:
-                raise SourceError(f"{where}: action/state sizes {dims}, earlier episodes' {ref['dims']}")
-            self._scan_mask(demo, where, n, size, ref)
+        # the per-thread handle `read` uses too: one open per file, not one per demo
+        f = self._open_cached(path, open_file, _MAX_OPEN_FILES)
+        demo = f["data"][name]
+        if self.camera_key not in demo:
+            found = image_keys(demo)
+            if found:
+                raise SourceError(f"{where}: no {self.camera_key!r}; image keys here: {', '.join(found)}")
+            raise SourceError(f"{where}: holds no images (low-dim observations only); {RENDER_HINT}")
+        images = demo[self.camera_key]
+        size = check_images(images.shape, images.dtype, self.camera_key, where)
+        n = int(images.shape[0])
+        if n == 0:
+            raise SourceError(f"{where}: {self.camera_key!r} has zero frames")
+        if ref.setdefault("size", size) != size:
+            raise SourceError(f"{where}: frames are {size}, earlier episodes' {ref['size']}")
+        action = vector_block(demo.__getitem__, self.action_keys, n, where, "action")
+        state = vector_block(demo.__getitem__, self.state_keys, n, where, "state")
+        dims = (action.shape[1], state.shape[1])
+        if ref.setdefault("dims", dims) != dims:
+            raise SourceError(f"{where}: action/state sizes {dims}, earlier episodes' {ref['dims']}")
+        self._scan_mask(demo, where, n, size, ref)
         return _Demo(i, path, name, task, action, state)
 
     def _scan_mask(self, demo, where: str, n: int, size: tuple[int, int], ref: dict) -> None:
