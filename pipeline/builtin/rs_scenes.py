@@ -25,7 +25,8 @@ arms have rotated by ±90°; the script rotates its world-frame deltas into it.
 Frames are rendered here with ``mujoco.Renderer`` from one of robosuite's model cameras
 (option ``camera``; ``default`` is the task's own: ``agentview``, ``sideview`` for Door,
 ``frontview`` for the two-arm tasks),
-224x224, with robosuite's own visibility rules (visual geoms only: collision geoms, sites
+224x224 by default (option ``size``, the square frame's side: the resolution study renders
+448), with robosuite's own visibility rules (visual geoms only: collision geoms, sites
 and the mocap target markers are hidden). That
 renderer returns upright images (row 0 is the top of the picture), unlike robosuite's
 offscreen observations, which follow the OpenGL convention and come out vertically flipped;
@@ -89,7 +90,7 @@ STATE_NAMES = (
 )
 ACTION_NAMES = ("dx", "dy", "dz", "dax", "day", "daz", "grip")
 VISUAL_GEOM_GROUP = 1  # robosuite: group 0 collision geoms, 1 visual geoms, 2 the mocap target markers
-DEFAULTS = {"task": "Lift", "camera": "default", "frames": 40, "episodes": 3, "seed": 0}
+DEFAULTS = {"task": "Lift", "camera": "default", "frames": 40, "episodes": 3, "seed": 0, "size": HEIGHT}
 
 
 Vec3 = tuple[float, float, float]
@@ -305,12 +306,15 @@ class Renderer(MaskedRenderer):
     """RGB + GT mask of a named model camera from one scene update, robosuite's visibility rules:
     visual geoms only, no sites (collision geoms and the target markers stay hidden)."""
 
-    def __init__(self, model: mujoco.MjModel, geom_lut: np.ndarray, camera: str) -> None:
+    def __init__(self, model: mujoco.MjModel, geom_lut: np.ndarray, camera: str, size: int = HEIGHT) -> None:
         option = mujoco.MjvOption()
         option.geomgroup[:] = 0
         option.geomgroup[VISUAL_GEOM_GROUP] = 1
         option.sitegroup[:] = 0
-        super().__init__(model, HEIGHT, WIDTH, geom_lut, option)
+        # robosuite's models size the offscreen buffer for their own cameras; a larger frame needs more
+        model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), size)
+        model.vis.global_.offheight = max(int(model.vis.global_.offheight), size)
+        super().__init__(model, size, size, geom_lut, option)
         self.camera = camera
 
     def render(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:  # type: ignore[override]
@@ -335,15 +339,15 @@ def camera_id(model: mujoco.MjModel, task: str, camera: str) -> int:
 class Simulator:
     """The robosuite env + renderer of one task and camera; reused across episodes."""
 
-    def __init__(self, task: str, camera: str) -> None:
-        self.task, self.spec = task, task_spec(task)
+    def __init__(self, task: str, camera: str, size: int = HEIGHT) -> None:
+        self.task, self.spec, self.size = task, task_spec(task), size
         self.env = make_env(task)
         self.model: mujoco.MjModel = self.env.sim.model._model
         self.data: mujoco.MjData = self.env.sim.data._data
         try:
             self.cam_id = camera_id(self.model, task, camera)
             lut = geom_gt_ids(self.model, gt_assignment(self.model, self.env, task))
-            self.renderer = Renderer(self.model, lut, camera)
+            self.renderer = Renderer(self.model, lut, camera, size)
         except BaseException:
             self.env.close()
             raise
@@ -534,13 +538,15 @@ def rollout(sim: Simulator, seed: int, episode: int, frames: int) -> writer.Item
     )
 
 
-def project(points: np.ndarray, cam_pos: np.ndarray, cam_xmat: np.ndarray, fovy: float) -> np.ndarray:
-    """World points (n,3) -> pixel (row, col) (n,2) in a HEIGHTxWIDTH frame of a MuJoCo camera
+def project(
+    points: np.ndarray, cam_pos: np.ndarray, cam_xmat: np.ndarray, fovy: float, size: int = HEIGHT
+) -> np.ndarray:
+    """World points (n,3) -> pixel (row, col) (n,2) in a size x size frame of a MuJoCo camera
     at `cam_pos` with orientation `cam_xmat` (columns: image right, image up, backwards)."""
     rel = (np.asarray(points, np.float64).reshape(-1, 3) - cam_pos) @ np.asarray(cam_xmat, np.float64)
-    f = (HEIGHT / 2) / np.tan(np.deg2rad(fovy) / 2)
+    f = (size / 2) / np.tan(np.deg2rad(fovy) / 2)
     depth = -rel[:, 2]
-    return np.stack([HEIGHT / 2 - f * rel[:, 1] / depth, WIDTH / 2 + f * rel[:, 0] / depth], axis=1)
+    return np.stack([size / 2 - f * rel[:, 1] / depth, size / 2 + f * rel[:, 0] / depth], axis=1)
 
 
 def spec(options: dict[str, Any]) -> writer.Spec:
@@ -560,8 +566,8 @@ def spec(options: dict[str, Any]) -> writer.Spec:
         generator=NAME,
         repo_id=f"soft/{NAME}",
         fps=CONTROL_FREQ,
-        height=HEIGHT,
-        width=WIDTH,
+        height=int(options.get("size", HEIGHT)),
+        width=int(options.get("size", WIDTH)),
         action_names=action_names(task),
         state_names=state_names(task),
         gt_names=gt_names(task),
@@ -579,6 +585,7 @@ def generate(
     frames: int = DEFAULTS["frames"],
     episodes: int = DEFAULTS["episodes"],
     seed: int = DEFAULTS["seed"],
+    size: int = DEFAULTS["size"],
     progress: bool = True,
     force: bool = False,
 ) -> Path:
@@ -586,6 +593,10 @@ def generate(
     task_spec(str(task))  # an unknown task fails before robosuite is even imported
     if int(frames) < 1:
         raise BuiltinError(f"{NAME}: frames must be >= 1, got {frames}")
+    if not 32 <= int(size) <= 2048:
+        raise BuiltinError(
+            f"{NAME}: size (the square frame's side in pixels) must be in 32..2048, got {size}"
+        )
     camera = resolve_camera(str(task), str(camera))
     options = {
         "task": str(task),
@@ -594,11 +605,13 @@ def generate(
         "episodes": int(episodes),
         "seed": int(seed),
     }
+    if int(size) != HEIGHT:  # datasets written before this option keep their identity
+        options["size"] = int(size)
     sim: Simulator | None = None
 
     def make_item(i: int) -> writer.Item:
         nonlocal sim
-        sim = sim or Simulator(str(task), camera)
+        sim = sim or Simulator(str(task), camera, int(size))
         return rollout(sim, int(seed), i, int(frames))
 
     try:

@@ -110,6 +110,36 @@ def test_cube_mask_is_where_the_cube_projects_and_image_is_not_flipped(lift_ds):
     assert (masks[:, -20:] == 0).all()
 
 
+def test_project_scales_with_the_frame_size():
+    pts = np.array([[0.05, 0.1, -1]])
+    small = rs_scenes.project(pts, np.zeros(3), np.eye(3), 60.0)
+    assert np.allclose(rs_scenes.project(pts, np.zeros(3), np.eye(3), 60.0, size=448), 2 * small)
+
+
+def test_size_out_of_range_is_refused_before_robosuite_starts(tmp_path):
+    with pytest.raises(BuiltinError, match="size .* must be in 32..2048, got 8"):
+        generate("rs_scenes", tmp_path / "ds", task="Lift", size=8, episodes=1, progress=False)
+    assert not (tmp_path / "ds").exists()
+
+
+@pytest.mark.integration
+def test_a_larger_frame_is_the_same_scene_at_more_pixels(tmp_path):
+    """size=448 renders the 224 scene at twice the side: image, mask and projection agree."""
+    big = generate("rs_scenes", tmp_path / "big", task="Lift", frames=2, episodes=1, size=448, progress=False)
+    small = generate("rs_scenes", tmp_path / "small", task="Lift", frames=2, episodes=1, progress=False)
+    assert read_marker(big)["options"]["size"] == 448 and "size" not in read_marker(small)["options"]
+    gb = zarr.open_group(str(big / GT_STORE), mode="r")
+    gs = zarr.open_group(str(small / GT_STORE), mode="r")
+    mb, ms = gb["masks"][:], gs["masks"][:]
+    assert mb.shape[1:] == (448, 448) and ms.shape[1:] == (224, 224)
+    np.testing.assert_allclose(gb["object_pos"][:], gs["object_pos"][:], atol=1e-6)  # the same episode
+    # the masks agree at 224 up to the edges: a 2x2 block's majority is the small frame's label
+    agree = (mb[:, ::2, ::2] == ms).mean()
+    assert agree > 0.95, agree
+    for cube_id in (3,):
+        assert 3.0 < (mb == cube_id).sum() / max((ms == cube_id).sum(), 1) < 5.0
+
+
 @pytest.mark.integration
 def test_episodes_are_seeded_and_independent_of_order():
     sim = rs_scenes.Simulator("Stack", "agentview")
