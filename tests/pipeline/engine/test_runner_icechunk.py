@@ -277,6 +277,79 @@ def test_tcp_workers_that_share_no_folder_with_the_client_build_the_s3_store(
     assert not any(p.suffix == ".icechunk" for p in elsewhere.rglob("*"))  # nothing on the workers' disk
 
 
+# The preload of the worker-kill test: the first worker to start attend's chunk HANG_CHUNK writes its
+# pid to the event file and waits to be killed; every later attempt runs normally. The runner's tasks
+# call pipeline.engine.tasks.run_chunk, which a worker resolves by name, so the patch reaches them.
+HANG_CHUNK = 2
+HANG_ONCE = """
+import os, time
+import pipeline.engine.tasks as tasks
+
+EVENT = {event!r}
+# dask imports a preload file once and then reloads it in the worker: wrap the original only
+run_chunk = tasks.__dict__.setdefault("_unwrapped_run_chunk", tasks.run_chunk)
+
+def run_chunk_or_wait_for_the_kill(job, *deps):
+    if job.stage == "attend" and job.chunk == {chunk}:
+        try:
+            fd = os.open(EVENT + ".claim", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            return run_chunk(job, *deps)  # the retry after the kill
+        os.close(fd)
+        with open(EVENT + ".tmp", "w") as f:
+            f.write(str(os.getpid()))
+        os.replace(EVENT + ".tmp", EVENT)
+        time.sleep(600)
+    return run_chunk(job, *deps)
+
+tasks.run_chunk = run_chunk_or_wait_for_the_kill
+"""
+
+
+def test_a_worker_killed_mid_task_on_a_cluster_that_shares_no_disk(
+    registry, s3_bucket, tmp_path, tiny_icechunk
+):
+    """SIGKILL the `dask worker` process that is running one of attend's chunks: Dask runs the task
+    again on a live worker, the lost task's uncommitted writes die with it, and the S3 store equals
+    an uninterrupted build, each chunk committed once."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from fixtures_data import tcp_cluster
+
+    url = f"s3://{s3_bucket}/stores/worker-killed"
+    event = tmp_path / "hanging"
+    preload = tmp_path / "hang_once.py"
+    preload.write_text(HANG_ONCE.format(event=str(event), chunk=HANG_CHUNK))
+    killed: list[int] = []
+
+    def kill_the_hanging_worker() -> None:
+        deadline = time.monotonic() + 600  # only against a hung run; the kill waits for the event
+        while not event.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        if event.exists():
+            pid = int(event.read_text())
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+    killer = threading.Thread(target=kill_the_hanging_worker, daemon=True)
+    with tcp_cluster(tmp_path / "client", cwd=tmp_path / "worker_machine", preload=preload) as address:
+        killer.start()
+        report = build_store("tiny", url, scheduler=address)
+        killer.join(timeout=60)
+    assert killed, "no worker started attend's chunk with the preload (event never written)"
+    with pytest.raises(ProcessLookupError):
+        os.kill(killed[0], 0)  # that worker process is gone
+    assert report.chunks_run("attend") == 5
+    store = VersionedStore(url)
+    publishes = [s for s in store.log() if s.kind == "publish" and s.metadata["stage"] == "attend"]
+    assert len(publishes) == 1
+    assert_same_store(store.root_group(), VersionedStore(tiny_icechunk[0]).root_group())
+    assert store.unfinished_builds() == {}
+
+
 # ---- faults on S3: a kill -9 of the client mid-build, a publish that stops before main moves ------
 
 # The child of the kill -9 test: `soft features` with a batch commit per chunk, and the committer
