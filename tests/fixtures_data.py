@@ -808,10 +808,12 @@ def make_rlbench_task(
 
 
 @contextlib.contextmanager
-def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None):
-    """A real `dask scheduler` and `workers` `dask worker` processes on 127.0.0.1 (one thread each);
-    yields the scheduler's tcp:// address. `cwd`: the workers' working directory, with their own
-    temporary folder under it (no folder shared with the client but what a test passes them)."""
+def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None, preload: Path | None = None):
+    """A real `dask scheduler` and `workers` `dask worker` processes on 127.0.0.1 (one thread each,
+    each under dask's nanny, which restarts a worker that dies); yields the scheduler's tcp://
+    address. `cwd`: the workers' working directory, with their own temporary folder under it (no
+    folder shared with the client but what a test passes them). `preload`: a Python file each
+    worker runs at start (dask's --preload), e.g. to make a task wait for a kill."""
     import json
     import subprocess
     import sys
@@ -833,15 +835,20 @@ def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None):
     try:
         for _ in range(workers):
             worker = [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(info)]
+            if preload is not None:
+                worker += ["--preload", str(preload)]
             local = (cwd or tmp) / "workers"
+            log = open(tmp / f"worker-{len(procs)}.log", "wb")  # noqa: SIM115 (closed with the process)
             procs.append(
                 subprocess.Popen(
                     [*worker, "--nthreads", "1", "--no-dashboard", "--local-directory", str(local)],
                     env=worker_env,
                     cwd=cwd,
-                    **quiet,
+                    stdout=log,
+                    stderr=subprocess.STDOUT,
                 )
             )
+            log.close()
         with Client(scheduler_file=str(info), timeout="300s") as client:
             client.wait_for_workers(workers, timeout=300)
         yield json.loads(info.read_text())["address"]
@@ -850,3 +857,59 @@ def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None):
             p.terminate()
         for p in procs:
             p.wait(timeout=60)
+
+
+_BUILT_ONCE: dict[str, Path] = {}
+
+
+def build_tiny_once(tmp_path_factory, tiny_lerobot: Path, name: str) -> Path:
+    """`build_tiny` into store `name` once per test session, whichever test directory asks first
+    (fixtures of several modules share it). Read it only; copy it to change it."""
+    if name not in _BUILT_ONCE:
+        _BUILT_ONCE[name] = build_tiny(tmp_path_factory, tiny_lerobot, name)[0]
+    return _BUILT_ONCE[name]
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def moto_s3(monkeypatch, tmp: Path, bucket: str = "soft-test"):
+    """moto's S3 server on 127.0.0.1 with one empty bucket; the standard AWS variables (set through
+    `monkeypatch`) point at it. Yields the bucket's name. moto keeps its buckets in the process, from
+    one server to the next: the server is reset first, so no object of an earlier test is there."""
+    import urllib.request
+
+    import pytest
+
+    boto3 = pytest.importorskip("boto3")
+    from moto.server import ThreadedMotoServer
+
+    port = _free_port()
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    endpoint = f"http://127.0.0.1:{port}"
+    try:
+        urllib.request.urlopen(urllib.request.Request(f"{endpoint}/moto-api/reset", method="POST")).close()
+        for k, v in {
+            "AWS_ENDPOINT_URL": endpoint,
+            "AWS_ALLOW_HTTP": "1",
+            "AWS_ACCESS_KEY_ID": "testing",
+            "AWS_SECRET_ACCESS_KEY": "testing",
+            "AWS_REGION": "us-east-1",
+            "AWS_DEFAULT_REGION": "us-east-1",
+            "AWS_CONFIG_FILE": str(tmp / "no-aws-config"),
+            "AWS_SHARED_CREDENTIALS_FILE": str(tmp / "no-aws-credentials"),
+        }.items():
+            monkeypatch.setenv(k, v)
+        monkeypatch.delenv("AWS_PROFILE", raising=False)
+        monkeypatch.delenv("AWS_SESSION_TOKEN", raising=False)
+        boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket=bucket)
+        yield bucket
+    finally:
+        server.stop()

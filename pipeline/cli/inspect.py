@@ -1,5 +1,5 @@
 """`soft inspect PATH`: topics, types, counts and rates of an MCAP file or bag; features of a LeRobot root.
-`soft info STORE`: what a feature store holds and costs on disk, per group and array."""
+`soft info STORE`: what a feature store (a directory or Icechunk) holds and costs, per group and array."""
 
 from __future__ import annotations
 
@@ -18,16 +18,19 @@ def _inspect(args: argparse.Namespace) -> int:
 
 def _info(args: argparse.Namespace) -> int:
     from pipeline.consumers.store_info import format_info, store_info
+    from pipeline.store import open_store, store_location
 
+    store = open_store(store_location(args.store), snapshot=args.snapshot, tag=args.tag)
     try:
-        n_frames, groups = store_info(args.store)
+        n_frames, groups = store_info(store)
     except FileNotFoundError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    from pipeline.store import Store
-
-    retention = Store(args.store).attrs().get("retention")
-    print(format_info(args.store, n_frames, groups, arrays=args.arrays, retention=retention))
+    retention = store.attrs().get("retention")
+    snapshot = getattr(store, "snapshot_id", None)
+    print(
+        format_info(args.store, n_frames, groups, arrays=args.arrays, retention=retention, snapshot=snapshot)
+    )
     return 0
 
 
@@ -43,6 +46,12 @@ def add_parser(subparsers) -> None:
     i = subparsers.add_parser(
         "info", help="sizes on disk per group and array of a feature store, and which are current"
     )
-    i.add_argument("store", help="a store path, e.g. data/stores/mw_hammer.zarr")
+    i.add_argument(
+        "store",
+        help="a store: data/stores/mw_hammer.zarr, PATH.icechunk, s3://bucket/prefix, gs://bucket/prefix",
+    )
     i.add_argument("--arrays", action="store_true", help="also list every array: shape, chunks, codec, ratio")
+    pin = i.add_mutually_exclusive_group()
+    pin.add_argument("--snapshot", help="an Icechunk store's snapshot id (default: main's tip)")
+    pin.add_argument("--tag", help="an Icechunk store's tag")
     i.set_defaults(func=_info)

@@ -49,7 +49,7 @@ from pipeline.engine.planner import INGEST, Status, arrays_needed, group_of, is_
 from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import published_state
 from pipeline.engine.tasks import SOURCE_PREFIX, call_stage, read_fit_state
-from pipeline.store import Store
+from pipeline.store import Store, open_store, store_location
 from schemas import SPECS
 
 
@@ -83,9 +83,10 @@ def rebuild_params(cls: type, data: Mapping[str, Any]) -> Any:
     return cls(**kw)
 
 
-def config_from_store(store_path: Path | str, stages: Iterable[Stage] | None = None) -> Config:
-    """The effective configuration a store was built with (its root attribute ``config``)."""
-    store = Store(store_path)
+def config_from_store(store_path: Path | str | Store, stages: Iterable[Stage] | None = None) -> Config:
+    """The effective configuration a store was built with (its root attribute ``config``): a store
+    location (a directory, PATH.icechunk, s3://, gs://) or a store opened already (`open_store`)."""
+    store = store_path if isinstance(store_path, Store) else open_store(store_location(store_path))
     if not store.exists():
         raise ConfigError(f"no feature store at {store.path}; run `soft features` first")
     stored = store.attrs().get("config")
@@ -145,7 +146,9 @@ class OnlineFeatures:
     """Compute a store's feature set for new frames, one (or a few) at a time.
 
     ``OnlineFeatures(store, "soft").vector(image, state=state)`` gives the same
-    vector the runner stores for a frame with that image.
+    vector the runner stores for a frame with that image. `store`: a directory store or an Icechunk
+    one (PATH.icechunk, s3://, gs://), read at one snapshot (main's tip when it opens): the
+    configuration, the freshness check and the fit state all come from that snapshot.
     """
 
     def __init__(
@@ -156,9 +159,10 @@ class OnlineFeatures:
         skip: Iterable[str] = (),
         overrides: Iterable[str] = (),
     ) -> None:
-        self.store_path = Path(store_path)
+        self.store_path = store_location(store_path)
+        self.store = open_store(self.store_path)
         self.output = feature_array(feature_set)
-        self.config = apply_overrides(config_from_store(self.store_path), overrides)
+        self.config = apply_overrides(config_from_store(self.store), overrides)
         by_name = {s.name: s for s in all_stages()}
         skip = set(skip)
         unknown = skip - set(by_name)
@@ -175,7 +179,8 @@ class OnlineFeatures:
         self.stages = self._needed(target, by_name, active)
         self._check_published()
         self.config = _without_unread_rollout(self.config, self.stages)
-        self.state = {s.name: read_fit_state(str(self.store_path), s.name) for s in self.stages if s.fit}
+        root = self.store.root_group() if any(s.fit for s in self.stages) else None
+        self.state = {s.name: read_fit_state(root, s.name) for s in self.stages if s.fit}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
         """The active stages that make an array the output is computed from (the planner's array
@@ -200,7 +205,7 @@ class OnlineFeatures:
         The planner is the runner's, so code, parameters and upstream fingerprints all count. Rollout
         frames do not come from the dataset, so ingest's source part is the one the store recorded.
         """
-        store, stages = Store(self.store_path), all_stages()
+        store, stages = self.store, all_stages()
         published = published_state(store, stages)
         ingest = next(s for s in stages if s.name == INGEST)
         built = published.manifests.get(group_of(ingest.writes[0]))

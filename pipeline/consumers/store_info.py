@@ -2,7 +2,9 @@
 stage groups were built by the code version this checkout has (`soft info STORE`).
 
 Sizes are the files on disk (zarr chunks after compression), so they are what a user pays in
-storage; the uncompressed size is beside them to show what each codec saves.
+storage; the uncompressed size is beside them to show what each codec saves. On an Icechunk store
+(s3://, gs://, PATH.icechunk) they are the bytes of the chunks and metadata the snapshot read holds,
+as Icechunk's manifests record them: chunks only older snapshots hold are not counted.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from pipeline.engine.tables import aligned
-from pipeline.store import ArrayLayout, Store, disk_bytes
+from pipeline.store import ArrayLayout, Store, open_store, store_location
 
 
 @dataclass
@@ -41,14 +43,16 @@ class GroupInfo:
         return "current"
 
 
-def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
-    """(frames, groups) of a published store."""
+def store_info(path: Path | str | Store) -> tuple[int, list[GroupInfo]]:
+    """(frames, groups) of a published store: a location (a directory, PATH.icechunk, s3://...,
+    gs://...) or a store opened already (`open_store`, pinned to a snapshot or tag)."""
     from pipeline.engine.registry import all_stages
     from schemas.specs import SPECS
 
-    store = Store(path)
+    store = path if isinstance(path, Store) else open_store(store_location(path))
     if not store.exists():
-        raise FileNotFoundError(f"{path}: no store here (no zarr.json)")
+        what = "no Icechunk repository with a published store" if store.versioned else "no zarr.json"
+        raise FileNotFoundError(f"{store.path}: no store here ({what})")
     versions = {s.name: s.version for s in all_stages()}
     layout = store.layout()
     attrs = store.attrs()
@@ -60,7 +64,7 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
         stage = next((s.stage for s in SPECS.values() if s.group == gname), None)
         manifest = store.manifest(gname) or {}
         info = GroupInfo(
-            gname, stage, manifest.get("version"), versions.get(stage or ""), disk_bytes(store.path / gname)
+            gname, stage, manifest.get("version"), versions.get(stage or ""), store.node_bytes(gname)
         )
         info.dropped = store.missing_arrays(gname, manifest)
         run_state = runs.get(stage or "")
@@ -68,9 +72,9 @@ def store_info(path: Path | str) -> tuple[int, list[GroupInfo]]:
             info.current = stage in current
             info.run_status = run_state.get("status")
         info.arrays.extend(arrays)
-        fit = store.path / gname / "fit"
-        if fit.exists():
-            info.arrays.append(ArrayLayout(f"{gname}/fit/*", (), "", (), "", disk_bytes(fit), 0))
+        if store.has_node(f"{gname}/fit"):
+            fit = store.node_bytes(f"{gname}/fit")
+            info.arrays.append(ArrayLayout(f"{gname}/fit/*", (), "", (), "", fit, 0))
         groups.append(info)
     return n_frames, groups
 
@@ -89,10 +93,13 @@ def format_info(
     groups: list[GroupInfo],
     arrays: bool = False,
     retention: str | None = None,
+    snapshot: str | None = None,
 ) -> str:
+    """`snapshot`: the Icechunk snapshot the sizes are of, named in the first line."""
     total = sum(g.disk_bytes for g in groups)
     per = max(n_frames, 1)
-    lines = [f"{path}: {n_frames} frames, {_size(total)} on disk ({_size(total / per)} per frame)"]
+    where = f"{path} (snapshot {snapshot})" if snapshot else f"{path}"
+    lines = [f"{where}: {n_frames} frames, {_size(total)} on disk ({_size(total / per)} per frame)"]
     dropped = [a for g in groups for a in g.dropped]
     if dropped:
         lines.append(

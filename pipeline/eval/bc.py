@@ -73,7 +73,6 @@ from pipeline.eval.bc_rollout import (
 )
 from pipeline.eval.common import up_to_date_store
 from pipeline.eval.intervals import mcnemar_exact, wilson
-from pipeline.store import Store
 
 __all__ = ["Protocol", "TrainSettings", "eval_bc", "simulator_for", "supported_datasets", "train_policy"]
 
@@ -601,7 +600,7 @@ def eval_bc(
     all_frames = store_data(fs, config, sets)
     bound_slots = np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
-    stage_fingerprints = dict(Store(store).attrs().get("stages", {}))
+    stage_fingerprints = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
     episodes_csv = out_dir / "bc_episodes.csv"
     fresh_log = not episodes_csv.exists()
     # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row

@@ -10,14 +10,15 @@ from typing import Any
 
 def up_to_date_store(
     config: Any,
-    store: Path | None,
+    store: Path | str | None,
     *,
     scheduler: str = "threads",
     progress: bool = True,
     echo: Callable[[str], None] = print,
     retention: str | None = None,
-) -> Path:
-    """Run the pipeline (as `soft features` does) on `store` (default data/stores/<dataset>.zarr).
+) -> Path | str:
+    """Run the pipeline (as `soft features` does) on `store` (default data/stores/<dataset>.zarr; a
+    directory or an Icechunk store: PATH.icechunk, s3://bucket/prefix, gs://bucket/prefix).
 
     `retention`: the most compact retention this evaluation can read ("all": it reads the backbone's
     tensors). Unless the user set `run.retention`, a store kept more compact is restored to it first;
@@ -27,12 +28,12 @@ def up_to_date_store(
 
     from pipeline.engine.dataset_source import open_source
     from pipeline.engine.runner import effective_retention, run
-    from pipeline.store import Store, default_store
+    from pipeline.store import default_store, open_store, store_location
     from schemas.specs import RETENTION
 
-    path = Path(store) if store else default_store(config.dataset.name)
+    path = store_location(store) if store else default_store(config.dataset.name)
     if retention and config.run.retention is None:
-        now = effective_retention(None, Store(path))
+        now = effective_retention(None, open_store(path))
         if not RETENTION[now] <= RETENTION[retention]:
             echo(f"{path}: retention {now} -> {retention}; this evaluation reads arrays {now} drops")
             config = dataclasses.replace(config, run=dataclasses.replace(config.run, retention=retention))

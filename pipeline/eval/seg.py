@@ -230,9 +230,9 @@ def reference_frames(store_path: Path, stages: Sequence[str] = SEGMENTATION_FITS
     orders slots and changes no label, so its frames are scored.
     """
     from pipeline.engine.tasks import FIT_GROUP, REFERENCE_FRAMES
-    from pipeline.store import Store
+    from pipeline.store import open_store
 
-    store, found = Store(store_path), []
+    store, found = open_store(store_path), []
     for stage in stages:
         path = f"{stage}/{FIT_GROUP}/{REFERENCE_FRAMES}"
         try:

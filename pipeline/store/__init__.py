@@ -85,6 +85,20 @@ def open_writer(location: Path | str) -> StoreWriter:
     return StoreWriter(location)
 
 
+def location_name(location: Path | str) -> str:
+    """The last part of a store location, for titles and output names: `data/stores/mw_hammer.zarr`
+    -> `mw_hammer.zarr`, `s3://bucket/stores/mw_hammer` -> `mw_hammer`."""
+    text = str(location).rstrip("/")
+    return text.rsplit("/", 1)[-1] if "://" in text else Path(text).name
+
+
+def beside_store(location: Path | str, name: str) -> Path:
+    """A local path called `name` beside a store on local disk, or in the current directory for a
+    store on object storage (s3://, gs://), where nothing local sits beside it."""
+    text = str(location)
+    return Path(name) if "://" in text else Path(text).with_name(name)
+
+
 def default_store(dataset: str) -> Path:
     """Where `soft features --dataset NAME` writes without --store."""
     return DEFAULT_STORE_DIR / f"{dataset}.zarr"
@@ -254,9 +268,14 @@ class Store:
                 out[f"{group_name}/{arr_name}"] = (arr.shape, str(arr.dtype))
         return out
 
+    def node_bytes(self, name: str) -> int:
+        """Bytes stored under a published group or array ("bind", "bind/fit", "frames/image"),
+        its metadata included: the files under its folder (0 when absent)."""
+        return disk_bytes(self.path / name)
+
     def layout(self) -> dict[str, list[ArrayLayout]]:
         """group -> how each of its published arrays is stored (for `soft info`)."""
-        root = open_root(self.path)
+        root = self.root_group()
         return {
             group_name: [
                 ArrayLayout(
@@ -265,7 +284,7 @@ class Store:
                     str(arr.dtype),
                     tuple(arr.chunks),
                     codec_description(arr),
-                    disk_bytes(self.path / group_name / arr_name),
+                    self.node_bytes(f"{group_name}/{arr_name}"),
                     int(np.prod(arr.shape)) * (arr.dtype.itemsize if hasattr(arr.dtype, "itemsize") else 0),
                 )
                 for arr_name, arr in sorted(group.arrays())

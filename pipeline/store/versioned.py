@@ -234,11 +234,19 @@ class VersionedStore(Store):
             return None
         return _json(dict(root[group].attrs).get(MANIFEST_ATTR) or {}) or None
 
-    def layout(self):
-        raise StoreError(
-            f"store {self.location}: `soft info` reads a directory store; "
-            f"`soft export-zarr {self.location} OUT.zarr` writes one"
-        )
+    def node_bytes(self, name: str) -> int:
+        """Bytes of the chunks and metadata under a group or array at the snapshot read, as
+        Icechunk's manifests record them: no chunk is read (0.3 s for 50,000 chunks on local disk).
+        Chunks only older snapshots hold (`soft gc` reclaims them) and the manifests and snapshot
+        files themselves are not counted. 0 when absent."""
+        if not self.has_node(name):
+            return 0
+        from zarr.core.sync import sync
+
+        try:
+            return int(sync(self.session().store.getsize_prefix(name)))
+        except icechunk.IcechunkError as e:
+            raise StoreError(f"store {self.location}: cannot size {name}: {str(e).splitlines()[0]}") from None
 
     # ---- history ------------------------------------------------------------------------------
     def log(self, branch: str = MAIN) -> list[Snapshot]:

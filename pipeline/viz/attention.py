@@ -153,8 +153,11 @@ def _show_attention(args: argparse.Namespace) -> int:
     if args.patch:
         r, _, c = args.patch.partition(",")
         patch = int(r) * gw + int(c) if c else int(r)
-    store = Path(args.store)
-    out = Path(args.out) if args.out else store.with_name(f"{store.stem}_attention_f{args.frame}.png")
+    from pipeline.store import beside_store, location_name
+
+    name = location_name(args.store)
+    default = beside_store(args.store, f"{Path(name).stem}_attention_f{args.frame}.png")
+    out = Path(args.out) if args.out else default
     render_attention_png(
         a["image"],
         a["cls_attn"],
@@ -164,7 +167,7 @@ def _show_attention(args: argparse.Namespace) -> int:
         patch,
         out,
         a["artifact"],
-        title=f"{store.name} frame {args.frame}",
+        title=f"{name} frame {args.frame}",
     )
     print(out)
     return 0
@@ -179,10 +182,12 @@ def add_parser(subparsers) -> None:
         sub = show.add_subparsers(dest="show_what", required=True)
         show.soft_subcommands = sub
     p = sub.add_parser("attention", help="PNG: frame, CLS attention per head, a rollout row, PCA of features")
-    p.add_argument("--store", required=True, help="feature store (.zarr directory)")
+    p.add_argument(
+        "--store", required=True, help="feature store: a .zarr directory, PATH.icechunk, s3:// or gs://"
+    )
     p.add_argument("--frame", type=int, required=True, help="global frame index")
     p.add_argument(
         "--patch", default="", help="rollout row: 'ROW,COL' or a flat index (default: max CLS attention)"
     )
-    p.add_argument("--out", default="", help="PNG path (default: beside the store)")
+    p.add_argument("--out", default="", help="PNG path (default: beside the store; here for s3://, gs://)")
     p.set_defaults(func=_show_attention)

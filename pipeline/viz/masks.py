@@ -177,13 +177,19 @@ def pick_frames(start: int, stop: int, k: int) -> list[int]:
 
 
 def default_report_dir(store: str | Path) -> Path:
-    store = Path(store)
-    return store.with_name(store.name + ".report")
+    """`<store>.report` beside a local store; `<prefix's last part>.report` in the current directory
+    for one on object storage (s3://bucket/stores/mw_hammer -> mw_hammer.report)."""
+    from pipeline.store import beside_store, location_name
+
+    return beside_store(store, location_name(store) + ".report")
 
 
 def write_report(store: str | Path, out_dir: str | Path | None = None, frames_per_episode: int = 3) -> Path:
     """Contact sheet: `frames_per_episode` frames of every episode as PNGs plus index.html; returns the
-    html path. Default out_dir: `<store>.report/`; PNGs of an earlier report there are replaced."""
+    html path. Default out_dir: `default_report_dir(store)`; PNGs of an earlier report there are replaced.
+    `store`: a directory or an Icechunk store (its main's tip when opened)."""
+    from pipeline.store import location_name
+
     sf = StoreFrames(store)
     out = Path(out_dir) if out_dir else default_report_dir(store)
     out.mkdir(parents=True, exist_ok=True)
@@ -194,11 +200,14 @@ def write_report(store: str | Path, out_dir: str | Path | None = None, frames_pe
     render_frames(sf, [f for _, fs, _ in chosen for f in fs], out)
     panels = ["frame"] + [c for n, c in LABEL_PANELS if sf.has(n)]
     meta = ", ".join(f"{k} {sf.attrs[k]}" for k in ("dataset", "backbone") if sf.attrs.get(k))
+    if sf.fs.snapshot_id:
+        meta += f", snapshot {sf.fs.snapshot_id}"
+    name = location_name(sf.path)
     parts = [
         "<!doctype html><html><head><meta charset='utf-8'>",
-        f"<title>soft report: {html.escape(sf.path.name)}</title>",
+        f"<title>soft report: {html.escape(name)}</title>",
         "<style>body{font-family:sans-serif} img{max-width:100%} h2{margin-bottom:2px}</style></head><body>",
-        f"<h1>{html.escape(sf.path.name)}</h1>",
+        f"<h1>{html.escape(name)}</h1>",
         f"<p>{html.escape(meta)}; {sf.n_frames} frames, {len(episodes)} episodes; "
         f"written {time.strftime('%Y-%m-%d %H:%M:%S')}.</p>",
         f"<p>Panels: {html.escape(', '.join(panels))}. Counts in brackets: objects (labels other than 0).</p>",
@@ -234,9 +243,11 @@ def parse_frames(text: str) -> list[int]:
 
 
 def _show_masks(args: argparse.Namespace) -> int:
-    store = Path(args.store)
-    sf = StoreFrames(store)
-    out = Path(args.out) if args.out else store.with_name(f"{store.stem}_masks")
+    from pipeline.store import beside_store, location_name
+
+    sf = StoreFrames(args.store)
+    stem = Path(location_name(args.store)).stem
+    out = Path(args.out) if args.out else beside_store(args.store, f"{stem}_masks")
     for p in render_frames(sf, parse_frames(args.frames), out):
         print(p)
     return 0
@@ -252,12 +263,24 @@ def add_parser(show_subparsers) -> None:
     p = show_subparsers.add_parser(
         "masks", help="PNG per frame: image, SOFT patch labels, CRF masks, odin, maskcut, ground truth"
     )
-    p.add_argument("--store", required=True, help="feature store (.zarr directory)")
+    p.add_argument(
+        "--store", required=True, help="feature store: a .zarr directory, PATH.icechunk, s3:// or gs://"
+    )
     p.add_argument("--frames", required=True, help="global frames: '0,10,20' or ranges '0-5'")
-    p.add_argument("--out", default="", help="output folder (default: <store stem>_masks beside the store)")
+    p.add_argument(
+        "--out",
+        default="",
+        help="output folder (default: <store stem>_masks beside the store; here for s3://, gs://)",
+    )
     p.set_defaults(func=_show_masks)
     r = show_subparsers.add_parser("report", help="contact sheet: a few frames per episode and index.html")
-    r.add_argument("--store", required=True, help="feature store (.zarr directory)")
+    r.add_argument(
+        "--store", required=True, help="feature store: a .zarr directory, PATH.icechunk, s3:// or gs://"
+    )
     r.add_argument("--frames-per-episode", type=int, default=3)
-    r.add_argument("--out", default="", help="output folder (default: <store>.report/)")
+    r.add_argument(
+        "--out",
+        default="",
+        help="output folder (default: <store>.report/ beside the store; here for s3://, gs://)",
+    )
     r.set_defaults(func=_show_report)

@@ -368,9 +368,18 @@ def test_store_commands_run(full_store, tmp_path, capsys):
     """info, show, export-lerobot and eval-probe as documented, on the tiny store (20 frames: frame
     numbers are taken modulo 20). One test, so the store is brought to retention=all once."""
     runs: dict[str, list[str]] = {}  # several documented commands come to the same run
+    icechunk = tmp_path / "tiny.icechunk"  # for the commands that name an Icechunk store
+
+    def icechunk_copy() -> Path:
+        from pipeline.store.versioned import import_zarr
+
+        if not icechunk.exists():
+            import_zarr(full_store, str(icechunk))
+        return icechunk
+
     for c in ON_STORE:
         argv = _substitute(soft_argv(c), {"dataset": "tiny", "store": str(full_store)})
-        argv = _on_fixture(argv, full_store, tmp_path / f"out{len(runs)}")
+        argv = _on_fixture(argv, full_store, tmp_path / f"out{len(runs)}", icechunk_copy)
         runs.setdefault(shlex.join(argv[:-2] if "--out" in argv[-2:] else argv), argv)
     failures = []
     for argv in runs.values():
@@ -382,16 +391,19 @@ def test_store_commands_run(full_store, tmp_path, capsys):
     assert not (ROOT / "data" / "stores" / "tiny.zarr").exists()
 
 
-def _on_fixture(argv: list[str], store: Path, out: Path) -> list[str]:
+def _on_fixture(argv: list[str], store: Path, out: Path, icechunk=None) -> list[str]:
     """Point a documented store command at the fixture: its store (and the settings it was built
-    with, for commands that bring it up to date), a fresh --out, frames in range."""
+    with, for commands that bring it up to date), a fresh --out, frames in range. A store named
+    as an Icechunk one (PATH.icechunk, s3://, gs://) becomes `icechunk()`, the fixture's copy."""
     from fixtures_data import FAST_STORE
+
+    from pipeline.store import is_versioned
 
     res = []
     for i, w in enumerate(argv):
         prev = argv[i - 1] if i else ""
-        if prev == "--store" or (w.endswith(".zarr") and prev != "--out"):
-            w = str(store)
+        if prev == "--store" or (prev != "--out" and (w.endswith(".zarr") or is_versioned(w))):
+            w = str(icechunk() if icechunk is not None and is_versioned(w) else store)
         elif prev == "--out" or w == "DIR":
             w = str(out)
         elif prev == "--dataset":

@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-from fixtures_data import build_store, expected_action
+from fixtures_data import build_store, build_tiny_once, expected_action
 
 from pipeline.cli import main
 from pipeline.consumers.export_lerobot import export_lerobot, feature_key
@@ -125,3 +125,21 @@ def test_cli_and_bad_input(store, tmp_path, capsys):
     }
     with pytest.raises(LoaderError, match="not found at"):
         export_lerobot(other, tmp_path / "z")
+
+
+def test_export_from_an_icechunk_store_writes_the_directory_stores_columns(
+    tiny_store, tiny_lerobot, tmp_path_factory, tmp_path
+):
+    ice = build_tiny_once(tmp_path_factory, tiny_lerobot, "tiny.icechunk")
+    features = ["soft", "flat_cls", "describe/slots"]
+    from_ice = load(export_lerobot(ice, tmp_path / "ice", features), "test/soft_fixture_soft")
+    from_dir = load(export_lerobot(tiny_store, tmp_path / "dir", features), "test/soft_fixture_soft")
+    assert len(from_ice) == len(from_dir) == 20
+    for feature in features:
+        key = feature_key(feature)
+        got, want = by_frame(from_ice, key), by_frame(from_dir, key)
+        assert got.keys() == want.keys() and len(got) == 20
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=f"{key} {k}")
+        assert from_ice.meta.features[key] == from_dir.meta.features[key]
+        np.testing.assert_array_equal(from_ice.meta.stats[key]["mean"], from_dir.meta.stats[key]["mean"])

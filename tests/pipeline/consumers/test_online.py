@@ -5,13 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import zarr
-from fixtures_data import register_builtin
+from fixtures_data import build_tiny_once, moto_s3, register_builtin
 
+from pipeline.cli import main
 from pipeline.consumers.online import OnlineFeatures, apply_overrides, config_from_store, feature_array
 from pipeline.engine.config import ConfigError, build_config
 from pipeline.engine.dataset_source import open_source
 from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import run
+from pipeline.store import open_store
 
 pytestmark = pytest.mark.integration
 
@@ -173,3 +175,50 @@ def test_tensor_stages_follow_a_backbone_device_given_online(registry):
     }
     kept = apply_overrides(built, ["attend.backbone.device=cuda", "refine.device=cpu"])
     assert kept.params("refine").device == "cpu" and kept.params("cluster").device == "cuda"
+
+
+# ---- an Icechunk store ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_icechunk(tmp_path_factory, tiny_lerobot):
+    """The tiny store built into a local Icechunk repository, once per session. Read it only."""
+    return build_tiny_once(tmp_path_factory, tiny_lerobot, "tiny.icechunk")
+
+
+def _online_vectors(store, feature_set: str, raw) -> np.ndarray:
+    """The feature set of every frame, 4 frames a batch (the store's chunks: FAST_STORE)."""
+    online = OnlineFeatures(store, feature_set)
+    n = len(raw["image"])
+    return np.concatenate(
+        [online.vectors(raw["image"][i : i + 4], state=raw["state"][i : i + 4]) for i in range(0, n, 4)]
+    )
+
+
+def test_online_on_an_icechunk_store_equals_the_directory_store(tiny_store, tiny_icechunk):
+    """Configuration, freshness and fit state come through the snapshot: the same vectors as the
+    directory store's online features, and as the stored ones."""
+    config = config_from_store(tiny_icechunk)
+    assert config == config_from_store(tiny_store)
+    raw = open_source(config.dataset, progress=False).read(0, 20)
+    for feature_set in ("soft", "flat_cls"):
+        got = _online_vectors(tiny_icechunk, feature_set, raw)
+        np.testing.assert_array_equal(got, _online_vectors(tiny_store, feature_set, raw))
+        stored = open_store(tiny_icechunk).read_arrays([feature_array(feature_set)])
+        np.testing.assert_array_equal(got, stored[feature_array(feature_set)])
+    online = OnlineFeatures(tiny_icechunk, "soft")
+    assert online.state["bind"].keys() == OnlineFeatures(tiny_store, "soft").state["bind"].keys()
+    with pytest.raises(ConfigError, match=f"no feature store at {tiny_icechunk.with_name('none.icechunk')}"):
+        config_from_store(tiny_icechunk.with_name("none.icechunk"))
+
+
+def test_online_on_an_s3_store(tiny_store, monkeypatch, tmp_path):
+    config = config_from_store(tiny_store)
+    raw = open_source(config.dataset, progress=False).read(0, 8)
+    with moto_s3(monkeypatch, tmp_path) as bucket:
+        url = f"s3://{bucket}/stores/tiny"
+        assert main(["import-zarr", str(tiny_store), url]) == 0
+        assert config_from_store(url) == config
+        np.testing.assert_array_equal(
+            _online_vectors(url, "flat_cls", raw), _online_vectors(tiny_store, "flat_cls", raw)
+        )

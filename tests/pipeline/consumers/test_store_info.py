@@ -8,10 +8,11 @@ import re
 import shutil
 
 import pytest
+from fixtures_data import build_tiny_once, moto_s3
 
 from pipeline.cli import main
 from pipeline.consumers.store_info import store_info
-from pipeline.store import Store
+from pipeline.store import Store, open_store
 
 pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
 
@@ -101,3 +102,77 @@ def test_a_group_built_by_other_code_is_flagged(tiny_store, tmp_path, capsys):
     assert "stale (built by v0" in out and "attend/grid_shape" in out and "per frame" in out
     assert main(["info", str(tmp_path / "none.zarr")]) == 2
     assert "no store here" in capsys.readouterr().err
+
+
+# ---- an Icechunk store (local .icechunk, S3 on moto's server) -----------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_icechunk(tmp_path_factory, tiny_lerobot):
+    """The tiny store built into a local Icechunk repository, once per session. Read it only."""
+    return build_tiny_once(tmp_path_factory, tiny_lerobot, "tiny.icechunk")
+
+
+def _described(groups) -> dict:
+    """What `soft info` says of each group and array, sizes included."""
+    return {
+        g.name: (
+            g.stage,
+            g.status,
+            g.disk_bytes,
+            sorted(g.dropped),
+            [(a.name, a.shape, a.dtype, a.chunks, a.codec, a.disk_bytes, a.raw_bytes) for a in g.arrays],
+        )
+        for g in groups
+    }
+
+
+def test_an_icechunk_store_reports_the_groups_arrays_and_sizes_of_the_directory_store(
+    tiny_store, tiny_icechunk, capsys
+):
+    """Both stores hold the same chunks (same data, same codecs) and the same zarr.json documents,
+    so Icechunk's manifests give every group and array the bytes the directory's files have."""
+    n_dir, dir_groups = store_info(tiny_store)
+    n_ice, ice_groups = store_info(tiny_icechunk)
+    assert n_ice == n_dir == 20
+    for g in ice_groups:
+        assert g.disk_bytes > 0 and all(a.disk_bytes > 0 for a in g.arrays), g.name
+        assert g.disk_bytes > sum(a.disk_bytes for a in g.arrays), g.name  # plus the group's zarr.json
+    names = {a.name for g in ice_groups for a in g.arrays}
+    assert {"frames/image", "bind/vector", "bind/fit/*", "track/fit/*"} <= names
+    assert _described(ice_groups) == _described(dir_groups)
+
+    assert main(["info", str(tiny_store), "--arrays"]) == 0
+    dir_out = capsys.readouterr().out
+    assert main(["info", str(tiny_icechunk), "--arrays"]) == 0
+    ice_out = capsys.readouterr().out
+    snapshot = open_store(tiny_icechunk).snapshot_id
+    head, _, rest = ice_out.partition("\n")
+    assert head.startswith(f"{tiny_icechunk} (snapshot {snapshot}): 20 frames, ")
+    assert head.split(": ", 1)[1] == dir_out.partition("\n")[0].split(": ", 1)[1]
+    assert rest == dir_out.partition("\n")[2]  # the same table, row for row
+    assert "retention compact: dropped attend/" in rest and "bind/fit/*" in rest
+
+    assert main(["info", str(tiny_icechunk), "--snapshot", snapshot]) == 0
+    assert f"(snapshot {snapshot})" in capsys.readouterr().out
+    assert main(["info", str(tiny_icechunk), "--snapshot", "NOSUCHSNAPSHOT00000"]) == 2
+    assert f"store {tiny_icechunk}: no snapshot NOSUCHSNAPSHOT00000" in capsys.readouterr().err
+    missing = tiny_icechunk.with_name("none.icechunk")
+    assert main(["info", str(missing)]) == 2
+    assert f"{missing}: no store here (no Icechunk repository" in capsys.readouterr().err
+
+
+def test_soft_info_on_s3_says_what_the_local_icechunk_store_says(
+    tiny_store, tiny_icechunk, monkeypatch, tmp_path, capsys
+):
+    with moto_s3(monkeypatch, tmp_path) as bucket:
+        url = f"s3://{bucket}/stores/tiny"
+        assert main(["import-zarr", str(tiny_store), url]) == 0
+        n, groups = store_info(url)
+        assert (n, _described(groups)) == (20, _described(store_info(tiny_icechunk)[1]))
+        capsys.readouterr()
+        assert main(["info", url]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"{url} (snapshot {open_store(url).snapshot_id}): 20 frames, ")
+        assert main(["info", f"s3://{bucket}/stores/none"]) == 2
+        assert f"s3://{bucket}/stores/none: no store here" in capsys.readouterr().err

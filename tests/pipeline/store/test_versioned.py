@@ -226,3 +226,56 @@ def test_gc_deletes_what_only_expired_snapshots_held_and_keeps_tags_and_main(tmp
     assert not VersionedStore(loc).has_node("toy/x")
     assert main(["gc", str(tmp_path / "plain.zarr")]) == 2  # a directory store: refused, named
     assert "zarr directory" in capsys.readouterr().err
+
+
+def test_sizes_of_an_icechunk_store_are_its_chunks_and_metadata_as_in_a_directory(tmp_path):
+    """Known answer: 12345 uncompressed bytes in chunks of 5000 are three whole chunks (zarr pads
+    the last), 15000 bytes, plus a fit array; `node_bytes` and `layout` say the same of an Icechunk
+    store as of a directory store."""
+    import icechunk
+    import zarr
+
+    values = (np.arange(12345) % 251).astype(np.uint8)
+
+    def fill(root: zarr.Group) -> None:
+        root.attrs["n"] = 1
+        x = root.create_array("toy/x", shape=values.shape, chunks=(5000,), dtype="u1", compressors=None)
+        x[:] = values
+        write_small_array(root, "toy/fit/ref", np.arange(7, dtype=np.int64))
+
+    directory = tmp_path / "s.zarr"
+    fill(open_root(directory, "a"))
+    location = tmp_path / "s.icechunk"
+    repo = icechunk.Repository.create(icechunk.local_filesystem_storage(str(location)))
+    session = repo.writable_session("main")
+    fill(zarr.open_group(session.store, mode="a", zarr_format=3))
+    session.commit("toy")
+
+    plain, ice = Store(directory), VersionedStore(location)
+    assert plain.node_bytes("toy/x") - (directory / "toy/x/zarr.json").stat().st_size == 15000
+    for name in ("toy", "toy/x", "toy/fit", "toy/fit/ref"):
+        assert ice.node_bytes(name) == plain.node_bytes(name) > 0, name
+    group_doc = (directory / "toy/zarr.json").stat().st_size
+    assert ice.node_bytes("toy") == ice.node_bytes("toy/x") + ice.node_bytes("toy/fit") + group_doc
+    assert ice.node_bytes("nosuch") == plain.node_bytes("nosuch") == 0
+    assert ice.layout() == plain.layout()
+    (x,) = ice.layout()["toy"]
+    assert (x.name, x.shape, x.chunks, x.raw_bytes) == ("toy/x", (12345,), (5000,), 12345)
+
+
+@pytest.mark.parametrize(
+    ("location", "name", "masks"),
+    [
+        ("data/stores/mw_hammer.zarr", "mw_hammer.zarr", "data/stores/mw_hammer_masks"),
+        ("data/stores/mw_hammer.icechunk/", "mw_hammer.icechunk", "data/stores/mw_hammer_masks"),
+        ("s3://bucket/stores/mw_hammer", "mw_hammer", "mw_hammer_masks"),
+        ("gs://bucket/mw_hammer/", "mw_hammer", "mw_hammer_masks"),
+    ],
+)
+def test_a_store_location_has_a_name_and_local_outputs_beside_it(location, name, masks):
+    from pathlib import Path
+
+    from pipeline.store import beside_store, location_name
+
+    assert location_name(location) == name
+    assert beside_store(location, Path(name).stem + "_masks") == Path(masks)
