@@ -25,7 +25,7 @@ def _features(args: argparse.Namespace) -> int:
     from pipeline.engine.dataset_source import open_source
     from pipeline.engine.registry import all_stages
     from pipeline.engine.runner import run
-    from pipeline.store import default_store, is_versioned, store_location
+    from pipeline.store import default_store, store_location
 
     config = build_config(args.dataset, list(all_stages()), args.set)
     source = open_source(config.dataset, on_error=args.on_error, progress=not args.no_progress)
@@ -41,14 +41,11 @@ def _features(args: argparse.Namespace) -> int:
         scheduler=args.scheduler,
         progress=not args.no_progress,
     )
-    if not args.dry_run and not args.no_report and is_versioned(store):
-        print(f"contact sheet: not written for an Icechunk store (`soft export-zarr {store} OUT.zarr`, then")
-        print("  `soft show report --store OUT.zarr`)")
-    elif not args.dry_run and not args.no_report:
-        from pipeline.store import Store
+    if not args.dry_run and not args.no_report:
+        from pipeline.store import open_store
         from pipeline.viz.masks import default_report_dir, write_report
 
-        dropped = Store(store).dropped_note("frames/image")
+        dropped = open_store(store).dropped_note("frames/image")
         if dropped:
             print(f"contact sheet: not written ({dropped})")
         elif sum(r.chunks_run for r in report.stages) or not default_report_dir(store).exists():

@@ -10,12 +10,19 @@ def _ints(text: str) -> list[int]:
     return [int(t) for t in text.split(",") if t.strip()] if text and text != "none" else []
 
 
+def _store(args: argparse.Namespace) -> Path | str | None:
+    """--store as the engines take it: a path, or an s3:// / gs:// URL kept as text."""
+    from pipeline.store import store_location
+
+    return store_location(args.store) if args.store else None
+
+
 def _seg(args: argparse.Namespace) -> int:
     from pipeline.eval.seg import eval_seg
 
     eval_seg(
         args.dataset,
-        store=Path(args.store) if args.store else None,
+        store=_store(args),
         frames=args.frames,
         overrides=args.set,
         out_dir=Path(args.out) if args.out else None,
@@ -63,7 +70,7 @@ def _bc(args: argparse.Namespace) -> int:
     protocol = bc_protocol(args)
     eval_bc(
         args.dataset,
-        store=Path(args.store) if args.store else None,
+        store=_store(args),
         protocol=protocol,
         feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
         calibration=not args.no_calibration,
@@ -79,7 +86,7 @@ def _probe(args: argparse.Namespace) -> int:
 
     eval_probe(
         args.dataset,
-        store=Path(args.store) if args.store else None,
+        store=_store(args),
         feature_sets=[s.strip() for s in args.feature_sets.split(",") if s.strip()],
         folds=args.folds,
         overrides=args.set,

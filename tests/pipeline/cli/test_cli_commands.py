@@ -76,6 +76,26 @@ def test_features_contact_sheet_draws_the_ground_truth(soft, tmp_path, monkeypat
         assert_overlay(gt, arrays["frames/image"][f], masks)
 
 
+def test_features_on_an_icechunk_store_writes_the_same_contact_sheet(soft, tmp_path, monkeypatch):
+    """The sheet is read through the snapshot the run published: the same pictures as a directory
+    store's, beside the .icechunk repository."""
+    monkeypatch.delenv("SOFT_DATASETS", raising=False)
+    task = make_rlbench_task(tmp_path / "pick_up_cup", variations=1, episodes=2, frames=5)
+    sets = (f"dataset.root={task}", "ingest.size=none")
+    sheets = {}
+    for name in ("rlb.zarr", "rlb.icechunk"):
+        store = tmp_path / name
+        r = soft(*features_argv("rlb_pickupcup", store, "--only", "ingest", sets=sets))
+        assert r.code == 0, r.err
+        index = store.with_name(f"{name}.report") / "index.html"
+        assert f"contact sheet: {index}" in r.out.splitlines()
+        assert sheet_claims(index)[:2] == (10, 2)
+        sheets[name] = {p.name: np.asarray(Image.open(p)) for p in sorted(index.parent.glob("*.png"))}
+    assert sheets["rlb.icechunk"].keys() == sheets["rlb.zarr"].keys() and sheets["rlb.zarr"]
+    for png, pixels in sheets["rlb.zarr"].items():
+        np.testing.assert_array_equal(sheets["rlb.icechunk"][png], pixels, err_msg=png)
+
+
 @pytest.mark.integration  # the tiny store is built with the embedded backbone
 def test_features_on_an_up_to_date_store_writes_its_missing_contact_sheet(
     registry, soft, tiny_store, tmp_path

@@ -217,6 +217,26 @@ def test_cli_reuses_the_fresh_store(seg_run, capsys):
     assert float(rows[0]["fg_msc"]) == pytest.approx(np.mean(msc), abs=1e-4)
 
 
+def test_cli_scores_an_icechunk_store_as_its_directory_original(seg_run, capsys):
+    """`soft import-zarr` of the scored store, then eval-seg --store X.icechunk: nothing recomputed,
+    the same rows as the directory store."""
+    _, tmp, _, mp = seg_run
+    mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+    assert main(["import-zarr", str(tmp / "s.zarr"), str(tmp / "s.icechunk")]) == 0
+    rows = {}
+    for name in ("s.zarr", "s.icechunk"):
+        argv = ["eval-seg", "--dataset", "seg_shapes", "--store", str(tmp / name), "--frames", "2"]
+        argv += ["--out", str(tmp / f"cli_{name}"), "--no-progress", "--no-calibration"]
+        argv += [a for s in SETS for a in ("--set", s)]
+        capsys.readouterr()
+        assert main(argv) == 0
+        out = capsys.readouterr().out
+        assert " new " not in out and "fresh" in out  # every stage current: nothing ran
+        rows[name] = list(csv.DictReader((tmp / f"cli_{name}" / "seg.csv").open()))
+    assert rows["s.icechunk"] == rows["s.zarr"] and rows["s.zarr"]
+    assert (reference_frames(tmp / "s.icechunk") == reference_frames(tmp / "s.zarr")).all()
+
+
 def test_store_without_ground_truth_is_refused(tmp_path, registry):
     from pipeline.engine.config import build_config
     from pipeline.engine.dataset_source import open_source
