@@ -76,25 +76,13 @@ def drop(location: str) -> None:
             s3.delete_objects(Bucket=BUCKET, Delete={"Objects": keys})
 
 
-def repository_config(split: int):
-    """Icechunk's manifest splitting: one manifest shard per `split` chunks along the frame axis, so
-    a commit rewrites the shards it touched rather than every array's whole manifest."""
-    import icechunk
-
-    if not split:
-        return None
-    sizes = {icechunk.ManifestSplitCondition.AnyArray(): {icechunk.ManifestSplitDimCondition.Axis(0): split}}
-    splitting = icechunk.ManifestSplittingConfig.from_dict(sizes)
-    return icechunk.RepositoryConfig(manifest=icechunk.ManifestConfig(splitting=splitting))
-
-
 def write_store(
     location: str, frames: int, chunk_frames: int, commit_every: int, split: int = 0
 ) -> dict[str, float]:
     import icechunk
     import zarr
 
-    from pipeline.store.versioned import storage_for
+    from pipeline.store.versioned import repository_config, storage_for
 
     repo = icechunk.Repository.create(storage_for(location), config=repository_config(split))
     session = repo.writable_session("main")

@@ -39,6 +39,19 @@ icechunk.set_logs_filter(os.environ.get("ICECHUNK_LOG", "error"))  # its WARN li
 MAIN = "main"
 BUILD_PREFIX = "build-"
 COMMIT_EVERY = 32  # chunks merged per batch commit: a kill -9 loses at most this many (plus those in flight)
+# chunks per manifest shard along frames: a batch commit rewrites the shards it touched, not every
+# array's whole manifest (docs/scale.md: 65 instead of 189 bytes per chunk reference after 16 commits)
+MANIFEST_SPLIT = 64
+
+
+def repository_config(split: int = MANIFEST_SPLIT) -> icechunk.RepositoryConfig | None:
+    """A writer's repository settings: Icechunk's manifest splitting, one shard per `split` chunks
+    along axis 0 (frames) of every array; None (one manifest an array) for split 0."""
+    if not split:
+        return None
+    sizes = {icechunk.ManifestSplitCondition.AnyArray(): {icechunk.ManifestSplitDimCondition.Axis(0): split}}
+    splitting = icechunk.ManifestSplittingConfig.from_dict(sizes)
+    return icechunk.RepositoryConfig(manifest=icechunk.ManifestConfig(splitting=splitting))
 
 
 class StoreConflictError(StoreError):
@@ -294,9 +307,13 @@ class VersionedWriter(VersionedStore):
     root attributes and retention, each a commit; reads always see main's tip."""
 
     def repository(self, create: bool = False) -> icechunk.Repository | None:
-        if self._repo is None and create:
-            self._repo = icechunk.Repository.open_or_create(storage_for(self.location))
-        return super().repository()
+        if self._repo is None:
+            storage = storage_for(self.location)
+            if create:
+                self._repo = icechunk.Repository.open_or_create(storage, config=repository_config())
+            elif icechunk.Repository.exists(storage):
+                self._repo = icechunk.Repository.open(storage, config=repository_config())
+        return self._repo
 
     def refresh(self) -> None:
         """Read main's tip again (after this writer moved it)."""

@@ -211,7 +211,7 @@ def s3_bucket(monkeypatch, tmp_path):
 def soft_features(store: str, capsys, sets=()) -> dict[str, str]:
     """`soft features` on the registry's tiny dataset (FAST_STORE settings); returns what it printed
     as {"stage": snapshot id} for each publish, plus "main"."""
-    args = ["features", "--dataset", "tiny", "--store", store, "--no-progress"]
+    args = ["features", "--dataset", "tiny", "--store", store, "--no-progress", "--no-report"]
     for s_ in (*FAST_STORE, *sets):
         args += ["--set", s_]
     capsys.readouterr()

@@ -101,6 +101,33 @@ def test_batches_hold_their_chunks_and_the_publish_is_one_commit_on_main(tmp_pat
     assert (top["stage"], top["fingerprint"], top["params"]) == ("toy", "f" * 64, {"a": 1})
 
 
+def test_a_commit_rewrites_only_the_manifest_shard_its_chunks_fall_in(tmp_path):
+    """Manifest splitting (MANIFEST_SPLIT chunks a shard along frames): after a commit of 4 shards'
+    worth of chunks, a one-chunk commit writes one shard, not the array's whole manifest; a reopened
+    repository keeps the setting."""
+    import zarr
+
+    from pipeline.store.versioned import MANIFEST_SPLIT
+
+    path = tmp_path / "s.icechunk"
+    repo = VersionedWriter(path).repository(create=True)
+    session = repo.writable_session("main")
+    root = zarr.open_group(session.store, mode="w", zarr_format=3)
+    root.create_array("x", shape=(4 * MANIFEST_SPLIT, 2), chunks=(1, 2), dtype="f4")[:] = 1.0
+    session.commit("all chunks")
+    manifests = path / "manifests"
+    first = {f.name: f.stat().st_size for f in manifests.iterdir()}
+    assert len(first) == 4
+    session = repo.writable_session("main")
+    zarr.open_group(session.store, mode="r+")["x"][0] = 2.0
+    session.commit("one chunk")
+    added = [f.stat().st_size for f in manifests.iterdir() if f.name not in first]
+    assert len(added) == 1 and added[0] < sum(first.values()) / 2
+    reopened = VersionedStore(path)
+    assert float(reopened.root_group()["x"][0, 0]) == 2.0 and float(reopened.root_group()["x"][-1, 0]) == 1.0
+    assert VersionedWriter(path).repository().config.manifest.splitting is not None
+
+
 def test_a_pinned_reader_keeps_its_snapshot_and_a_tag_names_one(tmp_path):
     loc = tmp_path / "s.icechunk"
     writer = open_writer(loc)
