@@ -4,8 +4,6 @@ arrays as the directory layout, one commit per publish, pinned readers, resume f
 
 from __future__ import annotations
 
-import socket
-
 import numpy as np
 import pytest
 import zarr
@@ -174,38 +172,14 @@ def test_export_zarr_writes_the_same_arrays_for_plain_zarr_and_the_loader(
     )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def s3_bucket(monkeypatch, tmp_path):
-    """moto's S3 server on 127.0.0.1 with one bucket; the standard AWS variables point at it."""
-    boto3 = pytest.importorskip("boto3")
-    from moto.server import ThreadedMotoServer
+    """moto's S3 server on 127.0.0.1 with one empty bucket (reset first: moto keeps buckets across
+    servers in one process, and other modules' tests leave stores in it)."""
+    from fixtures_data import moto_s3
 
-    port = _free_port()
-    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
-    server.start()
-    endpoint = f"http://127.0.0.1:{port}"
-    for k, v in {
-        "AWS_ENDPOINT_URL": endpoint,
-        "AWS_ALLOW_HTTP": "1",
-        "AWS_ACCESS_KEY_ID": "testing",
-        "AWS_SECRET_ACCESS_KEY": "testing",
-        "AWS_REGION": "us-east-1",
-        "AWS_DEFAULT_REGION": "us-east-1",
-        "AWS_CONFIG_FILE": str(tmp_path / "no-aws-config"),
-        "AWS_SHARED_CREDENTIALS_FILE": str(tmp_path / "no-aws-credentials"),
-    }.items():
-        monkeypatch.setenv(k, v)
-    monkeypatch.delenv("AWS_PROFILE", raising=False)
-    monkeypatch.delenv("AWS_SESSION_TOKEN", raising=False)
-    boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket="soft-test")
-    yield "soft-test"
-    server.stop()
+    with moto_s3(monkeypatch, tmp_path) as bucket:
+        yield bucket
 
 
 def soft_features(store: str, capsys, sets=()) -> dict[str, str]:
