@@ -39,6 +39,9 @@ icechunk.set_logs_filter(os.environ.get("ICECHUNK_LOG", "error"))  # its WARN li
 MAIN = "main"
 BUILD_PREFIX = "build-"
 COMMIT_EVERY = 32  # chunks merged per batch commit: a kill -9 loses at most this many (plus those in flight)
+# ... or fewer, once this many seconds have passed since the last commit: with large chunks (1024
+# frames, minutes of work each) a kill loses at most this much of the coordinator's finished work
+COMMIT_SECONDS = 300.0
 # chunks per manifest shard along frames: a batch commit rewrites the shards it touched, not every
 # array's whole manifest (docs/scale.md: 65 instead of 189 bytes per chunk reference after 16 commits)
 MANIFEST_SPLIT = 64
@@ -415,8 +418,15 @@ class VersionedWriter(VersionedStore):
             message, metadata={"kind": "prepare", "stage": build.stage, "time": _now()}, allow_empty=True
         )
 
-    def committer(self, build: Build, every: int | None = None) -> BuildCommitter:
-        return BuildCommitter(self.repository(create=True), build, COMMIT_EVERY if every is None else every)
+    def committer(
+        self, build: Build, every: int | None = None, seconds: float | None = None
+    ) -> BuildCommitter:
+        return BuildCommitter(
+            self.repository(create=True),
+            build,
+            COMMIT_EVERY if every is None else every,
+            COMMIT_SECONDS if seconds is None else seconds,
+        )
 
     def publish_build(
         self, build: Build, manifest: dict[str, Any], groups: Iterable[str], root_attrs: dict
@@ -458,10 +468,12 @@ class VersionedWriter(VersionedStore):
 
 class BuildCommitter:
     """The coordinator's side of a batch of chunk tasks: hands out forks, merges the forks the
-    tasks return, and commits every `every` chunks with metadata naming them."""
+    tasks return, and commits every `every` chunks, or sooner when `seconds` have passed since the
+    last commit, with metadata naming them."""
 
-    def __init__(self, repo: icechunk.Repository, build: Build, every: int):
-        self.repo, self.build, self.every = repo, build, max(1, every)
+    def __init__(self, repo: icechunk.Repository, build: Build, every: int, seconds: float = COMMIT_SECONDS):
+        self.repo, self.build, self.every, self.seconds = repo, build, max(1, every), seconds
+        self.last = time.monotonic()
         self.session = repo.writable_session(build.branch)
         self.pending: list[int] = []
         self.pending_fit = False
@@ -477,7 +489,7 @@ class BuildCommitter:
             self.flush()  # chunk tasks read the fit state: it is committed before they fork
         else:
             self.pending.append(int(chunk))
-            if len(self.pending) >= self.every:
+            if len(self.pending) >= self.every or time.monotonic() - self.last >= self.seconds:
                 self.flush()
 
     def flush(self) -> None:
@@ -490,6 +502,7 @@ class BuildCommitter:
         b.done |= set(self.pending)
         b.fit_done = b.fit_done or self.pending_fit
         self.pending, self.pending_fit = [], False
+        self.last = time.monotonic()
         self.session = self.repo.writable_session(b.branch)
 
 

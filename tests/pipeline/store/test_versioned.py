@@ -61,7 +61,7 @@ def test_chunk_ranges_round_trip():
     assert decode_chunks("") == set()
 
 
-def _build(writer: VersionedWriter, stage: str, fp: str, value: int, chunks=(0, 1, 2), every=2):
+def _build(writer: VersionedWriter, stage: str, fp: str, value: int, chunks=(0, 1, 2), every=2, seconds=None):
     """A toy stage: group `stage` with an array written one chunk per fork, merged in batches."""
     build = writer.begin_build(stage, fp, [stage])
 
@@ -70,7 +70,7 @@ def _build(writer: VersionedWriter, stage: str, fp: str, value: int, chunks=(0, 
         g.create_array(f"{stage}/x", shape=(6,), chunks=(2,), dtype="i4", fill_value=-1)
 
     writer.write_build(build, create, "create")
-    committer = writer.committer(build, every=every)
+    committer = writer.committer(build, every=every, seconds=seconds)
     forks = {c: committer.fork() for c in chunks if c not in build.done}
     for c, fork in forks.items():
         open_root(fork, "r+")[f"{stage}/x"][2 * c : 2 * c + 2] = value + c
@@ -99,6 +99,22 @@ def test_batches_hold_their_chunks_and_the_publish_is_one_commit_on_main(tmp_pat
     assert kinds[1:3] == ["chunks", "chunks"]  # two batches of at most two chunks
     top = reader.log()[0].metadata
     assert (top["stage"], top["fingerprint"], top["params"]) == ("toy", "f" * 64, {"a": 1})
+
+
+def test_a_batch_is_committed_early_once_its_time_is_up(tmp_path):
+    """With large chunks a batch of `every` may take hours: past `seconds` since the last commit,
+    the next finished chunk commits what is pending."""
+    loc = tmp_path / "s.icechunk"
+    fast = _build(open_writer(loc), "toy", "e" * 64, 5, every=100, seconds=0.0)
+    batches = [s for s in VersionedStore(loc).log(f"build-toy-{'e' * 16}") if s.kind == "chunks"]
+    assert [decode_chunks(s.metadata["chunks"]) for s in reversed(batches)] == [{0}, {1}, {2}]
+    assert fast.done == {0, 1, 2}
+    slow = _build(open_writer(tmp_path / "t.icechunk"), "toy", "e" * 64, 5, every=100, seconds=3600.0)
+    assert slow.done == {0, 1, 2}
+    batches = [
+        s for s in VersionedStore(tmp_path / "t.icechunk").log(f"build-toy-{'e' * 16}") if s.kind == "chunks"
+    ]
+    assert len(batches) == 1  # the final flush only
 
 
 def test_a_commit_rewrites_only_the_manifest_shard_its_chunks_fall_in(tmp_path):
