@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -808,12 +809,19 @@ def make_rlbench_task(
 
 
 @contextlib.contextmanager
-def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None, preload: Path | None = None):
+def tcp_cluster(
+    tmp: Path,
+    workers: int = 2,
+    cwd: Path | None = None,
+    preload: Path | None = None,
+    worker_args: Sequence[Sequence[str]] = (),
+):
     """A real `dask scheduler` and `workers` `dask worker` processes on 127.0.0.1 (one thread each,
     each under dask's nanny, which restarts a worker that dies); yields the scheduler's tcp://
     address. `cwd`: the workers' working directory, with their own temporary folder under it (no
     folder shared with the client but what a test passes them). `preload`: a Python file each
-    worker runs at start (dask's --preload), e.g. to make a task wait for a kill."""
+    worker runs at start (dask's --preload), e.g. to make a task wait for a kill. `worker_args`: extra
+    `dask worker` arguments of worker i, e.g. ["--resources", "GPU=1"]."""
     import json
     import subprocess
     import sys
@@ -837,6 +845,8 @@ def tcp_cluster(tmp: Path, workers: int = 2, cwd: Path | None = None, preload: P
             worker = [sys.executable, "-m", "distributed.cli.dask_worker", "--scheduler-file", str(info)]
             if preload is not None:
                 worker += ["--preload", str(preload)]
+            if len(procs) - 1 < len(worker_args):
+                worker += list(worker_args[len(procs) - 1])
             local = (cwd or tmp) / "workers"
             log = open(tmp / f"worker-{len(procs)}.log", "wb")  # noqa: SIM115 (closed with the process)
             procs.append(

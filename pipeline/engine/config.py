@@ -98,11 +98,19 @@ class RunParams:
     # What the store keeps (schemas.specs.RETENTION): all | compact | outputs. None: what the store was
     # last built with, "compact" for a new store. Dropped arrays are recomputed when a run needs them.
     retention: Literal["all", "compact", "outputs"] | None = None
+    # On a Dask cluster (--scheduler tcp://...): the worker resource that every task of a stage with a
+    # device setting (attend, cluster, refine, the baselines) asks one unit of, e.g. "GPU" for workers
+    # started with `dask worker --resources GPU=1`; "" sends every task to any worker.
+    gpu_resource: str = ""
 
     def __post_init__(self) -> None:
         for name in ("chunk_frames", "workers", "threads_per_worker"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"run.{name} must be >= 1, got {getattr(self, name)}")
+        if self.gpu_resource and not self.gpu_resource.replace("_", "").replace("-", "").isalnum():
+            raise ConfigError(
+                f"run.gpu_resource must be a Dask resource name like GPU, got {self.gpu_resource!r}"
+            )
 
 
 FOLLOW_BACKBONE = "backbone"  # a stage's `device` setting that means "wherever attend runs the backbone"

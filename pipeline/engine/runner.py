@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -213,7 +213,7 @@ def run(
 ) -> RunReport:
     """Bring the store at `store_path` up to date with `config`."""
     t0 = time.perf_counter()
-    check_scheduler(scheduler)
+    check_scheduler(scheduler, config.run.gpu_resource)
     store = open_writer(store_path)
     index = source.scan()
     if index.n_frames == 0:
@@ -359,7 +359,20 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
         config.run.workers,
         progress,
         threads_per_worker=config.run.threads_per_worker,
+        resources=gpu_resources(config, graph),
     )
+
+
+def gpu_resources(config: Config, keys: Iterable[Any]) -> dict[Any, dict[str, float]] | None:
+    """One unit of run.gpu_resource for every task (chunks and fit) of a stage with a device
+    setting: attend's backbone, and the tensor stages that follow it onto the GPU."""
+    name = config.run.gpu_resource
+    if not name:
+        return None
+    on_device = {
+        stage for stage, p in config.stage_params.items() if stage == "attend" or hasattr(p, "device")
+    }
+    return {k: {name: 1} for k in keys if k[1] in on_device}
 
 
 def _chunk_reads(p: StagePlan, by_name: dict[str, StagePlan]) -> list[str]:
@@ -604,6 +617,7 @@ def _build_versioned(
                 progress,
                 threads_per_worker=config.run.threads_per_worker,
                 on_result=_merge_fork(committer),
+                resources=gpu_resources(config, graph),
             )
         finally:
             committer.flush()  # what finished stays, also when a chunk failed

@@ -17,9 +17,44 @@ from pipeline.core.errors import ConfigError
 SCHEDULERS = ("threads", "processes", "distributed")
 
 
-def check_scheduler(scheduler: str) -> None:
+def check_scheduler(scheduler: str, gpu_resource: str = "") -> None:
     if scheduler not in SCHEDULERS and "://" not in scheduler:
         raise ConfigError(f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT")
+    if gpu_resource and "://" not in scheduler:
+        raise ConfigError(
+            f"run.gpu_resource={gpu_resource} routes tasks to the GPU workers of a Dask cluster: pass "
+            f"--scheduler tcp://HOST:PORT, with GPU workers started as `dask worker --resources "
+            f"{gpu_resource}=1` (docs/scale.md); --scheduler {scheduler} has no worker resources"
+        )
+
+
+def _annotated(graph: dict, resources: Mapping[Any, Mapping[str, float]]) -> Any:
+    """`graph` as a HighLevelGraph whose layers carry each task's resources as a Dask annotation
+    (Client.get's own `resources=` applies one set to every task)."""
+    from dask.highlevelgraph import HighLevelGraph, MaterializedLayer
+
+    groups: dict[tuple, dict] = {}
+    for key, task in graph.items():
+        groups.setdefault(tuple(sorted((resources.get(key) or {}).items())), {})[key] = task
+    layers = {
+        f"soft-{i}": MaterializedLayer(tasks, annotations={"resources": dict(need)} if need else None)
+        for i, (need, tasks) in enumerate(groups.items())
+    }
+    return HighLevelGraph(layers, {name: set() for name in layers})
+
+
+def _check_resources(client: Any, scheduler: str, resources: Mapping[Any, Mapping[str, float]]) -> None:
+    """Refuse, before submitting, resources no worker of the cluster offers: their tasks would wait
+    for such a worker for ever."""
+    wanted = {name for r in resources.values() for name in r}
+    offered = {name for w in client.scheduler_info()["workers"].values() for name in w.get("resources") or {}}
+    missing = sorted(wanted - offered)
+    if missing:
+        raise ConfigError(
+            f"no worker of the cluster at {scheduler} offers the Dask resource {', '.join(missing)} that "
+            f"run.gpu_resource asks for; start the GPU workers with `dask worker {scheduler} --resources "
+            f"{missing[0]}=1`, or leave run.gpu_resource empty"
+        )
 
 
 class _Progress:
@@ -88,13 +123,15 @@ def execute_graph(
     progress: bool,
     threads_per_worker: int = 1,
     on_result: Callable[[Any], None] | None = None,
+    resources: Mapping[Any, Mapping[str, float]] | None = None,
 ) -> dict[str, float]:
     """Run `graph` to compute `targets`; return wall seconds per stage.
 
     scheduler: "threads" (default), "processes", "distributed" (a LocalCluster
     started and stopped here) or the address of an existing cluster
     ("tcp://HOST:PORT"). `on_result` gets each target's result in this process as
-    it finishes (an Icechunk build merges the fork a task returns).
+    it finishes (an Icechunk build merges the fork a task returns). `resources`: key -> the Dask
+    worker resources its task needs (a cluster's scheduler only; check_scheduler refuses others).
     """
     bars = _Progress(frames_per_key, totals, progress)
     # Tasks limit the (process-wide) BLAS pool to one thread. Whatever ran in this process (the
@@ -108,7 +145,9 @@ def execute_graph(
                 with _Callback(bars, on_result):
                     dask.multiprocessing.get(graph, targets, num_workers=workers)
             elif scheduler == "distributed" or "://" in scheduler:
-                _run_distributed(graph, targets, bars, scheduler, workers, threads_per_worker, on_result)
+                _run_distributed(
+                    graph, targets, bars, scheduler, workers, threads_per_worker, on_result, resources
+                )
             else:
                 raise ValueError(
                     f"unknown scheduler {scheduler!r}; use {', '.join(SCHEDULERS)} or tcp://HOST:PORT"
@@ -142,6 +181,7 @@ def _run_distributed(
     workers: int,
     threads_per_worker: int = 1,
     on_result: Callable[[Any], None] | None = None,
+    resources: Mapping[Any, Mapping[str, float]] | None = None,
 ) -> None:
     from distributed import Client, LocalCluster, as_completed
 
@@ -158,6 +198,9 @@ def _run_distributed(
     try:
         # before a worker's first task, and on every worker that joins later
         client.register_plugin(WarmUpPlugin(), name="soft-warm-up")
+        if resources:
+            _check_resources(client, scheduler, resources)
+            graph = _annotated(graph, resources)
         futures = client.get(graph, targets, sync=False)
         for fut in as_completed(futures):
             if fut.status == "error":

@@ -227,6 +227,57 @@ def test_a_dask_scheduler_and_two_workers_over_tcp_give_the_threaded_arrays(
     assert_same_arrays(threaded_store, tmp_path / "t.zarr")
 
 
+# The preload of the GPU-routing test: every chunk or fit task appends "stage pid" to one log.
+LOG_TASKS = """
+import os
+import pipeline.engine.tasks as tasks
+
+LOG = {log!r}
+run_chunk = tasks.__dict__.setdefault("_unlogged_run_chunk", tasks.run_chunk)
+run_fit = tasks.__dict__.setdefault("_unlogged_run_fit", tasks.run_fit)
+
+def _note(job):
+    with open(LOG, "a") as f:
+        f.write(f"{{job.stage}} {{os.getpid()}}\\n")
+
+def run_chunk_logged(job, *deps):
+    _note(job)
+    return run_chunk(job, *deps)
+
+def run_fit_logged(job, *deps):
+    _note(job)
+    return run_fit(job, *deps)
+
+tasks.run_chunk, tasks.run_fit = run_chunk_logged, run_fit_logged
+"""
+
+
+def test_gpu_stages_run_only_on_the_workers_that_offer_the_resource(registry, tmp_path, threaded_store):
+    """run.gpu_resource=GPU on a cluster of one `--resources GPU=1` worker and one plain worker:
+    every task of attend, cluster, refine and the baselines runs on the GPU worker; the arrays are
+    the threaded run's."""
+    import os
+
+    from distributed import Client
+    from fixtures_data import tcp_cluster
+
+    log, preload = tmp_path / "tasks.log", tmp_path / "log_tasks.py"
+    preload.write_text(LOG_TASKS.format(log=str(log)))
+    args = [["--resources", "GPU=1"], []]
+    with tcp_cluster(tmp_path / "c", preload=preload, worker_args=args) as address:
+        with Client(address, timeout="60s") as client:
+            pids = client.run(os.getpid)  # worker address -> its process
+            workers = client.scheduler_info()["workers"]
+            gpu_pids = {pids[a] for a, w in workers.items() if (w.get("resources") or {}).get("GPU")}
+        features("tiny", tmp_path / "g.zarr", sets=["run.gpu_resource=GPU"], scheduler=address)
+    assert len(gpu_pids) == 1
+    ran = [line.split() for line in log.read_text().splitlines()]
+    on_device = {"attend", "cluster", "refine", "odin", "maskcut"}  # FAST_STORE turns background off
+    assert {stage for stage, _ in ran} >= on_device | {"ingest", "describe"}
+    assert all(int(pid) in gpu_pids for stage, pid in ran if stage in on_device), ran
+    assert_same_arrays(threaded_store, tmp_path / "g.zarr")
+
+
 def test_a_run_leaves_the_blas_pool_as_it_found_it(registry, tmp_path):
     """Tasks pin BLAS to one thread; an in-process cluster's tasks run in this process, and the
     run must give the pool back for whatever runs next."""
