@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 from bench_schedulers import cpu_seconds
-from bench_stores import BUCKET, s3_server
+from bench_stores import BUCKET, s3_server, stored_objects
 
 BENCH_DIR = Path("data/bench/commits")
 ARRAYS = {  # name: (per-frame shape, dtype)
@@ -45,18 +45,7 @@ CONFIGS = [(16, 32, 0), (16, 32, 64), (64, 32, 0), (256, 8, 0), (256, 32, 0), (1
 
 def metadata_bytes(location: str) -> tuple[int, int]:
     """(bytes under chunks/, bytes of everything else: manifests, snapshots, transactions, refs)."""
-    if location.startswith("s3://"):
-        import boto3
-
-        s3 = boto3.client("s3", endpoint_url=os.environ["AWS_ENDPOINT_URL"], region_name="us-east-1")
-        prefix = location.split("/", 3)[3]
-        pages = s3.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix)
-        objs = [
-            (o["Key"][len(prefix) :].lstrip("/"), o["Size"]) for p in pages for o in p.get("Contents", [])
-        ]
-    else:
-        root = Path(location)
-        objs = [(str(f.relative_to(root)), f.stat().st_size) for f in root.rglob("*") if f.is_file()]
+    objs = stored_objects(location)
     chunks = sum(size for key, size in objs if key.startswith("chunks/"))
     return chunks, sum(size for _, size in objs) - chunks
 

@@ -69,15 +69,23 @@ def s3_server() -> Iterator[None]:
         server.stop()
 
 
-def stored_bytes(location: str) -> int:
+def stored_objects(location: str) -> list[tuple[str, int]]:
+    """(key relative to the store, bytes) of every object or file a store holds."""
     if location.startswith("s3://"):
         import boto3
 
         s3 = boto3.client("s3", endpoint_url=os.environ["AWS_ENDPOINT_URL"], region_name="us-east-1")
         prefix = location.split("/", 3)[3]
         pages = s3.get_paginator("list_objects_v2").paginate(Bucket=BUCKET, Prefix=prefix)
-        return sum(o["Size"] for page in pages for o in page.get("Contents", []))
-    return sum(f.stat().st_size for f in Path(location).rglob("*") if f.is_file())
+        return [
+            (o["Key"][len(prefix) :].lstrip("/"), o["Size"]) for p in pages for o in p.get("Contents", [])
+        ]
+    root = Path(location)
+    return [(str(f.relative_to(root)), f.stat().st_size) for f in root.rglob("*") if f.is_file()]
+
+
+def stored_bytes(location: str) -> int:
+    return sum(size for _, size in stored_objects(location))
 
 
 def commits(location: str) -> str:

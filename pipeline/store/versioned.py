@@ -196,12 +196,16 @@ class VersionedStore(Store):
         state["_repo"] = state["_session"] = None
         return state
 
+    def _config(self) -> icechunk.RepositoryConfig | None:
+        """Settings the repository is opened with (a reader takes what is stored)."""
+        return None
+
     def repository(self) -> icechunk.Repository | None:
         if self._repo is None:
             storage = storage_for(self.location)
             if not icechunk.Repository.exists(storage):
                 return None
-            self._repo = icechunk.Repository.open(storage)
+            self._repo = icechunk.Repository.open(storage, config=self._config())
         return self._repo
 
     def session(self) -> icechunk.Session | None:
@@ -309,14 +313,13 @@ class VersionedWriter(VersionedStore):
     """The runner's writer of an Icechunk store: build branches, batch commits, publish commits,
     root attributes and retention, each a commit; reads always see main's tip."""
 
+    def _config(self) -> icechunk.RepositoryConfig | None:
+        return repository_config()
+
     def repository(self, create: bool = False) -> icechunk.Repository | None:
-        if self._repo is None:
-            storage = storage_for(self.location)
-            if create:
-                self._repo = icechunk.Repository.open_or_create(storage, config=repository_config())
-            elif icechunk.Repository.exists(storage):
-                self._repo = icechunk.Repository.open(storage, config=repository_config())
-        return self._repo
+        if self._repo is None and create:
+            self._repo = icechunk.Repository.open_or_create(storage_for(self.location), config=self._config())
+        return super().repository()
 
     def refresh(self) -> None:
         """Read main's tip again (after this writer moved it)."""
