@@ -923,3 +923,33 @@ def moto_s3(monkeypatch, tmp: Path, bucket: str = "soft-test"):
         yield bucket
     finally:
         server.stop()
+
+
+def toy_build(
+    writer,
+    stage: str,
+    fp: str,
+    value: int,
+    chunks=(0, 1, 2),
+    every=2,
+    seconds=None,
+    inputs=(),
+):
+    """A toy stage on an Icechunk writer (`VersionedWriter`): group `stage` with an array `x` of 6
+    values, chunk c (2 values) written as `value + c` through its own fork, merged in batches."""
+    from pipeline.store import open_root
+
+    build = writer.begin_build(stage, fp, [stage], inputs=inputs)
+
+    def create(session):
+        g = open_root(session, "a")
+        g.create_array(f"{stage}/x", shape=(6,), chunks=(2,), dtype="i4", fill_value=-1)
+
+    writer.write_build(build, create, "create")
+    committer = writer.committer(build, every=every, seconds=seconds)
+    forks = {c: committer.fork() for c in chunks if c not in build.done}
+    for c, fork in forks.items():
+        open_root(fork, "r+")[f"{stage}/x"][2 * c : 2 * c + 2] = value + c
+        committer.add(c, fork)
+    committer.flush()
+    return build

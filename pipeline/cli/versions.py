@@ -21,20 +21,22 @@ def _versioned(location: str):
 
 
 def _log(args: argparse.Namespace) -> int:
-    """One line per snapshot of main, newest first: id, time, kind, stage, fingerprint, parameters."""
+    """One line per snapshot of main, newest first: id, time, kind, stage, fingerprint, the writer
+    (pid@host; a publish rebased onto another writer's says so), parameters."""
     from pipeline.engine.tables import aligned
 
     snapshots = _versioned(args.store).log()
-    rows = [("snapshot", "time", "kind", "stage", "fingerprint", "parameters")]
+    rows = [("snapshot", "time", "kind", "stage", "fingerprint", "writer", "parameters")]
     for s in snapshots:
         if not args.all and s.kind not in ("publish", "retention", "run", "import"):
             continue
         m = s.metadata
         params = json.dumps(m.get("params"), sort_keys=True) if m.get("params") else ""
         when = s.written_at.strftime("%Y-%m-%d %H:%M:%S")
-        rows.append(
-            (s.id, when, s.kind or s.message, m.get("stage", ""), str(m.get("fingerprint", ""))[:16], params)
-        )
+        kind = (s.kind or s.message) + (" (rebased)" if m.get("rebased") else "")
+        w = m.get("writer") or {}
+        who = f"{w.get('pid')}@{w.get('host')}" if w else ""
+        rows.append((s.id, when, kind, m.get("stage", ""), str(m.get("fingerprint", ""))[:16], who, params))
     print("\n".join(aligned(rows)))
     return 0
 

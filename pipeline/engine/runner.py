@@ -578,13 +578,16 @@ def _build_versioned(
     committed. A failure commits the chunks that finished before it is raised."""
     chunk, n = config.run.chunk_frames, index.n_frames
     s = p.stage
-    build = store.begin_build(s.name, p.fingerprint, p.groups, restart=p.status == Status.FORCED)
+    reads = _chunk_reads(p, {q.stage.name: q for q in plans})
+    inputs = {group_of(r) for r in [*reads, *s.fit_reads] if not r.startswith(SOURCE_PREFIX)}
+    build = store.begin_build(
+        s.name, p.fingerprint, p.groups, restart=p.status == Status.FORCED, inputs=inputs
+    )
     # the build branch says what is done (a stale build started over)
     p.todo = [i for i in range(p.n_chunks) if i not in build.done]
     p.needs_fit = s.fit is not None and not build.fit_done
     if s.name == INGEST and not build.done:
         store.write_build(build, lambda root: _write_episode_table(root, index), "episode table")
-    reads = _chunk_reads(p, {q.stage.name: q for q in plans})
     phases: list[list[ChunkJob | FitJob]] = []
     if p.needs_fit:
         phases.append([_fit_job(p, fit_context(index), n, None, lambda r: None)])

@@ -33,6 +33,17 @@ import numpy as np
 import zarr
 
 from pipeline.store import MANIFEST_ATTR, Store, StoreError
+from pipeline.store.writers import (
+    Change,
+    StoreConflictError,
+    abandoned,
+    changes_since,
+    describe,
+    first_overlap,
+    merged_stages,
+    overlap_message,
+    writer,
+)
 
 icechunk.set_logs_filter(os.environ.get("ICECHUNK_LOG", "error"))  # its WARN lines are not ours to show
 
@@ -55,10 +66,6 @@ def repository_config(split: int = MANIFEST_SPLIT) -> icechunk.RepositoryConfig 
     sizes = {icechunk.ManifestSplitCondition.AnyArray(): {icechunk.ManifestSplitDimCondition.Axis(0): split}}
     splitting = icechunk.ManifestSplittingConfig.from_dict(sizes)
     return icechunk.RepositoryConfig(manifest=icechunk.ManifestConfig(splitting=splitting))
-
-
-class StoreConflictError(StoreError):
-    """Another writer moved `main` while this run built a stage (two writers on one store)."""
 
 
 # ---- where a repository lives ------------------------------------------------------------------
@@ -156,6 +163,18 @@ class Build:
     base: str  # main's snapshot the branch was forked from
     done: set[int] = field(default_factory=set)
     fit_done: bool = False
+    groups: frozenset[str] = frozenset()  # what it writes; () for builds begun before they were recorded
+    inputs: frozenset[str] = frozenset()  # the groups its stage reads
+
+    def resumable_on(self, repo: icechunk.Repository, tip: str) -> bool:
+        """Whether the build can go on although main may have moved since it forked: no commit
+        since touched what it writes or reads (another writer's unrelated stage, a run record)."""
+        if self.base == tip:
+            return True
+        if not self.groups:
+            return False
+        changes = changes_since(repo, self.base)
+        return changes is not None and first_overlap(changes, self.groups | self.inputs) is None
 
 
 def build_branch(stage: str, fingerprint: str) -> str:
@@ -279,15 +298,17 @@ class VersionedStore(Store):
         ]
 
     def unfinished_builds(self) -> dict[tuple[str, str], tuple[frozenset[int], bool]]:
-        """(stage, fingerprint prefix) -> (chunks committed, fit done) of every build branch forked
-        from main's current tip; a build forked from an older main is stale and starts over."""
+        """(stage, fingerprint prefix) -> (chunks committed, fit done) of every build branch that
+        can go on: forked from main's tip, or from an older main whose later commits touched none
+        of its groups; any other build is stale and starts over."""
         repo = self.repository()
         if repo is None:
             return {}
         out = {}
+        tip = repo.lookup_branch(MAIN)
         for branch in sorted(b for b in repo.list_branches() if b.startswith(BUILD_PREFIX)):
             build = _read_build(repo, branch)
-            if build is not None and build.base == repo.lookup_branch(MAIN):
+            if build is not None and build.resumable_on(repo, tip):
                 out[(build.stage, build.fingerprint[:16])] = (frozenset(build.done), build.fit_done)
         return out
 
@@ -302,7 +323,8 @@ def _read_build(repo: icechunk.Repository, branch: str) -> Build | None:
             done |= decode_chunks(m.get("chunks", ""))
             fit = fit or bool(m.get("fit"))
         elif m.get("kind") == "begin":
-            return Build(m["stage"], m["fingerprint"], branch, m["base"], done, fit)
+            groups, inputs = (frozenset(m.get(k) or ()) for k in ("groups", "inputs"))
+            return Build(m["stage"], m["fingerprint"], branch, m["base"], done, fit, groups, inputs)
     return None
 
 
@@ -328,22 +350,42 @@ class VersionedWriter(VersionedStore):
     def _main_tip(self) -> str:
         return self.repository(create=True).lookup_branch(MAIN)
 
-    def _commit_on_main(self, message: str, metadata: dict, change: Callable[[zarr.Group], None]) -> str:
+    def _commit_on_main(
+        self,
+        message: str,
+        metadata: dict,
+        change: Callable[[zarr.Group, list[Change]], None],
+        attempts: int = 5,
+    ) -> str:
+        """One commit on main's tip. `change` gets the root and main's commits since this view read
+        it (other writers'); when another writer moves main before the commit lands, it is made
+        again on the new tip."""
         repo = self.repository(create=True)
-        s = repo.writable_session(MAIN)
-        change(zarr.open_group(s.store, mode="a", zarr_format=3))
-        sid = s.commit(message, metadata=_json(metadata), allow_empty=True)
-        self.refresh()
-        return sid
+        seen = self.snapshot_id if self.exists() else None
+        for _ in range(attempts):
+            s = repo.writable_session(MAIN)
+            others = (changes_since(repo, seen) if seen else None) or []
+            change(zarr.open_group(s.store, mode="a", zarr_format=3), others)
+            try:
+                sid = s.commit(message, metadata=_json({**metadata, "writer": writer()}), allow_empty=True)
+            except icechunk.ConflictError:
+                continue
+            self.refresh()
+            return sid
+        raise StoreConflictError(f"store {self.location}: main moved {attempts} times under `{message}`")
 
     def set_root_attrs(self, **attrs: Any) -> None:
-        """Record the run on main, as one commit, when it changed anything."""
+        """Record the run on main, as one commit, when it changed anything. A stage another writer
+        published since this run read main keeps that writer's entry."""
         new = _json(attrs)
         if self.exists() and _settled(self.attrs()) == _settled({**self.attrs(), **new}):
             return  # a fresh re-run changes nothing worth a commit
 
-        def update(root: zarr.Group) -> None:
-            root.attrs.update(new)
+        def update(root: zarr.Group, others: list[Change]) -> None:
+            theirs = {c.meta.get("stage") for c in others if c.meta.get("kind") == "publish"}
+            current = dict(root.attrs.get("stages") or {})
+            stages = {**(new.get("stages") or {}), **{k: current[k] for k in theirs if k in current}}
+            root.attrs.update({**new, "stages": stages} if "stages" in new else new)
 
         self._commit_on_main("record the run", {"kind": "run", "time": _now()}, update)
 
@@ -353,9 +395,11 @@ class VersionedWriter(VersionedStore):
         names = sorted(names)
         freed: dict[str, int] = {}
 
-        def drop(root: zarr.Group) -> None:
+        def drop(root: zarr.Group, others: list[Change]) -> None:
+            # a group another writer republished since this run planned holds its arrays, not ours
+            theirs = set().union(*(c.groups or set() for c in others))
             by_group: dict[str, list[str]] = {}
-            for n in names:
+            for n in (n for n in names if n.split("/", 1)[0] not in theirs):
                 by_group.setdefault(n.split("/", 1)[0], []).append(n)
             for g, arrays in by_group.items():
                 manifest = dict(root[g].attrs.get(MANIFEST_ATTR) or {})
@@ -374,18 +418,26 @@ class VersionedWriter(VersionedStore):
 
     # ---- builds ---------------------------------------------------------------------------------
     def begin_build(
-        self, stage: str, fingerprint: str, groups: Iterable[str], restart: bool = False
+        self,
+        stage: str,
+        fingerprint: str,
+        groups: Iterable[str],
+        restart: bool = False,
+        inputs: Iterable[str] = (),
     ) -> Build:
-        """The stage's build branch: resumed when it was forked from main's current tip, else
-        (re)made from that tip with the stage's groups deleted. Other fingerprints' builds go."""
+        """The stage's build branch: resumed when it can go on (`Build.resumable_on`), else (re)made
+        from main's tip with the stage's groups deleted. Abandoned builds of other fingerprints go;
+        one another live writer is still committing to stays."""
         repo = self.repository(create=True)
         branch = build_branch(stage, fingerprint)
+        groups, inputs = frozenset(groups), frozenset(inputs) - frozenset(groups)
         tip = self._main_tip()
         for b in repo.list_branches():
-            if b.startswith(f"{BUILD_PREFIX}{stage}-") and b != branch:
+            others = b.startswith(f"{BUILD_PREFIX}{stage}-") and b != branch
+            if others and abandoned(next(iter(repo.ancestry(branch=b)))):
                 repo.delete_branch(b)
         build = _read_build(repo, branch) if branch in repo.list_branches() else None
-        if build is not None and build.base == tip and not restart:
+        if build is not None and not restart and build.resumable_on(repo, tip):
             # a publish commit whose move of main was cut short: the new publish replaces it, so
             # main's history holds one publish of the stage
             top, parent = itertools.islice(repo.ancestry(branch=branch), 2)
@@ -400,26 +452,18 @@ class VersionedWriter(VersionedStore):
         for g in groups:
             if g in root:
                 del root[g]
-        s.commit(
-            f"begin {stage}",
-            metadata={
-                "kind": "begin",
-                "stage": stage,
-                "fingerprint": fingerprint,
-                "base": tip,
-                "time": _now(),
-            },
-            allow_empty=True,
-        )
-        return Build(stage, fingerprint, branch, tip)
+        meta = {"kind": "begin", "stage": stage, "fingerprint": fingerprint, "base": tip}
+        meta.update(groups=sorted(groups), inputs=sorted(inputs))
+        build = Build(stage, fingerprint, branch, tip, groups=groups, inputs=inputs)
+        _commit_build(repo, s, build, f"begin {stage}", meta)
+        return build
 
     def write_build(self, build: Build, write: Callable[[icechunk.Session], None], message: str) -> None:
         """One commit of what the coordinator itself writes into a build (the episode table)."""
-        s = self.repository(create=True).writable_session(build.branch)
+        repo = self.repository(create=True)
+        s = repo.writable_session(build.branch)
         write(s)
-        s.commit(
-            message, metadata={"kind": "prepare", "stage": build.stage, "time": _now()}, allow_empty=True
-        )
+        _commit_build(repo, s, build, message, {"kind": "prepare", "stage": build.stage})
 
     def committer(
         self, build: Build, every: int | None = None, seconds: float | None = None
@@ -435,7 +479,8 @@ class VersionedWriter(VersionedStore):
         self, build: Build, manifest: dict[str, Any], groups: Iterable[str], root_attrs: dict
     ) -> str:
         """One commit holding every group of the stage (each with its manifest) and the root
-        attributes; then main moves to it, only if main is still where the build began."""
+        attributes; then main moves to it, only if main is still where the build began. When
+        another writer moved main meanwhile, the build is rebased (`_rebase_publish`)."""
         repo = self.repository(create=True)
         s = repo.writable_session(build.branch)
         root = zarr.open_group(s.store, mode="a", zarr_format=3)
@@ -454,19 +499,55 @@ class VersionedWriter(VersionedStore):
             "params": manifest.get("params", {}),
             "groups": built,
             "chunks": manifest.get("chunks"),
-            "time": _now(),
         }
-        sid = s.commit(f"publish {build.stage}", metadata=_json(meta), allow_empty=True)
+        sid = _commit_build(repo, s, build, f"publish {build.stage}", meta)
         try:
             repo.reset_branch(MAIN, sid, from_snapshot_id=build.base)
         except icechunk.ConflictError:
-            raise StoreConflictError(
-                f"store {self.location}: main moved while {build.stage} was built (another writer?); "
-                f"its build stays on branch {build.branch}; run `soft features` again"
-            ) from None
+            sid = self._rebase_publish(build, sid, built, root_attrs, meta)
         repo.delete_branch(build.branch)
         self.refresh()
         return sid
+
+    def _rebase_publish(
+        self, build: Build, sid: str, built: list[str], root_attrs: dict, meta: dict, attempts: int = 5
+    ) -> str:
+        """Main moved while the build ran. When no commit since it forked touched what the build
+        wrote or read, one commit on main's tip holds the build's groups, copied from its publish
+        snapshot (reads and writes, no recompute), and the root attributes merged; otherwise the
+        publish is refused, naming the other writer. The build branch stays on refusal."""
+        repo = self.repository(create=True)
+        src = zarr.open_group(repo.readonly_session(snapshot_id=sid).store, mode="r", zarr_format=3)
+        keep = f"; its build stays on branch {build.branch}"
+        for _ in range(attempts):
+            changes = changes_since(repo, build.base)
+            if changes is None:
+                raise StoreConflictError(
+                    f"store {self.location}: main was reset past the snapshot {build.stage}'s build "
+                    f"began from ({build.base[:12]}){keep}; run `soft features` again"
+                )
+            hit = first_overlap(changes, set(built) | build.inputs)
+            if hit is not None:
+                raise StoreConflictError(overlap_message(self.location, build.stage, *hit, set(built)) + keep)
+            s = repo.writable_session(MAIN)
+            root = zarr.open_group(s.store, mode="a", zarr_format=3)
+            for g in built:
+                if g in root:
+                    del root[g]
+                copy_hierarchy(src[g], root.require_group(g))
+            stages = merged_stages(root_attrs.get("stages"), root.attrs.get("stages"), [build.stage])
+            root.attrs.update({**_json(root_attrs), "stages": _json(stages)})
+            rebased = {"from": sid, "onto": s.snapshot_id, "over": [c.snapshot for c in changes]}
+            try:
+                return s.commit(
+                    f"publish {build.stage} (rebased)",
+                    metadata=_json({**meta, "rebased": rebased, "time": _now(), "writer": writer()}),
+                )
+            except icechunk.ConflictError:
+                continue  # main moved again while the groups were copied: check and copy once more
+        raise StoreConflictError(
+            f"store {self.location}: main moved {attempts} times while {build.stage} was rebased onto it{keep}"
+        )
 
 
 class BuildCommitter:
@@ -499,14 +580,33 @@ class BuildCommitter:
         if not (self.pending or self.pending_fit):
             return
         b = self.build
-        meta = {"kind": "chunks", "stage": b.stage, "fingerprint": b.fingerprint, "time": _now()}
+        meta = {"kind": "chunks", "stage": b.stage, "fingerprint": b.fingerprint}
         meta.update(chunks=encode_chunks(self.pending), fit=self.pending_fit)
-        self.commits.append(self.session.commit(f"{b.stage}: {len(self.pending)} chunks", metadata=meta))
+        message = f"{b.stage}: {len(self.pending)} chunks"
+        self.commits.append(_commit_build(self.repo, self.session, b, message, meta))
         b.done |= set(self.pending)
         b.fit_done = b.fit_done or self.pending_fit
         self.pending, self.pending_fit = [], False
         self.last = time.monotonic()
         self.session = self.repo.writable_session(b.branch)
+
+
+def _commit_build(
+    repo: icechunk.Repository, session: icechunk.Session, build: Build, message: str, meta: dict
+) -> str:
+    """A commit on a build branch, naming its writer; another writer's commit on the same branch
+    (two runs building the same stage with the same parameters) stops this one with its name."""
+    try:
+        return session.commit(
+            message, metadata=_json({**meta, "time": _now(), "writer": writer()}), allow_empty=True
+        )
+    except icechunk.ConflictError:
+        top = dict(next(iter(repo.ancestry(branch=build.branch))).metadata)
+        raise StoreConflictError(
+            f"build branch {build.branch}: {describe(top)} committed to it while this run built "
+            f"{build.stage} (two runs building the same stage with the same parameters); this run "
+            f"stops and that one goes on"
+        ) from None
 
 
 def _settled(attrs: dict) -> dict:

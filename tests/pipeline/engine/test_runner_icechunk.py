@@ -483,3 +483,73 @@ def test_a_resumed_publish_leaves_one_publish_commit_of_the_stage_on_main(
         s.id for s in VersionedStore(path).log() if s.kind == "publish" and s.metadata["fingerprint"] == fp
     ]
     assert publishes == [report.published["bind"]]
+
+
+def _as_another_run(monkeypatch):
+    """Commits made inside name another process on another machine, as a second `soft features`
+    would (the two runs here share one test process)."""
+    import pipeline.store.writers as writers
+
+    ctx = monkeypatch.context()
+    m = ctx.__enter__()
+    for k, v in {"host": "machine-b", "pid": 4242, "started": 1.0, "command": "soft features b"}.items():
+        m.setitem(writers.WRITER, k, v)
+    return ctx
+
+
+def test_two_runs_on_one_s3_store_land_when_their_stages_differ_and_the_later_is_refused_when_not(
+    registry, s3_bucket, monkeypatch, capsys
+):
+    """Run A re-runs bind; while it builds, run B re-runs another stage and publishes first. A's
+    publish is rebased onto B's: both land, as they were built. Then both re-run bind with different
+    parameters: A, publishing second, is refused with B's name, and its next run lands."""
+    from pipeline.store.writers import StoreConflictError
+
+    url = f"s3://{s3_bucket}/stores/two"
+    build_store("tiny", url, ["run.retention=all"])  # odin's inputs (attend/keys) stay for run B
+    real_publish = versioned.VersionedWriter.publish_build
+    other_run: dict[str, list[str]] = {}
+
+    def the_other_run_publishes_first(self, build, *a, **kw):
+        sets = other_run.pop(build.stage, None)
+        if sets is not None:
+            ctx = _as_another_run(monkeypatch)
+            try:
+                other_run["report"] = build_store("tiny", url, sets)
+            finally:
+                ctx.__exit__(None, None, None)
+        return real_publish(self, build, *a, **kw)
+
+    monkeypatch.setattr(versioned.VersionedWriter, "publish_build", the_other_run_publishes_first)
+    mine, theirs = ["bind.colour_weight=0.5"], ["odin.seed=1"]
+    other_run["bind"] = theirs
+    report = build_store("tiny", url, mine)
+    b = other_run.pop("report")
+    assert (report.status("bind"), b.status("odin")) == ("recomputed", "recomputed")
+    store = VersionedStore(url)
+    top = store.log()[0] if store.log()[0].kind == "publish" else store.log()[1]
+    assert (top.metadata["stage"], top.metadata["rebased"]["over"][-1]) == ("bind", b.published["odin"])
+    built = VersionedStore(url, snapshot=top.metadata["rebased"]["from"])  # A's build, as it published it
+    assert_same_store(store.root_group()["bind"], built.root_group()["bind"])
+    assert_same_store(
+        store.root_group()["odin"], VersionedStore(url, snapshot=b.published["odin"]).root_group()["odin"]
+    )
+    capsys.readouterr()
+    assert main(["log", url]) == 0
+    log = capsys.readouterr().out.splitlines()
+    assert any(" publish (rebased) " in line and " bind " in line for line in log)
+    assert any(" publish " in line and " odin " in line and " 4242@machine-b " in line for line in log)
+    both = build_store("tiny", url, mine + theirs, dry_run=True)
+    assert {r.status for r in both.stages} <= {"fresh", "disabled"}  # both changes are current
+
+    other_run["bind"] = ["bind.colour_weight=0.9"]
+    with pytest.raises(
+        StoreConflictError, match=r"pid 4242 on machine-b \(soft features b\).* publish of bind"
+    ):
+        build_store("tiny", url, ["bind.colour_weight=0.7"])
+    b = other_run.pop("report")
+    theirs_fp = VersionedStore(url, snapshot=b.published["bind"]).manifest("bind")["fingerprint"]
+    assert VersionedStore(url).manifest("bind")["fingerprint"] == theirs_fp
+    again = build_store("tiny", url, ["bind.colour_weight=0.7"])
+    assert again.status("bind") == "recomputed"
+    assert VersionedStore(url).manifest("bind")["fingerprint"] != theirs_fp

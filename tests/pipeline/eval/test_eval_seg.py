@@ -218,23 +218,30 @@ def test_cli_reuses_the_fresh_store(seg_run, capsys):
 
 
 def test_cli_scores_an_icechunk_store_as_its_directory_original(seg_run, capsys):
-    """`soft import-zarr` of the scored store, then eval-seg --store X.icechunk: nothing recomputed,
-    the same rows as the directory store."""
+    """`soft import-zarr` of the scored store into a local .icechunk and onto moto's S3 server,
+    then eval-seg --store on each: nothing recomputed, the same rows as the directory store."""
+    from fixtures_data import moto_s3
+
     _, tmp, _, mp = seg_run
     mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
-    assert main(["import-zarr", str(tmp / "s.zarr"), str(tmp / "s.icechunk")]) == 0
-    rows = {}
-    for name in ("s.zarr", "s.icechunk"):
-        argv = ["eval-seg", "--dataset", "seg_shapes", "--store", str(tmp / name), "--frames", "2"]
-        argv += ["--out", str(tmp / f"cli_{name}"), "--no-progress", "--no-calibration"]
-        argv += [a for s in SETS for a in ("--set", s)]
-        capsys.readouterr()
-        assert main(argv) == 0
-        out = capsys.readouterr().out
-        assert " new " not in out and "fresh" in out  # every stage current: nothing ran
-        rows[name] = list(csv.DictReader((tmp / f"cli_{name}" / "seg.csv").open()))
-    assert rows["s.icechunk"] == rows["s.zarr"] and rows["s.zarr"]
-    assert (reference_frames(tmp / "s.icechunk") == reference_frames(tmp / "s.zarr")).all()
+    with moto_s3(mp, tmp) as bucket:
+        stores = {"s.zarr": str(tmp / "s.zarr"), "s.icechunk": str(tmp / "s.icechunk")}
+        stores["s3"] = f"s3://{bucket}/stores/s"
+        for name in ("s.icechunk", "s3"):
+            assert main(["import-zarr", stores["s.zarr"], stores[name]]) == 0
+        rows = {}
+        for name, store in stores.items():
+            argv = ["eval-seg", "--dataset", "seg_shapes", "--store", store, "--frames", "2"]
+            argv += ["--out", str(tmp / f"cli_{name}"), "--no-progress", "--no-calibration"]
+            argv += [a for s in SETS for a in ("--set", s)]
+            capsys.readouterr()
+            assert main(argv) == 0
+            out = capsys.readouterr().out
+            assert " new " not in out and "fresh" in out  # every stage current: nothing ran
+            rows[name] = list(csv.DictReader((tmp / f"cli_{name}" / "seg.csv").open()))
+        assert rows["s.icechunk"] == rows["s.zarr"] == rows["s3"] and rows["s.zarr"]
+        assert (reference_frames(tmp / "s.icechunk") == reference_frames(tmp / "s.zarr")).all()
+        assert (reference_frames(stores["s3"]) == reference_frames(tmp / "s.zarr")).all()
 
 
 def test_store_without_ground_truth_is_refused(tmp_path, registry):

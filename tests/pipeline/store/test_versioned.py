@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from fixtures_data import toy_build as _build
 
 from pipeline.store import (
     MANIFEST_ATTR,
@@ -59,24 +60,6 @@ def test_chunk_ranges_round_trip():
     assert text == "0-3,5,7-8,100"
     assert decode_chunks(text) == chunks
     assert decode_chunks("") == set()
-
-
-def _build(writer: VersionedWriter, stage: str, fp: str, value: int, chunks=(0, 1, 2), every=2, seconds=None):
-    """A toy stage: group `stage` with an array written one chunk per fork, merged in batches."""
-    build = writer.begin_build(stage, fp, [stage])
-
-    def create(session):
-        g = open_root(session, "a")
-        g.create_array(f"{stage}/x", shape=(6,), chunks=(2,), dtype="i4", fill_value=-1)
-
-    writer.write_build(build, create, "create")
-    committer = writer.committer(build, every=every, seconds=seconds)
-    forks = {c: committer.fork() for c in chunks if c not in build.done}
-    for c, fork in forks.items():
-        open_root(fork, "r+")[f"{stage}/x"][2 * c : 2 * c + 2] = value + c
-        committer.add(c, fork)
-    committer.flush()
-    return build
 
 
 def test_batches_hold_their_chunks_and_the_publish_is_one_commit_on_main(tmp_path):
@@ -159,26 +142,21 @@ def test_a_pinned_reader_keeps_its_snapshot_and_a_tag_names_one(tmp_path):
         VersionedStore(loc, tag="nosuch").exists()
 
 
-def test_a_build_forked_from_an_older_main_starts_over(tmp_path):
+def test_a_build_goes_on_over_a_run_record_and_starts_over_once_its_input_is_republished(tmp_path):
     loc = tmp_path / "s.icechunk"
     writer = open_writer(loc)
     writer.publish_build(_build(writer, "toy", "a" * 64, 10), {"fingerprint": "a" * 64}, ["toy"], {})
-    partial = _build(writer, "other", "c" * 64, 0, chunks=(0,))
+    partial = _build(writer, "other", "c" * 64, 0, chunks=(0,), inputs=["toy"])
     assert VersionedStore(loc).unfinished_builds()[("other", "c" * 16)][0] == {0}
-    writer.set_root_attrs(note="main moved")
+    writer.set_root_attrs(note="main moved")  # the root attributes only: the build can go on
+    assert VersionedStore(loc).unfinished_builds()[("other", "c" * 16)][0] == {0}
+    resumed = writer.begin_build("other", "c" * 64, ["other"], inputs=["toy"])
+    assert resumed.done == {0} and resumed.base == partial.base
+    # the group it reads is published again (new values): what it built from is gone
+    writer.publish_build(_build(writer, "toy", "b" * 64, 50), {"fingerprint": "b" * 64}, ["toy"], {})
     assert VersionedStore(loc).unfinished_builds() == {}
-    again = writer.begin_build("other", "c" * 64, ["other"])
+    again = writer.begin_build("other", "c" * 64, ["other"], inputs=["toy"])
     assert again.done == set() and again.base != partial.base
-
-
-def test_publish_refuses_when_main_moved_under_the_build(tmp_path):
-    loc = tmp_path / "s.icechunk"
-    writer = open_writer(loc)
-    build = _build(writer, "toy", "a" * 64, 10)
-    VersionedWriter(loc).set_root_attrs(other="writer")  # a second writer commits to main meanwhile
-    with pytest.raises(StoreError, match="main moved while toy was built"):
-        writer.publish_build(build, {"fingerprint": "a" * 64}, ["toy"], {})
-    assert VersionedStore(loc).attrs() == {"other": "writer"}
 
 
 def test_export_writes_a_plain_zarr_store_and_keeps_an_earlier_one_on_refusal(tmp_path):
