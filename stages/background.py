@@ -79,6 +79,11 @@ class Params:
         "otsu", help="otsu: threshold from the reference frames' held-out scores; fixed: `threshold`"
     )
     threshold: float = param(0.0, help="fixed rule: keep patches with score <= threshold (score in [-2, 2])")
+    grow: float = param(
+        0.0,
+        help="hysteresis: a patch scoring up to this fraction of the way from the threshold to the "
+        "scene's background median is kept too when it touches (8-connected) a kept patch; 0 = off",
+    )
     max_scenes: int = param(4, help="most scenes the reference frames are grouped into; 1 = one scene")
     scene_silhouette: float = param(
         0.7, help="least mean silhouette for the reference frames to count as several scenes"
@@ -106,6 +111,8 @@ class Params:
             raise ConfigError(f"background.max_scenes must be >= 1, got {self.max_scenes}")
         if not -1 <= self.scene_silhouette <= 1:
             raise ConfigError(f"background.scene_silhouette must be in [-1, 1], got {self.scene_silhouette}")
+        if not 0 <= self.grow <= 1:
+            raise ConfigError(f"background.grow must be in [0, 1] (0 = off), got {self.grow}")
 
 
 # --- reference frames -------------------------------------------------------------------------
@@ -302,11 +309,12 @@ def fit_scene(
         if chosen.shape[0] > p.max_keys:
             chosen = chosen[np.sort(rng.choice(chosen.shape[0], size=p.max_keys, replace=False))]
         state[name] = chosen.astype(np.float16)
-    if p.threshold_rule == "otsu" and keys.shape[0] > 1:
-        scores = held_out_scores(allk, frame_of, fg, p.top_k)
-        state["threshold"] = np.array([otsu_threshold(scores)], dtype=np.float32)
-    else:
-        state["threshold"] = np.array([p.threshold], dtype=np.float32)
+    scores = held_out_scores(allk, frame_of, fg, p.top_k) if keys.shape[0] > 1 else np.zeros(0)
+    threshold = otsu_threshold(scores) if p.threshold_rule == "otsu" and scores.size else p.threshold
+    above = scores[scores > threshold]
+    state["threshold"] = np.array([threshold], dtype=np.float32)
+    # where `grow` reaches: the median held-out score of what the threshold calls background
+    state["background_median"] = np.array([np.median(above) if above.size else threshold], dtype=np.float32)
     return state
 
 
@@ -325,7 +333,8 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
         fit_scene(p, keys[scene == s], cls_attn[scene == s], artifact[scene == s]) for s in np.unique(scene)
     ]
     out = {
-        name: np.concatenate([part[name] for part in parts]) for name in ("fg_keys", "bg_keys", "threshold")
+        name: np.concatenate([part[name] for part in parts])
+        for name in ("fg_keys", "bg_keys", "threshold", "background_median")
     }
     for name in ("fg_keys", "bg_keys"):
         out[f"{name[:2]}_scene"] = np.concatenate(
@@ -366,6 +375,22 @@ def scene_of(keys: np.ndarray, artifact: np.ndarray | None, state: Arrays) -> np
     return scenes[np.argmax(frame_descriptors(keys, artifact) @ refs.T, axis=1)].astype(np.int64)
 
 
+def grow_kept(strong: np.ndarray, weak: np.ndarray, grid: tuple[int, int]) -> np.ndarray:
+    """(F, N) hysteresis, as Canny links edges: the `weak` patches 8-connected (through weak
+    patches) to a `strong` one join it. An object's edge patches score between an object's and the
+    table's; a stray weak patch of furniture touches nothing kept and stays out."""
+    import scipy.ndimage as ndi
+
+    eight = ndi.generate_binary_structure(2, 2)
+    out = np.asarray(strong, dtype=bool).copy()
+    for i in range(out.shape[0]):
+        w = (weak[i] | out[i]).reshape(grid)
+        pieces, _ = ndi.label(w, structure=eight)
+        linked = np.unique(pieces.reshape(-1)[out[i]])
+        out[i] = np.isin(pieces.reshape(-1), linked[linked > 0])
+    return out
+
+
 def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     keys = np.asarray(inputs["attend/keys"])
     artifact = inputs.get("attend/artifact")
@@ -389,6 +414,10 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
                 keys[rows], fg_keys[fg_scene == s], bg_keys[bg_scene == s], p.top_k, p.device
             )
         keep[rows] = score[rows] <= thresholds[s]
+        if p.grow > 0:
+            reach = thresholds[s] + p.grow * (float(state["background_median"][s]) - thresholds[s])
+            grid = tuple(int(v) for v in np.asarray(inputs["attend/grid_shape"])[rows[0]])
+            keep[rows] = grow_kept(keep[rows], score[rows] <= reach, grid)
     if artifact is not None:
         keep &= ~np.asarray(artifact, dtype=bool)
     return {"background/score": score, "background/keep": keep, "background/scene": scene.astype(np.int16)}
@@ -430,7 +459,7 @@ def enabled(config: Any) -> bool:
 STAGE = Stage(
     name="background",
     params=Params,
-    reads=("attend/keys",),
+    reads=("attend/keys", "attend/grid_shape"),
     optional_reads=("attend/artifact",),
     writes=("background/score", "background/keep", "background/scene"),
     helpers=("pipeline.models.backbones", "pipeline.models.embedded", "pipeline.models.devices"),

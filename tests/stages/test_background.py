@@ -15,6 +15,7 @@ from stages.background import (
     backgroundness,
     compute,
     fit,
+    grow_kept,
     saliency_foreground,
     select_fit_frames,
     summary,
@@ -211,6 +212,7 @@ def test_stage_declaration():
     assert STAGE.name == "background"
     assert STAGE.fit is fit and STAGE.select_fit_frames is select_fit_frames
     assert set(STAGE.fit_reads) == {"attend/keys", "attend/cls_attn", "attend/artifact"}
+    assert "attend/grid_shape" in STAGE.reads  # grow's 8-neighbourhoods
     for name in STAGE.writes:
         assert spec(name).stage == "background"
 
@@ -292,3 +294,59 @@ def test_one_scene_stays_one_scene():
     ref, _ = _frames(30, seed=0)
     state = fit(Params(), ref)
     assert state["threshold"].shape == (1,) and (state["reference_scene"] == 0).all()
+
+
+def test_grow_joins_weak_patches_that_touch_a_kept_one_and_leaves_stray_ones_out():
+    strong = np.zeros((1, 5, 5), bool)
+    weak = np.zeros((1, 5, 5), bool)
+    strong[0, 1, 1] = True
+    weak[0, 1, 2] = weak[0, 2, 3] = True  # a chain: (1,2) touches the kept patch, (2,3) touches (1,2)
+    weak[0, 4, 0] = True  # touches nothing kept
+    out = grow_kept(strong.reshape(1, -1), weak.reshape(1, -1), (5, 5)).reshape(5, 5)
+    assert out[1, 1] and out[1, 2] and out[2, 3]
+    assert not out[4, 0] and out.sum() == 3
+    # nothing kept, nothing grown
+    assert not grow_kept(np.zeros((1, 25), bool), weak.reshape(1, -1), (5, 5)).any()
+
+
+def test_grow_keeps_an_objects_edge_that_scores_between_object_and_table():
+    """Edge patches half object, half table: below the background median but above the threshold.
+    grow=0 drops them; grow keeps those next to the object, never a table patch that looks the same
+    but lies apart, and leaves the rest of the frame as it was."""
+    ref, _ = _frames(30, seed=0)
+    state = fit(Params(), ref)
+    assert state["background_median"].shape == (1,) and state["background_median"][0] > state["threshold"][0]
+    frames, objects = _frames(2, seed=1, n_artifacts=0)
+    keys = frames["attend/keys"].astype(np.float32)
+    obj = objects[0].reshape(GH, GW)
+    rows, cols = np.nonzero(obj)
+    edge = (rows.min() - 1, cols.min())  # above the object: a table (or wall) patch it touches
+    import scipy.ndimage as ndi
+
+    near = ndi.binary_dilation(obj, structure=np.ones((3, 3)), iterations=2)
+    far = tuple(int(v) for v in np.argwhere(~near & (BG_LAYOUT == 1))[-1])  # table, 2+ patches apart
+    mix = _unit(0.5 * _unit(keys[0, obj.reshape(-1)].mean(0)) + 0.5 * PROTOS[1])
+    for r, c in (edge, far):
+        keys[0, r * GW + c] = 3.0 * mix
+    inputs = {"attend/keys": keys.astype(np.float16), "attend/grid_shape": np.array([[GH, GW]] * 2, np.int16)}
+    plain = compute(Params(), inputs, state)
+    score = plain["background/score"][0].reshape(GH, GW)
+    t, m = float(state["threshold"][0]), float(state["background_median"][0])
+    assert t < score[edge] < m and t < score[far] < m  # the mixed patches sit between the two
+    # reach just past the mixed patches: the table's own patches stay above it
+    grow = (max(score[edge], score[far]) + 1e-3 - t) / (m - t)
+    table = ~obj & ~np.isin(np.arange(N).reshape(GH, GW), [edge[0] * GW + edge[1], far[0] * GW + far[1]])
+    assert (score[table] > t + grow * (m - t)).all()
+    grown = compute(Params(grow=grow), inputs, state)["background/keep"][0].reshape(GH, GW)
+    kept = plain["background/keep"][0].reshape(GH, GW)
+    assert not kept[edge] and grown[edge] and not grown[far]
+    changed = grown != kept
+    assert changed[edge] and changed.sum() <= 1 + (obj.sum() // 2)  # the edge, and weak object patches
+    np.testing.assert_array_equal(
+        compute(Params(grow=grow), inputs, state)["background/keep"][1], plain["background/keep"][1]
+    )
+
+
+def test_grow_outside_zero_to_one_is_refused():
+    with pytest.raises(ConfigError, match="background.grow"):
+        Params(grow=1.5)
