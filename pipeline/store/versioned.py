@@ -382,10 +382,13 @@ class VersionedWriter(VersionedStore):
             return  # a fresh re-run changes nothing worth a commit
 
         def update(root: zarr.Group, others: list[Change]) -> None:
+            if "stages" not in new:
+                root.attrs.update(new)
+                return
             theirs = {c.meta.get("stage") for c in others if c.meta.get("kind") == "publish"}
-            current = dict(root.attrs.get("stages") or {})
-            stages = {**(new.get("stages") or {}), **{k: current[k] for k in theirs if k in current}}
-            root.attrs.update({**new, "stages": stages} if "stages" in new else new)
+            mine = set(new["stages"]) - theirs
+            stages = merged_stages(new["stages"], root.attrs.get("stages"), mine)
+            root.attrs.update({**new, "stages": stages})
 
         self._commit_on_main("record the run", {"kind": "run", "time": _now()}, update)
 
