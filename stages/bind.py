@@ -34,15 +34,20 @@ jumping to zero (a DINOv2 slot's norm is in the tens). ``bind/geometry``
 (feature set ``soft_where``) is the same without the features: presence and
 geometry only, k*·8 numbers, to measure what the slot features add.
 
-k*: the `k_star` parameter, or (0, the default) the most common non-zero object
-count over the reference demo's frames, ties broken towards more objects. The
-running means start from the first reference frame holding at least k* objects
-(its k* largest by area when it has more).
+k*: the `k_star` parameter, or (0, the default) the median non-zero object count over the
+reference demo's frames (the upper median of an even count). The paper gives no rule; the
+mode (`k_star_rule="mode"`, ties towards more objects) was the default until it flipped on
+one frame: on sim_pickupcup's reference demo 14 frames hold 4 segments and 13 hold 5, so the
+mode bound 4 slots where the median binds 5, every slot was then always filled (its presence
+flag carried nothing) and soft_where's BC success fell to 5/24 fresh scenes; with the median it
+is 17/24 on the same scenes (docs/eval.md). The running means start from the first reference
+frame holding at least k* objects (its k* largest by area when it has more).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -61,7 +66,10 @@ class BindParams:
     enabled: bool = param(True, help="bind slots to a reference demonstration")
     episode: int = param(-1, help="reference episode id; -1 picks one at random with `seed`")
     seed: int = param(0, help="seed of the random reference-episode pick")
-    k_star: int = param(0, help="bound slots k*; 0 = most common object count in the reference demo")
+    k_star: int = param(0, help="bound slots k*; 0 = from the reference demo's object counts (k_star_rule)")
+    k_star_rule: Literal["median", "mode"] = param(
+        "median", help="with k_star=0: the median or the most common object count of the reference demo"
+    )
     max_distance: float = param(
         0.0, help="compute: a match whose feature distance exceeds this counts as missing; 0 = no limit"
     )
@@ -157,12 +165,14 @@ def _k_star(params: BindParams, counts: np.ndarray, episode: str) -> int:
                 f"{counts.max(initial=0)} objects in a frame; lower k_star or pick another episode"
             )
         return params.k_star
-    nonzero = counts[counts > 0]
+    nonzero = np.sort(counts[counts > 0])
     if nonzero.size == 0:
         raise ValueError(
             f"bind: reference episode {episode} has no objects in any of its {counts.size} frames; "
             "pick another episode (bind.episode) or check the cluster stage"
         )
+    if params.k_star_rule == "median":
+        return int(nonzero[nonzero.size // 2])  # the upper median: an even split goes to more objects
     values, freq = np.unique(nonzero, return_counts=True)
     return int(values[freq == freq.max()].max())
 

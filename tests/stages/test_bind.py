@@ -169,6 +169,32 @@ def test_explicit_k_star_and_errors():
         compute(BindParams(), inputs, {})
 
 
+def _with_counts(counts) -> dict[str, np.ndarray]:
+    """Describe-like inputs of one episode whose frames hold `counts` segments (random slots)."""
+    rng = np.random.default_rng(3)
+    counts = rng.permutation(np.asarray(counts))
+    n = counts.size
+    valid = np.arange(8)[None, :] < counts[:, None]
+    return {
+        "describe/slots": rng.normal(size=(n, 8, D)).astype(np.float32),
+        "describe/valid": valid,
+        "describe/colour": rng.uniform(size=(n, 8, 3)).astype(np.float32),
+        "describe/area": valid / 8.0,
+        "cluster/labels": np.zeros((n, GRID, GRID), np.int8),
+        "frames/episode_index": np.zeros(n, np.int64),
+    }
+
+
+def test_k_star_is_the_median_object_count_not_a_fragile_mode():
+    # sim_pickupcup's reference demo: 14 frames of 4 segments, 13 of 5, 8 of 6, 3 of 7; the mode
+    # (4) flips on one frame, the median (5) is what the demo mostly holds
+    inputs = _with_counts(np.repeat([4, 5, 6, 7], [14, 13, 8, 3]))
+    assert fit(BindParams(), inputs)["reference"].shape == (5, D)
+    assert fit(BindParams(k_star_rule="mode"), inputs)["reference"].shape == (4, D)
+    # an even split goes to the larger count; frames without objects do not count
+    assert fit(BindParams(), _with_counts([0, 0, 0, 3, 3, 4, 4]))["reference"].shape == (4, D)
+
+
 def test_select_fit_frames_returns_one_whole_episode():
     ctx = FitContext(
         episode_index=np.array([3, 4, 5]),
