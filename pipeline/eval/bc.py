@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.core.errors import ConfigError
+from pipeline.engine.planner import INGEST
 from pipeline.engine.tables import aligned
 from pipeline.eval.bc_inputs import (
     COMPONENTS,
@@ -399,12 +400,16 @@ def episode_rows(fs: Any, episodes: Sequence[int]) -> np.ndarray:
     return np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
 
 
-def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]) -> Featurizer:
-    """The rollout input of a feature set for a batch of observations."""
+def featurizer(
+    store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]
+) -> tuple[Featurizer, tuple[str, ...]]:
+    """The rollout input of a feature set for a batch of observations, and the store stages it is
+    computed from: ingest (the demos' states and actions) for the calibration rows, and the online
+    walk's stages otherwise."""
     if feature_set == "blind":
-        return lambda images, states, objects: states
+        return (lambda images, states, objects: states), (INGEST,)
     if feature_set == "oracle":
-        return lambda images, states, objects: np.concatenate([states, objects], 1)
+        return (lambda images, states, objects: np.concatenate([states, objects], 1)), (INGEST,)
     from pipeline.consumers.online import OnlineFeatures
 
     online = OnlineFeatures(store, feature_set, overrides=overrides)  # leaves out what changes nothing
@@ -413,7 +418,14 @@ def featurizer(store: Path, feature_set: str, with_state: bool, overrides: Seque
         v = online.vectors(images, state=states).reshape(len(images), -1).astype(np.float32)
         return np.concatenate([v, states], 1) if with_state else v
 
-    return features
+    return features, tuple(sorted({INGEST, *online.stage_names}))
+
+
+def row_stages(recorded: dict[str, Any], names: Sequence[str]) -> dict[str, str | None]:
+    """The fingerprints of the stages a row is computed from, out of the store's run record
+    (root attribute ``stages``). Only the fingerprint: the record's status says what the last run
+    did (fresh, recomputed), and a stage the feature set does not read changes nothing in its row."""
+    return {n: (recorded.get(n) or {}).get("fingerprint") for n in sorted(names)}
 
 
 # --- evaluation ---------------------------------------------------------------------------------
@@ -470,21 +482,21 @@ def evaluate_feature_set(
 # --- finished rows on disk: a killed or time-limited suite carries on where it stopped ------------
 
 ROWS_DIR = "rows"
-ROW_VERSION = 1  # bump when a row's meaning changes (what is measured, how scenes are drawn)
+ROW_VERSION = 2  # bump when a row's meaning changes (what is measured, how scenes are drawn)
 
 
 def row_key(
     dataset: str,
-    stages: dict[str, str],
+    stages: dict[str, str | None],
     protocol: Protocol,
     demos: int,
     horizon: int,
     feature_set: str,
     seed: int,
 ) -> str:
-    """Everything that defines one (feature set, seed) row: the dataset, every stage's fingerprint
-    in the store, the protocol (not `seeds`, which only says how many rows, nor `envs`, which only
-    batches the same episodes), the demos and the horizon."""
+    """Everything that defines one (feature set, seed) row: the dataset, the fingerprints of the
+    stages its input is computed from (`row_stages`), the protocol (not `seeds`, which only says
+    how many rows, nor `envs`, which only batches the same episodes), the demos and the horizon."""
     import hashlib
     import json
 
@@ -582,9 +594,11 @@ def eval_bc(
     # stage overrides reach the online features too: execution-only ones (attend.backbone.device=cuda)
     # change how they run, result-defining ones must equal the store's (OnlineFeatures checks)
     online_overrides = [o for o in overrides if o.split(".", 1)[0].strip() in config.stage_params]
-    featurizers = {
-        n: featurizer(store, SOURCES.get(n, n), protocol.with_state, online_overrides) for n in sets
-    }
+    featurizers, input_stages = {}, {}
+    for n in sets:
+        featurizers[n], input_stages[n] = featurizer(
+            store, SOURCES.get(n, n), protocol.with_state, online_overrides
+        )
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
     n_ckpt = len(protocol.train.checkpoint_steps())
@@ -600,7 +614,8 @@ def eval_bc(
     all_frames = store_data(fs, config, sets)
     bound_slots = np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
     bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
-    stage_fingerprints = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
+    recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
+    fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
     episodes_csv = out_dir / "bc_episodes.csv"
     fresh_log = not episodes_csv.exists()
     # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
@@ -650,7 +665,7 @@ def eval_bc(
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
                 data = all_frames.select(episode_rows(fs, chosen))
                 for name in sets:
-                    key = row_key(dataset, stage_fingerprints, protocol, demos, horizon, name, seed)
+                    key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
                     done = load_row(out_dir, key)
                     if done is not None:  # finished by an earlier run with the same definition
                         report.results.append(done)

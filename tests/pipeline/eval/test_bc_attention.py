@@ -123,7 +123,8 @@ def test_flat_attn_trains_on_the_stored_tokens_the_rollout_computes(attn_run):
     assert all(isinstance(c.policy, AttentionPoolPolicy) for c in ckpts)
     assert ckpts[-1].loss < ckpts[0].loss
 
-    online = featurizer(tmp / "s.zarr", "attend/feats", with_state=True, overrides=SETS[:1])
+    online, stages = featurizer(tmp / "s.zarr", "attend/feats", with_state=True, overrides=SETS[:1])
+    assert stages == ("attend", "ingest")  # flat_attn's rows are keyed by these fingerprints only
     images, states = np.asarray(fs.array("frames/image")[:4]), data.state[:4]
     x = online(images, states, np.zeros((4, 0), np.float32))
     stored = data.inputs("flat_attn", with_state=True)[:4]

@@ -256,6 +256,42 @@ def test_command_line_shift_protocol():
         bc_protocol(parser().parse_args(["eval-bc", "--shift", "fog"])).check()
 
 
+TINY_SUITE = Protocol(
+    demos=1, seeds=1, screen=1, fresh=2, horizon=2, envs=2, train=TrainSettings(steps=10, checkpoints=1)
+)
+
+
+def _record_rows(monkeypatch, calls: list[str], stop_at: list[str]) -> None:
+    """Record in `calls` each row eval-bc computes; a row named in `stop_at` raises KeyboardInterrupt
+    (a Ctrl-C while it runs)."""
+    import pipeline.eval.bc as bc
+
+    real = bc.evaluate_feature_set
+
+    def recorded(name, *a, **kw):
+        calls.append(name)
+        if name in stop_at:
+            raise KeyboardInterrupt
+        return real(name, *a, **kw)
+
+    monkeypatch.setattr(bc, "evaluate_feature_set", recorded)
+
+
+def _suite(tmp, out, protocol: Protocol = TINY_SUITE, overrides: tuple[str, ...] = ()):
+    """soft_geom and flat_cls on the module's store, no calibration rows."""
+    return eval_bc(
+        "bc_hammer",
+        store=tmp / "s.zarr",
+        protocol=protocol,
+        feature_sets=["soft_geom", "flat_cls"],
+        calibration=False,
+        overrides=[*SETS, *overrides],
+        out_dir=out,
+        progress=False,
+        echo=lambda s: None,
+    )
+
+
 def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registry, monkeypatch):
     """The run stops (Ctrl-C) during its second row; the re-run reuses the first row from disk,
     computes only the others, and a changed protocol computes everything again."""
@@ -263,49 +299,53 @@ def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registr
 
     tmp = hammer_registry
     out = tmp / "out_resume"
-    protocol = Protocol(
-        demos=1, seeds=1, screen=1, fresh=2, horizon=2, envs=2, train=TrainSettings(steps=10, checkpoints=1)
-    )
-    real = bc.evaluate_feature_set
     calls: list[str] = []
-
-    def interrupted(name, *a, **kw):
-        calls.append(name)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real(name, *a, **kw)
-
-    def counted(name, *a, **kw):
-        calls.append(name)
-        return real(name, *a, **kw)
-
-    def run(p: Protocol):
-        return eval_bc(
-            "bc_hammer",
-            store=tmp / "s.zarr",
-            protocol=p,
-            feature_sets=["soft_geom", "flat_cls"],
-            calibration=False,
-            overrides=SETS,
-            out_dir=out,
-            progress=False,
-            echo=lambda s: None,
-        )
-
-    monkeypatch.setattr(bc, "evaluate_feature_set", interrupted)
+    stop_at = ["flat_cls"]
+    _record_rows(monkeypatch, calls, stop_at)
     with pytest.raises(KeyboardInterrupt):
-        run(protocol)
+        _suite(tmp, out)
     assert calls == ["soft_geom", "flat_cls"] and len(list((out / "rows").glob("*.json"))) == 1
     first = bc.load_row(out, next(iter(sorted((out / "rows").glob("*.json")))).stem)
 
     calls.clear()
-    monkeypatch.setattr(bc, "evaluate_feature_set", counted)
-    report = run(protocol)
+    stop_at.clear()
+    report = _suite(tmp, out)
     assert calls == ["flat_cls"] and report.rows_reused == 1
     assert report.of("soft_geom")[0] == first
     episodes = list(csv.DictReader((out / "bc_episodes.csv").open()))
     assert {e["feature_set"] for e in episodes} == {"soft_geom", "flat_cls"}  # the reused row's kept
 
     calls.clear()
-    run(dataclasses.replace(protocol, fresh=3))
+    _suite(tmp, out, dataclasses.replace(TINY_SUITE, fresh=3))
     assert calls == ["soft_geom", "flat_cls"]
+
+
+def test_rows_resume_after_a_run_that_rebuilt_a_stage_and_outlive_stages_they_do_not_read(
+    hammer_registry, monkeypatch
+):
+    """A suite whose first run rebuilt a stage (its run record says "recomputed", the next one's
+    "fresh") still resumes; a row is keyed by the stages its input is computed from, so a bind
+    change recomputes soft_geom's row and keeps flat_cls's."""
+    tmp = hammer_registry
+    out = tmp / "out_rebuilt"
+    calls: list[str] = []
+    stop_at = ["flat_cls"]
+
+    def run(weight: float):
+        return _suite(tmp, out, overrides=(f"bind.colour_weight={weight}",))
+
+    _record_rows(monkeypatch, calls, stop_at)
+    with pytest.raises(KeyboardInterrupt):
+        run(0.3)
+    # this run (re)built bind: "new" or "recomputed" in its record, "fresh" in the next run's
+    assert zarr.open_group(tmp / "s.zarr", mode="r").attrs["stages"]["bind"]["status"] != "fresh"
+
+    calls.clear()
+    stop_at.clear()
+    report = run(0.3)
+    assert calls == ["flat_cls"] and report.rows_reused == 1
+
+    calls.clear()
+    report = run(0.35)
+    assert calls == ["soft_geom"] and report.rows_reused == 1
+    assert len(list((out / "rows").glob("*.json"))) == 3  # soft_geom at both weights, flat_cls once
