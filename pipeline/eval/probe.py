@@ -42,6 +42,7 @@ from pipeline.eval.common import dataset_gt_names, up_to_date_store
 DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
 STATE_ONLY = "state"
 MIN_PIXELS = 20  # an object smaller than this in a frame has no centroid worth probing
+FILLED_ALWAYS = 0.98  # a bound slot filled in more frames than this carries no presence signal
 ALPHAS = np.logspace(-2, 4, 7)
 EVAL_DIR = Path("data/eval")
 
@@ -66,6 +67,7 @@ class ProbeReport:
     gt_names: dict[int, str]
     seconds: float
     binding: dict[int, tuple[int, float, float]] = field(default_factory=dict)  # id -> (slot, share, missing)
+    presence: tuple[float, ...] = ()  # per bound slot: share of frames it is filled (bind/present)
 
     def table(self) -> str:
         ids = sorted({i for r in self.rows for i in r.object_error_px})
@@ -98,6 +100,12 @@ class ProbeReport:
                     (name, str(slot) if slot >= 0 else "-", f"{100 * share:.0f}%", f"{100 * missing:.0f}%")
                 )
             lines += aligned(brows)
+        if self.presence:
+            lo, hi = min(self.presence), max(self.presence)
+            line = f"bound slots: k* = {len(self.presence)}, each filled in {100 * lo:.0f}-{100 * hi:.0f}% of frames"
+            if lo > FILLED_ALWAYS:
+                line += "; every slot is filled in nearly every frame, so the presence flags say nothing (docs/slots.md)"
+            lines.append(line)
         lines.append(f"wall time {self.seconds:.1f} s")
         return "\n".join(lines)
 
@@ -252,6 +260,17 @@ def probe_store(
     return n_eps, k, rows
 
 
+def slot_presence(store_path: Path | str) -> tuple[float, ...]:
+    """Per bound slot, the share of frames it is filled (``bind/present``); () without bind. With
+    fewer slots than the frames' segments every slot is always filled (docs/slots.md, k*)."""
+    from pipeline.consumers.loader import FeatureStore
+
+    fs = FeatureStore(store_path)
+    if "bind/present" not in fs.present_arrays():
+        return ()
+    return tuple(float(v) for v in np.asarray(fs.array("bind/present"), bool).mean(axis=0))
+
+
 def store_binding(store_path: Path | str, gt_names: dict[int, str]) -> dict[int, tuple[int, float, float]]:
     """`binding_consistency` of a store's bind stage against its ground truth ({} without either)."""
     from pipeline.consumers.loader import FeatureStore
@@ -293,7 +312,9 @@ def eval_probe(
     store = up_to_date_store(config, store, progress=progress, echo=echo)
     n_eps, k, rows = probe_store(store, feature_sets, folds)
     gt_names = dataset_gt_names(config)
-    report = ProbeReport(dataset, store, n_eps, k, rows, gt_names, 0.0, store_binding(store, gt_names))
+    report = ProbeReport(
+        dataset, store, n_eps, k, rows, gt_names, 0.0, store_binding(store, gt_names), slot_presence(store)
+    )
     report.seconds = time.perf_counter() - t0
     out = out_dir or EVAL_DIR / dataset
     out.mkdir(parents=True, exist_ok=True)

@@ -69,3 +69,16 @@ def test_binding_consistency_by_hand():
     out = binding_consistency(labels, assignment, 8, masks, [1, 2])
     assert out[1] == (0, 0.6, 0.2)  # object 1: bound slot 0 in 3 of 5 frames, slot 1 once, in no slot once
     assert out[2] == (1, 0.5, 0.25)  # object 2: slot 1 twice, slot 0 once, no slot once
+
+
+def test_the_report_says_when_every_bound_slot_is_always_filled(tmp_path):
+    from pipeline.eval.probe import ProbeReport
+
+    def report(presence):
+        return ProbeReport("d", tmp_path, 2, 2, [], {}, 1.0, presence=presence).table()
+
+    always = report((0.993, 0.999, 0.985, 0.987))  # sim_pickupcup with k* by the mode
+    assert "k* = 4, each filled in 98-100% of frames" in always and "say nothing" in always
+    informative = report((0.972, 0.985, 0.919, 0.828, 0.966))  # with the median
+    assert "k* = 5, each filled in 83-98% of frames" in informative and "say nothing" not in informative
+    assert "bound slots" not in report(())
