@@ -3,7 +3,8 @@
 Shapes as the attend stage writes them: DINOv2-S/14 (16x16 = 256 patches) and ViT-S/8
 (28x28 = 784 patches), 384-wide keys, 6 heads. Inputs are synthetic but structured like
 real ones (a few objects on a background, rollout-like affinities), so the clustering
-does real work: the eigengap picks k and k-means runs. Run:
+does real work: the eigengap picks k and k-means runs. Stages run as the runner runs them, with
+the BLAS and OpenMP pools on one thread (the stage contract). Run:
 
     .venv/bin/python benchmarks/bench_discovery.py [--frames 8] [--repeat 3]
 """
@@ -15,6 +16,7 @@ import statistics
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from stages import background, cluster, refine
 
@@ -64,14 +66,16 @@ def _image(ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(colours[up] + rng.normal(0, 6, (SIZE, SIZE, 3)), 0, 255).astype(np.uint8)
 
 
-def _time(fn, repeat: int) -> float:
+def _time(fn, repeat: int) -> tuple[float, float]:
+    """Median wall and CPU seconds of `fn` (CPU counts every thread: an OpenMP pool that waits
+    busy shows up there, and wall times swing with the machine's load)."""
     fn()  # warm-up (imports, caches)
     runs = []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        runs.append(time.perf_counter() - t)
-    return statistics.median(runs)
+        runs.append((time.perf_counter() - t, time.process_time() - c))
+    return statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
 
 
 def main() -> None:
@@ -80,7 +84,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     f = args.frames
-    print(f"{'backbone':<12} {'N':>4}  {'stage':<28} {'ms/frame':>9}")
+    print(f"{'backbone':<12} {'N':>4}  {'stage':<30} {'ms/frame':>9} {'CPU ms/frame':>13}")
     for name, patch in BACKBONES.items():
         grid = SIZE // patch
         n = grid * grid
@@ -105,16 +109,17 @@ def main() -> None:
         t_rf = _time(lambda rin=rin, rp=rp: refine.compute(rp, rin, {}), args.repeat)
         n_obj = float(np.mean(cluster.compute(cp, kept, {})["cluster/n_objects"]))
         rows = [
-            ("background fit (30 refs, once)", t_fit * 1000),
-            ("background", t_bg / f * 1000),
-            (f"cluster ({keep.mean():.0%} kept, k~{n_obj:.1f})", t_cl / f * 1000),
-            ("cluster (all patches, SOFT*)", t_cl_all / f * 1000),
-            (f"refine CRF {SIZE}px, {rp.n_iter} it", t_rf / f * 1000),
+            ("background fit (30 refs, once)", t_fit, 1),
+            ("background", t_bg, f),
+            (f"cluster ({keep.mean():.0%} kept, k~{n_obj:.1f})", t_cl, f),
+            ("cluster (all patches, SOFT*)", t_cl_all, f),
+            (f"refine CRF {SIZE}px, {rp.n_iter} it", t_rf, f),
         ]
-        for stage, ms in rows:
-            unit = "ms total" if "once" in stage else ""
-            print(f"{name:<12} {n:>4}  {stage:<28} {ms:>9.1f} {unit}")
+        for stage, (wall, cpu), per in rows:
+            unit = " (ms in all)" if per == 1 else ""
+            print(f"{name:<12} {n:>4}  {stage:<30} {wall / per * 1000:>9.1f} {cpu / per * 1000:>13.1f}{unit}")
 
 
 if __name__ == "__main__":
-    main()
+    with threadpool_limits(limits=1):  # the stage contract (pipeline.engine.tasks.call_stage)
+        main()

@@ -161,10 +161,17 @@ def run_fit(job: FitJob, *_deps: Any) -> tuple[str, str, int, Any]:
 def call_stage(
     stage: Stage, params: Any, inputs: dict[str, np.ndarray], state: dict[str, np.ndarray], n: int, where: str
 ) -> dict[str, np.ndarray]:
-    """One call of a stage under its contract, the same for a Dask chunk and an online batch: every
-    declared write returned, each to its spec, one row per frame. `where` names the frames in errors."""
+    """One call of a stage under its contract, the same for a Dask chunk and an online batch: BLAS and
+    OpenMP pools on one thread (restored after), every declared write returned, each to its spec,
+    one row per frame. `where` names the frames in errors.
+
+    A Dask task has already pinned its pools (`one_thread_pools`), so the limit changes nothing there.
+    An online batch (eval-bc's rollouts) runs in the caller's process with every core's threads:
+    there scikit-learn's k-means and numpy's small products on 2 busy cores waited on their pools
+    for most of cluster's 90-100 ms a frame, against 6 ms on one thread (docs/eval.md)."""
     try:
-        outputs = stage.compute(params, inputs, state)
+        with threadpool_limits(limits=1):
+            outputs = stage.compute(params, inputs, state)
     except Exception as e:
         raise StageError(f"stage {stage.name} failed on {where}: {e}") from e
     missing = set(stage.writes) - set(outputs)

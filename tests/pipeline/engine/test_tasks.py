@@ -1,5 +1,6 @@
-"""The first-import race between a task that imports pandas and one that runs KMeans, made
-deterministic: an import hook holds pandas half-initialised until the KMeans thread has run."""
+"""Task-level guarantees: the first-import race between a task that imports pandas and one that
+runs KMeans, made deterministic (an import hook holds pandas half-initialised until the KMeans
+thread has run), and the thread pools a stage's compute runs with."""
 
 from __future__ import annotations
 
@@ -77,3 +78,40 @@ def test_warm_up_closes_the_pandas_first_import_race():
 def test_without_warm_up_the_script_reproduces_the_race():
     """The hook makes the race certain, so the warm run above is a test that can fail."""
     assert "partially initialized module 'pandas'" in run_script("cold")
+
+
+def test_call_stage_runs_compute_on_one_blas_and_openmp_thread_and_restores_them():
+    """The stage contract holds for an online batch too (it runs in the caller's process), and the
+    caller's pools are as they were afterwards."""
+    from dataclasses import dataclass
+
+    import numpy as np
+    from sklearn.cluster import KMeans  # noqa: F401  (loads scikit-learn's OpenMP runtime)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from pipeline.core.stage import Stage
+    from pipeline.engine.tasks import call_stage
+
+    @dataclass(frozen=True)
+    class NoParams:
+        pass
+
+    seen = []
+
+    def compute(params, inputs, state):
+        seen.append({(i["user_api"], i["filepath"]): i["num_threads"] for i in threadpool_info()})
+        return {"cluster/n_objects": np.zeros(3, np.int16)}
+
+    stage = Stage("probe", NoParams, (), ("cluster/n_objects",), compute)
+
+    def pools():
+        return {(i["user_api"], i["filepath"]): i["num_threads"] for i in threadpool_info()}
+
+    with threadpool_limits(limits=2):  # what a 2-core caller has, whatever this machine's count
+        before = pools()
+        assert {"blas", "openmp"} <= {api for api, _ in before}
+        out = call_stage(stage, NoParams(), {}, {}, 3, "3 test frames")
+        after = pools()
+    assert out["cluster/n_objects"].shape == (3,)
+    assert set(seen[0].values()) == {1}
+    assert after == before and set(before.values()) == {2}
