@@ -8,7 +8,8 @@ On the first N frames (default 64) of the built-in mw_hammer dataset at 224 px:
    every stage new, CRF on; its frames/s and the ratio to (1) (goal >= 0.7);
 3. per stage: the runner's wall span (first chunk start to last chunk end; spans overlap, stages run
    side by side) and, separately, the stage's own compute ms/frame re-run on the store's arrays one
-   chunk at a time (fit timed apart);
+   chunk at a time through the runner's `call_stage` (one-thread BLAS/OpenMP pools, the stage
+   contract; fit timed apart, under the same limit);
 4. a re-run on the complete store (every stage fresh): seconds after start-up (config, source scan,
    plan), and the contact sheet `write_report` writes at the end of `soft features`.
 
@@ -35,13 +36,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from pipeline.engine.config import build_config
 from pipeline.engine.dataset_source import open_source
 from pipeline.engine.planner import is_enabled
 from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import RunReport, run
-from pipeline.engine.tasks import SOURCE_PREFIX, read_fit_state, read_inputs
+from pipeline.engine.tasks import SOURCE_PREFIX, call_stage, read_fit_state, read_inputs
 from pipeline.sources.base import EpisodeInfo, SourceIndex
 from pipeline.viz.masks import write_report
 
@@ -110,7 +112,8 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
             frames = np.unique(np.asarray(s.select_fit_frames(params, fit_context(source.scan()))))
             fit_in = read_inputs(tuple((r, str(store)) for r in s.fit_reads), frames, s.optional_reads)
             t = time.process_time()
-            s.fit(params, fit_in)
+            with threadpool_limits(limits=1):  # as run_fit runs it (the stage contract)
+                s.fit(params, fit_in)
             fit_s = time.process_time() - t
             state = read_fit_state(str(store), s.name)
         total = wall = 0.0
@@ -119,11 +122,13 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
             if s.name == "ingest":
                 t, w = time.process_time(), time.perf_counter()
                 raw = source.read(start, stop)
-                s.compute(params, {SOURCE_PREFIX + k: v for k, v in raw.items()}, state)
+                inputs = {SOURCE_PREFIX + k: v for k, v in raw.items()}
+                call_stage(s, params, inputs, state, stop - start, f"frames {start}..{stop - 1}")
             else:
                 inputs = read_inputs(inputs_spec, slice(start, stop), s.optional_reads)
                 t, w = time.process_time(), time.perf_counter()
-                s.compute(params, inputs, state)
+                # as a Dask chunk runs it: the stage contract's one-thread pools, the output checks
+                call_stage(s, params, inputs, state, stop - start, f"frames {start}..{stop - 1}")
             total += time.process_time() - t
             wall += time.perf_counter() - w
         out[s.name] = (total, fit_s, wall)
@@ -179,8 +184,6 @@ def main() -> None:
     sets = [f"ingest.size={args.size}", "run.retention=all", *args.set]
     config = build_config(args.dataset, list(all_stages()), sets)
     # after the stages are imported: threadpoolctl caps only the BLAS/OpenMP libraries already loaded
-    from threadpoolctl import threadpool_limits
-
     caps = [
         threadpool_limits(c, user_api=api)
         for api, c in (("blas", args.blas_threads), ("openmp", args.openmp_threads))

@@ -10,6 +10,7 @@ import argparse
 import time
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from stages import bind, describe, maskcut, odin
 
@@ -65,4 +66,5 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with threadpool_limits(limits=1):  # the stage contract (pipeline.engine.tasks.call_stage)
+        main()
