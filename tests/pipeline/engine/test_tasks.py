@@ -8,6 +8,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 # Runs in a fresh interpreter. Thread A imports pandas through a hook that, once pandas is in
 # sys.modules but before its body runs, waits until thread B has finished its KMeans (or 20 s).
 # Thread B runs stages.spectral.kmeans_labels while pandas is half-initialised, the window a
@@ -107,11 +109,13 @@ def test_call_stage_runs_compute_on_one_blas_and_openmp_thread_and_restores_them
     def pools():
         return {(i["user_api"], i["filepath"]): i["num_threads"] for i in threadpool_info()}
 
-    with threadpool_limits(limits=2):  # what a 2-core caller has, whatever this machine's count
+    with threadpool_limits(limits=2):  # what a 2-core caller has
         before = pools()
         assert {"blas", "openmp"} <= {api for api, _ in before}
+        if min(before.values()) < 2:
+            pytest.skip("the thread pools here cannot hold 2 threads, so a limit to 1 is not observable")
         out = call_stage(stage, NoParams(), {}, {}, 3, "3 test frames")
         after = pools()
     assert out["cluster/n_objects"].shape == (3,)
     assert set(seen[0].values()) == {1}
-    assert after == before and set(before.values()) == {2}
+    assert after == before
