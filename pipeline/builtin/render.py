@@ -163,6 +163,10 @@ def add_geoms(scene: mujoco.MjvScene, geoms) -> None:
             mat=np.eye(3).ravel(),
             rgba=np.asarray(g.rgba, np.float32),
         )
+        # mjv_initGeom leaves segid as it was in that slot of the scene buffer; MuJoCo's segmentation
+        # render indexes a table of the scene's geoms by it (IndexError on a stale value). -1 draws
+        # the geom as background there, occluding what lies behind it, as the mask should.
+        scene.geoms[scene.ngeom].segid = -1
         scene.ngeom += 1
 
 

@@ -82,6 +82,22 @@ def _bc(args: argparse.Namespace) -> int:
 
 
 def _probe(args: argparse.Namespace) -> int:
+    if args.shift:
+        from pipeline.eval.probe_shift import eval_probe_shifts
+
+        eval_probe_shifts(
+            args.dataset,
+            args.shift,
+            store=_store(args),
+            scenes=args.shift_scenes,
+            every=args.shift_every,
+            scene_offset=args.scene_offset,
+            strength=args.shift_strength,
+            overrides=args.set,
+            out_dir=Path(args.out) if args.out else None,
+            progress=not args.no_progress,
+        )
+        return 0
     from pipeline.eval.probe import eval_probe
 
     eval_probe(
@@ -142,6 +158,25 @@ def add_parser(subparsers) -> None:
     pr.add_argument("--store", help="store path (default data/stores/<dataset>.zarr)")
     pr.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
     pr.add_argument("--folds", type=int, default=5, help="episode-wise folds (default 5)")
+    pr.add_argument(
+        "--shift",
+        metavar="NAMES",
+        help="instead of the linear probes, follow the bound slots under visual shifts (any of "
+        "distractors,texture,lighting,camera) on expert-driven fresh scenes (docs/eval.md)",
+    )
+    pr.add_argument("--shift-scenes", type=int, default=8, help="with --shift: fresh scenes (default 8)")
+    pr.add_argument(
+        "--shift-every", type=int, default=5, help="with --shift: picture every N expert steps (default 5)"
+    )
+    pr.add_argument(
+        "--scene-offset", type=int, default=0, help="with --shift: scene base shift, as eval-bc's (default 0)"
+    )
+    pr.add_argument(
+        "--shift-strength",
+        type=float,
+        default=1.0,
+        help="with --shift: scales every shift's range (default 1)",
+    )
     pr.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     pr.add_argument("--out", help="output folder (default data/eval/<dataset>)")
     pr.add_argument("--no-progress", action="store_true")

@@ -80,6 +80,7 @@ class RolloutEnv:
     def __init__(self, simulator: str, horizon: int, shift_strength: float = 1.0):
         self.simulator, self.horizon, self.shift_strength = simulator, horizon, shift_strength
         self._shifter: Any = None
+        self._expert: Any = None
         if simulator == "mw_hammer":
             from pipeline.builtin.mw_hammer import HammerImageEnv
 
@@ -105,11 +106,34 @@ class RolloutEnv:
             s = int(np.random.SeedSequence((scene.base, scene.index)).generate_state(1)[0])
             self.env.reset(seed=s)
         if scene.shift is not None:
-            from pipeline.builtin.shifts import SHIFTS
-
-            rng = np.random.default_rng((SHIFT_SEED, scene.base, scene.index, SHIFTS.index(scene.shift)))
-            shifter.apply(shifter.draw(scene.shift, rng, self._data(), self.task_xy(), self.shift_strength))
+            shifter.apply(self.shift_draw(scene, scene.shift))
         return self.env._obs(self.env._raw) if self.simulator == "mw_hammer" else self.env._obs()
+
+    def shift_draw(self, scene: Scene, shift: str) -> Any:
+        """The scene's draw of `shift`, as at its reset: seeded by the scene, placed against the
+        task objects where they are now (call right after `reset`)."""
+        from pipeline.builtin.shifts import SHIFTS
+
+        rng = np.random.default_rng((SHIFT_SEED, scene.base, scene.index, SHIFTS.index(shift)))
+        return self.shifter().draw(shift, rng, self._data(), self.task_xy(), self.shift_strength)
+
+    def observe_with_mask(self) -> tuple[np.ndarray, np.ndarray]:
+        """The current picture (under the active shift) and its ground-truth object ids."""
+        if self.simulator == "mw_hammer":
+            rgb, mask = self.env.sim.observe(with_mask=True)
+            assert mask is not None
+            return rgb, mask
+        return self.env.render_with_mask()
+
+    def expert_action(self) -> np.ndarray:
+        """The dataset's scripted expert at the current state (the demonstrations' policy)."""
+        if self.simulator == "mw_hammer":
+            if self._expert is None:
+                from metaworld.policies import SawyerHammerV3Policy
+
+                self._expert = SawyerHammerV3Policy()
+            return np.asarray(self._expert.get_action(self.env._raw), np.float32)
+        return np.asarray(self.env.expert_action(), np.float32)
 
     def shifter(self) -> Any:
         if self._shifter is None:

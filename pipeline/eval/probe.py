@@ -127,12 +127,14 @@ def object_centroids(masks: np.ndarray) -> dict[int, np.ndarray]:
     return out
 
 
-def binding_consistency(
-    labels: np.ndarray, assignment: np.ndarray, n_slots: int, masks: np.ndarray, ids: Sequence[int]
-) -> dict[int, tuple[int, float, float]]:
-    """GT id -> (most common bound slot, its share of frames, share of frames in no slot).
+NOT_VISIBLE = -2  # object_slots: the object covers fewer than MIN_PIXELS pixels in the frame
 
-    Only frames where the object is visible (at least MIN_PIXELS pixels) count for it.
+
+def object_slots(
+    labels: np.ndarray, assignment: np.ndarray, n_slots: int, masks: np.ndarray, ids: Sequence[int]
+) -> np.ndarray:
+    """(F, len(ids)) the bound slot holding each GT object per frame: the slot whose segment overlaps
+    it best (IoU > 0.1), -1 when none does, NOT_VISIBLE when the object is not in the frame.
 
     labels (F, gh, gw) cluster labels, assignment (F, k*) describe slot per bound slot (-1 missing),
     masks (F, H, W) GT ids with H, W multiples of gh, gw. Overlap is computed on the patch grid,
@@ -142,31 +144,43 @@ def binding_consistency(
 
     f, gh, gw = labels.shape
     _, h, w = masks.shape
-    counts: dict[int, dict[int, int]] = {i: {} for i in ids}
+    out = np.full((f, len(ids)), -1, dtype=np.int64)
     for t in range(f):
-        frac = {i: (masks[t] == i).reshape(gh, h // gh, gw, w // gw).mean(axis=(1, 3)) for i in ids}
+        frac = [(masks[t] == i).reshape(gh, h // gh, gw, w // gw).mean(axis=(1, 3)) for i in ids]
         slot_ids = slot_label_ids(labels[t], n_slots)
-        best: dict[int, tuple[int, float]] = {}
+        best = np.zeros(len(ids))
         for b, a in enumerate(assignment[t]):
             if a < 0 or a >= len(slot_ids):
                 continue
             m = labels[t] == slot_ids[a]
-            for i in ids:
-                inter = float(frac[i][m].sum())
-                iou = inter / max(1e-9, m.sum() + frac[i].sum() - inter)
-                if iou > 0.1 and iou > best.get(i, (-1, 0.0))[1]:
-                    best[i] = (b, iou)
-        for i in ids:
+            for j in range(len(ids)):
+                inter = float(frac[j][m].sum())
+                iou = inter / max(1e-9, m.sum() + frac[j].sum() - inter)
+                if iou > 0.1 and iou > best[j]:
+                    out[t, j], best[j] = b, iou
+        for j, i in enumerate(ids):
             if (masks[t] == i).sum() < MIN_PIXELS:
-                continue
-            slot = best[i][0] if i in best else -1
-            counts[i][slot] = counts[i].get(slot, 0) + 1
+                out[t, j] = NOT_VISIBLE
+    return out
+
+
+def binding_consistency(
+    labels: np.ndarray, assignment: np.ndarray, n_slots: int, masks: np.ndarray, ids: Sequence[int]
+) -> dict[int, tuple[int, float, float]]:
+    """GT id -> (most common bound slot, its share of frames, share of frames in no slot), over the
+    frames where the object is visible (`object_slots`' arguments)."""
+    slots = object_slots(labels, assignment, n_slots, masks, ids)
     out = {}
-    for i, c in counts.items():
-        seen = max(1, sum(c.values()))
-        held = {s: n for s, n in c.items() if s >= 0}
-        slot = max(held, key=held.get) if held else -1
-        out[i] = (slot, held.get(slot, 0) / seen, c.get(-1, 0) / seen)
+    for j, i in enumerate(ids):
+        seen = slots[:, j][slots[:, j] != NOT_VISIBLE]
+        held = seen[seen >= 0]
+        if held.size:
+            values, counts = np.unique(held, return_counts=True)
+            slot = int(values[np.argmax(counts)])  # ties: the lowest slot
+            share = float(counts.max() / max(1, seen.size))
+        else:
+            slot, share = -1, 0.0
+        out[i] = (slot, share, float((seen == -1).sum() / max(1, seen.size)))
     return out
 
 

@@ -74,6 +74,24 @@ def test_distractors_and_texture_leave_the_object_pixels_alone(env, scene):
         )
 
 
+@pytest.mark.parametrize("scene", SCENES)
+def test_the_ground_truth_mask_renders_under_each_shift(env, scene):
+    """Distractors are background in the mask and cover no task object at reset, and texture and
+    lighting move no pixel of the ground truth, so those masks equal the unshifted one; the camera
+    moves it. (A distractor once made MuJoCo's segmentation render fail: its scene geom kept a
+    stale segid.)"""
+    env.reset(scene)
+    plain = env.observe_with_mask()[1]
+    assert plain.max() > 0
+    for name in SHIFTS:
+        env.reset(Scene(scene.base, scene.index, name))
+        mask = env.observe_with_mask()[1]
+        if name == "camera":
+            assert (mask != plain).mean() > 0.005
+        else:
+            np.testing.assert_array_equal(mask, plain, err_msg=name)
+
+
 def test_distractors_keep_their_distance_on_the_table(env):
     for k in range(6):
         env.reset(Scene(2002, k, "distractors"))

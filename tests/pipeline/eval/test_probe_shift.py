@@ -1,0 +1,86 @@
+"""eval-probe --shift: the bound slots followed under visual shifts, on paired expert frames."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+from fixtures_data import FAST_STORE, register_builtin
+
+from pipeline.builtin.errors import BuiltinError
+from pipeline.eval.probe import NOT_VISIBLE, object_slots
+from pipeline.eval.probe_shift import NONE, eval_probe_shifts, shift_rows
+
+
+def test_object_slots_by_hand():
+    # 2 frames, 2x2 patch grid, 20x20 pixels; object 1 the top row, object 2 the bottom-left patch
+    masks = np.zeros((2, 20, 20), np.uint8)
+    masks[:, :10, :] = 1
+    masks[0, 10:, :10] = 2  # object 2 is out of frame 1
+    labels = np.zeros((2, 2, 2), np.int8)
+    labels[:, 0, :] = 1
+    labels[:, 1, 0] = 2
+    assignment = np.array([[1, 0], [-1, 1]], np.int16)  # bound slot b holds describe slot assignment[t, b]
+    out = object_slots(labels, assignment, 8, masks, [1, 2])
+    assert out.tolist() == [[1, 0], [-1, NOT_VISIBLE]]
+
+
+def test_shift_rows_by_hand():
+    # 4 frames, 2 bound slots, objects 1 and 2: slot per frame (-1 none, -2 not visible)
+    slots = {
+        NONE: np.array([[0, 1], [0, 1], [0, -1], [0, NOT_VISIBLE]]),
+        "texture": np.array([[0, 1], [1, 0], [-1, 1], [0, NOT_VISIBLE]]),
+    }
+    assignment = {
+        NONE: np.array([[0, 1], [0, 1], [0, -1], [0, -1]]),
+        "texture": np.array([[0, 1], [1, 0], [0, 1], [0, 1]]),
+    }
+    base, tex = shift_rows(slots, assignment, [1, 2])
+    assert (base.shift, base.frames, base.presence_agrees) == (NONE, 4, 1.0)
+    assert base.same_slot == {1: 1.0, 2: 1.0} and base.lost == {1: 0.0, 2: 0.0}
+    assert tex.slots_present == 2.0 and base.slots_present == 1.5
+    assert tex.presence_agrees == 6 / 8
+    # object 1 is bound in all 4 unshifted frames: same slot in 2, another in 1, lost in 1
+    assert tex.same_slot[1] == 0.5 and tex.lost[1] == 0.25
+    # object 2 is bound in 2 unshifted frames (frames 0, 1): same slot in frame 0 only
+    assert tex.same_slot[2] == 0.5 and tex.lost[2] == 0.0
+
+
+def test_unknown_shift_is_refused_before_any_work():
+    with pytest.raises(BuiltinError, match="unknown shift.*fog"):
+        eval_probe_shifts("no_such_dataset", "fog")
+
+
+@pytest.mark.integration
+def test_expert_frames_through_the_store_online_walk(tmp_path, monkeypatch):
+    """A real mw_hammer store (one demo, 56 px), the expert on one fresh scene: the unshifted row
+    agrees with itself, every condition sees the same frames, and the CSV holds each object."""
+    reg = register_builtin(
+        tmp_path / "reg", "pshift_hammer", "mw_hammer", tmp_path / "ds", episodes=1, seed=0
+    )
+    monkeypatch.setenv("SOFT_DATASETS", str(reg))
+    monkeypatch.setenv("MUJOCO_GL", "egl")
+    lines: list[str] = []
+    rows = eval_probe_shifts(
+        "pshift_hammer",
+        "texture,distractors",
+        store=tmp_path / "store.zarr",
+        scenes=1,
+        every=40,
+        overrides=[*FAST_STORE, "run.chunk_frames=32"],
+        out_dir=tmp_path / "out",
+        progress=False,
+        echo=lines.append,
+    )
+    assert [r.shift for r in rows] == [NONE, "texture", "distractors"]
+    frames = {r.frames for r in rows}
+    assert len(frames) == 1 and frames.pop() >= 2
+    base = rows[0]
+    assert base.presence_agrees == 1.0
+    assert set(base.lost.values()) == {0.0}
+    assert all(v in (0.0, 1.0) for v in base.same_slot.values())  # 0: never bound unshifted
+    with (tmp_path / "out" / "probe_shift.csv").open() as f:
+        written = list(csv.DictReader(f))
+    assert len(written) == 3 * len(base.same_slot)
+    assert "same slot / lost" in "\n".join(lines)
