@@ -47,6 +47,8 @@ SKIPPED = {
     "soft eval-bc": "expensive",
     # renders a built-in dataset in MuJoCo (minutes); generation has its own tests (tests/pipeline/builtin)
     "soft data": "expensive",
+    # drives the expert in MuJoCo on a built-in dataset; tests/pipeline/eval/test_probe_shift.py runs it
+    "soft eval-probe --shift": "needs a simulator",
     # the test suite, the linters and the benchmarks themselves: run by CI, not from inside the tests
     "make test": "is the test suite",
     "make test-fast": "is the test suite",
@@ -197,7 +199,9 @@ def kind_of(c: Documented) -> str:
     """What a command is, for SKIPPED and the runners: `soft SUBCOMMAND`, or `make TARGET` for a
     target whose recipe is not one soft command."""
     argv = soft_argv(c)
-    return f"make {c.tokens()[1]}" if argv is None else f"soft {argv[0]}"
+    if argv is None:
+        return f"make {c.tokens()[1]}"
+    return "soft eval-probe --shift" if argv[0] == "eval-probe" and "--shift" in argv else f"soft {argv[0]}"
 
 
 def _flag(argv: list[str], name: str) -> str | None:
