@@ -9,7 +9,8 @@ has an exact unshifted twin. Each picture goes through the store's own online wa
 Per shift it reports: the bound slots present per frame; how often a slot's presence agrees with
 the twin; and per ground-truth object, over the frames where it is visible and bound in the twin,
 the share where it sits in the twin's slot ("same slot": what the policy was trained to read),
-and the share where no bound slot holds it ("lost").
+and the share where no bound slot holds it ("lost"; out of view counts, as the camera shift can
+turn an object out of the picture).
 """
 
 from __future__ import annotations
@@ -19,12 +20,16 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.engine.tables import aligned
 from pipeline.eval.bc_rollout import RolloutEnv, Scene
 from pipeline.eval.probe import object_slots
+
+if TYPE_CHECKING:
+    from pipeline.consumers.online import OnlineFeatures
 
 NONE = "none"  # the unshifted condition's name in the report
 BATCH = 8  # frames per online batch, as eval-bc's 8 environments in lockstep
@@ -46,7 +51,7 @@ class ShiftRow:
     slots_present: float  # bound slots present per frame
     presence_agrees: float  # share of (frame, slot) whose presence equals the unshifted twin's
     same_slot: dict[int, float]  # GT id -> share of its bound twin frames in the twin's slot
-    lost: dict[int, float]  # GT id -> share of its bound twin frames in no slot
+    lost: dict[int, float]  # GT id -> share of its bound twin frames in no slot (or out of view)
 
 
 def expert_frames(
@@ -89,11 +94,11 @@ def expert_frames(
     )
 
 
-def bound_slots(online: object, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+def bound_slots(online: OnlineFeatures, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
     """(cluster labels (F, gh, gw), bind assignment (F, k*), describe's slot count) of the online walk."""
     labels, assign, n_slots = [], [], 0
     for i in range(0, len(images), BATCH):
-        out = online.compute({"image": images[i : i + BATCH]})  # type: ignore[attr-defined]
+        out = online.compute({"image": images[i : i + BATCH]})
         labels.append(out["cluster/labels"])
         assign.append(out["bind/assignment"])
         n_slots = out["describe/valid"].shape[1]
