@@ -32,12 +32,16 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from pipeline.core.errors import ConfigError
 from pipeline.engine.tables import aligned
 from pipeline.eval.common import dataset_gt_names, up_to_date_store
+
+if TYPE_CHECKING:
+    from pipeline.consumers.loader import FeatureStore
 
 DEFAULT_SETS = ("soft", "soft_geom", "flat_cls", "flat_pool")
 STATE_ONLY = "state"
@@ -175,8 +179,9 @@ def binding_consistency(
         seen = slots[:, j][slots[:, j] != NOT_VISIBLE]
         held = seen[seen >= 0]
         if held.size:
-            values, counts = np.unique(held, return_counts=True)
-            slot = int(values[np.argmax(counts)])  # ties: the lowest slot
+            values, first, counts = np.unique(held, return_index=True, return_counts=True)
+            tied = np.flatnonzero(counts == counts.max())
+            slot = int(values[tied[np.argmin(first[tied])]])  # ties: the slot seen first, as before
             share = float(counts.max() / max(1, seen.size))
         else:
             slot, share = -1, 0.0
@@ -274,22 +279,16 @@ def probe_store(
     return n_eps, k, rows
 
 
-def slot_presence(store_path: Path | str) -> tuple[float, ...]:
+def slot_presence(fs: FeatureStore) -> tuple[float, ...]:
     """Per bound slot, the share of frames it is filled (``bind/present``); () without bind. With
     fewer slots than the frames' segments every slot is always filled (docs/slots.md, k*)."""
-    from pipeline.consumers.loader import FeatureStore
-
-    fs = FeatureStore(store_path)
     if "bind/present" not in fs.present_arrays():
         return ()
     return tuple(float(v) for v in np.asarray(fs.array("bind/present"), bool).mean(axis=0))
 
 
-def store_binding(store_path: Path | str, gt_names: dict[int, str]) -> dict[int, tuple[int, float, float]]:
+def store_binding(fs: FeatureStore, gt_names: dict[int, str]) -> dict[int, tuple[int, float, float]]:
     """`binding_consistency` of a store's bind stage against its ground truth ({} without either)."""
-    from pipeline.consumers.loader import FeatureStore
-
-    fs = FeatureStore(store_path)
     need = ("cluster/labels", "bind/assignment", "describe/valid", "ground_truth/masks")
     if not gt_names or not all(n in fs.present_arrays() for n in need):
         return {}
@@ -326,8 +325,11 @@ def eval_probe(
     store = up_to_date_store(config, store, progress=progress, echo=echo)
     n_eps, k, rows = probe_store(store, feature_sets, folds)
     gt_names = dataset_gt_names(config)
+    from pipeline.consumers.loader import FeatureStore
+
+    fs = FeatureStore(store)  # one open for the binding table and the slot presence
     report = ProbeReport(
-        dataset, store, n_eps, k, rows, gt_names, 0.0, store_binding(store, gt_names), slot_presence(store)
+        dataset, store, n_eps, k, rows, gt_names, 0.0, store_binding(fs, gt_names), slot_presence(fs)
     )
     report.seconds = time.perf_counter() - t0
     out = out_dir or EVAL_DIR / dataset

@@ -84,3 +84,25 @@ def test_expert_frames_through_the_store_online_walk(tmp_path, monkeypatch):
         written = list(csv.DictReader(f))
     assert len(written) == 3 * len(base.same_slot)
     assert "same slot / lost" in "\n".join(lines)
+
+
+@pytest.mark.integration
+def test_expert_frames_pair_each_state_with_its_shifted_pictures():
+    """The unshifted frames are the expert's own rollout; texture repaints them and leaves the
+    ground truth alone; the camera moves the ground truth."""
+    from pipeline.eval.bc_rollout import RolloutEnv, Scene
+    from pipeline.eval.probe_shift import expert_frames
+
+    scene = Scene(2000, 0)
+    frames = expert_frames("sim_pickupcup", [scene], ["texture", "camera"], every=10, horizon=40)
+    n = len(frames.images[NONE])
+    assert n >= 2 and all(len(v) == n for v in (*frames.images.values(), *frames.masks.values()))
+    env = RolloutEnv("sim_pickupcup", horizon=40)
+    try:
+        first = env.reset(scene)["observation.image"]
+    finally:
+        env.close()
+    np.testing.assert_array_equal(frames.images[NONE][0], first)
+    assert (frames.images["texture"] != frames.images[NONE]).any(axis=-1).mean() > 0.05
+    np.testing.assert_array_equal(frames.masks["texture"], frames.masks[NONE])
+    assert (frames.masks["camera"] != frames.masks[NONE]).mean() > 0.005
