@@ -54,6 +54,12 @@ class Params:
     max_changed: float = param(
         0.6, help="a frame with more changed cells than this fraction has no cue (camera moved)"
     )
+    reference: str = param(
+        "median",
+        help="the still picture: 'median' of the sampled frames, or 'background', the median of only "
+        "the samples in which background removal dropped the patch (the arm never enters it), the "
+        "plain median where no sample did",
+    )
 
     def __post_init__(self) -> None:
         if self.samples < 1 or self.cells < 1:
@@ -62,6 +68,8 @@ class Params:
             raise ConfigError(f"motion.pixel_threshold must be in (0, 255), got {self.pixel_threshold}")
         if not 0 < self.max_changed <= 1:
             raise ConfigError(f"motion.max_changed must be in (0, 1], got {self.max_changed}")
+        if self.reference not in ("median", "background"):
+            raise ConfigError(f"motion.reference must be 'median' or 'background', got {self.reference!r}")
 
 
 def select_fit_frames(p: Params, ctx: FitContext) -> np.ndarray:
@@ -86,15 +94,33 @@ def _grid(grid_shape: np.ndarray) -> tuple[int, int]:
     return (int(g[:, 0].max()), int(g[:, 1].max())) if g.size else (0, 0)
 
 
+def still_picture(pics: np.ndarray, background: np.ndarray | None) -> np.ndarray:
+    """Per cell, the median over the samples in which it is background (`background`: (S, h, w)
+    bool at cell resolution), and over all samples where it never is; None: the plain median."""
+    plain = np.median(pics, axis=0)
+    if background is None:
+        return plain
+    masked = np.where(background[..., None], pics, np.nan)
+    seen = background.any(axis=0)[..., None]
+    with np.errstate(all="ignore"):
+        only_background = np.nanmedian(np.where(seen, masked, 0.0), axis=0)
+    return np.where(seen, only_background, plain)
+
+
 def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
-    """Per episode, the median picture of its sampled frames."""
+    """Per episode, the still picture of its sampled frames."""
     episodes = np.asarray(inputs["frames/episode_index"])
     grid = _grid(inputs["attend/grid_shape"])
+    keep = inputs.get("background/keep") if p.reference == "background" else None
     ids = np.unique(episodes)
     medians = np.zeros((ids.size, grid[0] * p.cells, grid[1] * p.cells, 3), dtype=np.uint8)
     for i, e in enumerate(ids):
         rows = np.flatnonzero(episodes == e)
-        medians[i] = np.median(pictures(inputs["frames/image"][rows], grid, p.cells), axis=0).round()
+        background = None
+        if keep is not None:
+            dropped = ~np.asarray(keep[rows], dtype=bool)[:, : grid[0] * grid[1]].reshape(-1, *grid)
+            background = dropped.repeat(p.cells, axis=1).repeat(p.cells, axis=2)
+        medians[i] = still_picture(pictures(inputs["frames/image"][rows], grid, p.cells), background).round()
     return {"episodes": ids.astype(np.int64), "median": medians}
 
 
@@ -149,7 +175,7 @@ STAGE = Stage(
     writes=("motion/moving",),
     compute=compute,
     fit=fit,
-    fit_reads=("frames/image", "frames/episode_index", "attend/grid_shape"),
+    fit_reads=("frames/image", "frames/episode_index", "attend/grid_shape", "background/keep"),
     select_fit_frames=select_fit_frames,
     summary=summary,
     summary_reads=("motion/moving", "motion/fit/episodes"),
