@@ -89,11 +89,6 @@ class Params:
         help="affinity of a moving and a still patch is scaled towards this when stage motion is on "
         "(motion.enabled=true); 1 = ignore motion",
     )
-    motion_gate: bool = param(
-        False,
-        help="scale the motion cut by 1 - A: pairs the rollout binds strongly (one arm's still and "
-        "moving links) keep their affinity, weak pairs are cut",
-    )
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")
     backend: Literal["auto", "numpy", "torch"] = backend_param(
@@ -152,18 +147,14 @@ def rollout_similarity(rollout: np.ndarray, idx: np.ndarray, mode: str) -> np.nd
     return r + r.T
 
 
-def motion_factor(moving: np.ndarray, cut: float, a: np.ndarray | None = None) -> np.ndarray:
-    """(..., n, n) 1 - (1 - cut)·|m_i - m_j|·(1 - a) for moving fractions m (..., n) and, with
-    `a`, the affinity in [0, 1] (the gate); 1 where a frame has no cue.
+def motion_factor(moving: np.ndarray, cut: float) -> np.ndarray:
+    """(..., n, n) 1 - (1 - cut)·|m_i - m_j| for moving fractions m (..., n); 1 where a frame has no cue.
 
     It only separates: two moving patches, or two still ones, keep the rollout's affinity, so
     the cue never joins what the rollout tells apart (a gripper and its arm both move).
     """
     m = np.asarray(moving, dtype=np.float64)
-    dm = np.abs(m[..., :, None] - m[..., None, :])
-    if a is not None:
-        dm = dm * (1.0 - np.clip(a, 0.0, 1.0))
-    factor = 1.0 - (1.0 - cut) * dm
+    factor = 1.0 - (1.0 - cut) * np.abs(m[..., :, None] - m[..., None, :])
     return np.where(np.isnan(factor), 1.0, factor)
 
 
@@ -177,7 +168,7 @@ def affinity(
         s = position_similarity(gh, gw, p.bandwidth)[np.ix_(idx, idx)]
         a = a + p.weight * minmax(s, off)
     if moving is not None and p.motion_cut < 1:
-        a = a * motion_factor(moving[idx], p.motion_cut, a if p.motion_gate else None)
+        a = a * motion_factor(moving[idx], p.motion_cut)
     np.fill_diagonal(a, 0.0)
     return a
 
@@ -322,8 +313,7 @@ def cluster_frames_torch(
         s = torch.from_numpy(cached).to(device)
         a = a + p.weight * _minmax_torch(s.expand_as(a), off)
     if moving is not None and p.motion_cut < 1:
-        gate = a.cpu().numpy() if p.motion_gate else None
-        a = a * torch.from_numpy(motion_factor(moving, p.motion_cut, gate)).to(device)
+        a = a * torch.from_numpy(motion_factor(moving, p.motion_cut)).to(device)
     a = torch.where(off, a, 0.0)
     spectra = spectra_torch(a, valid, p.k_max, p.knn_fraction)
     out = []
