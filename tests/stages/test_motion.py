@@ -66,6 +66,46 @@ def test_the_moving_block_moves_and_the_still_object_and_the_table_do_not():
         assert moving[t][~block & ~still].max() <= 0.5  # the table, except where the block just left
 
 
+def _hovering(n: int = 12, hover: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """The red block hovers at patches (1-2, 1-2) for `hover` of `n` frames and is at (1-2, 5-6)
+    in the rest; the blue block never moves. Returns frames and background removal's keep mask
+    (both blocks kept, every other patch dropped) as (F, GRID·GRID) bool."""
+    frames, keep = [], []
+    for t in range(n):
+        img = _table().copy()
+        kept = np.zeros((GRID, GRID), dtype=bool)
+        img[5 * PATCH : 7 * PATCH, 5 * PATCH : 7 * PATCH] = (30, 40, 220)
+        kept[5:7, 5:7] = True
+        col = 1 if t < hover else 5
+        img[PATCH : 3 * PATCH, col * PATCH : (col + 2) * PATCH] = (230, 20, 20)
+        kept[1:3, col : col + 2] = True
+        frames.append(img)
+        keep.append(kept.reshape(-1))
+    return np.stack(frames), np.stack(keep)
+
+
+def test_the_background_reference_sees_an_arm_that_hovers_where_the_median_does_not():
+    frames, keep = _hovering()
+    hover = np.zeros((GRID, GRID), dtype=bool)
+    hover[1:3, 1:3] = True
+    still = np.zeros((GRID, GRID), dtype=bool)
+    still[5:7, 5:7] = True
+    inputs = {**_inputs(frames), "background/keep": keep}
+    moving = {}
+    for reference in ("median", "background"):
+        p = Params(reference=reference)
+        out = compute(p, inputs, fit(p, inputs))["motion/moving"].astype(np.float32)
+        moving[reference] = out.reshape(-1, GRID, GRID)
+    # the median holds the block where it hovers for most of the episode: it reads still there
+    assert (moving["median"][0][hover] == 0).all()
+    # the still picture from only the frames where those patches were background is the table
+    assert (moving["background"][0][hover] >= 0.9).all()
+    # the blue block is kept in every frame: no frame shows its background, so the plain median
+    # stands in and the object that never moves stays still
+    assert (moving["background"][:, still] == 0).all()
+    assert moving["background"][0][~hover & ~still].max() == 0
+
+
 def test_a_frame_where_most_of_the_picture_changed_has_no_cue():
     frames, _, _ = _episode()
     shifted = frames.copy()
@@ -96,7 +136,15 @@ def test_a_fit_on_another_grid_is_an_error():
 
 
 @pytest.mark.parametrize(
-    "kw", [{"samples": 0}, {"cells": 0}, {"pixel_threshold": 0}, {"pixel_threshold": 300}, {"max_changed": 0}]
+    "kw",
+    [
+        {"samples": 0},
+        {"cells": 0},
+        {"pixel_threshold": 0},
+        {"pixel_threshold": 300},
+        {"max_changed": 0},
+        {"reference": "mode"},
+    ],
 )
 def test_bad_params_are_config_errors(kw):
     with pytest.raises(ConfigError, match="motion"):
@@ -105,4 +153,4 @@ def test_bad_params_are_config_errors(kw):
 
 def test_stage_declaration():
     assert STAGE.writes == ("motion/moving",)
-    assert set(STAGE.fit_reads) <= set(STAGE.reads)
+    assert set(STAGE.fit_reads) <= set(STAGE.reads) | {"background/keep"}
