@@ -85,7 +85,7 @@ class Params:
         "piece (each at least min_area); 0 = never split",
     )
     motion_cut: float = param(
-        0.5,
+        1.0,
         help="affinity of a moving and a still patch is scaled towards this when stage motion is on "
         "(motion.enabled=true); 1 = ignore motion",
     )

@@ -42,9 +42,8 @@ from pipeline.core.stage import Arrays, FitContext, Stage, param
 @dataclass(frozen=True)
 class Params:
     enabled: bool = param(
-        False,
-        help="find moving patches against each episode's median picture (off by default: "
-        "docs/discovery.md has the measurement)",
+        True,
+        help="find moving patches against each episode's still picture (read by track; cluster with motion_cut < 1)",
     )
     samples: int = param(12, help="frames spread over each episode that the median is taken over")
     cells: int = param(7, help="cells per patch side the pictures are compared at (area-averaged)")
@@ -55,7 +54,7 @@ class Params:
         0.6, help="a frame with more changed cells than this fraction has no cue (camera moved)"
     )
     reference: str = param(
-        "median",
+        "background",
         help="the still picture: 'median' of the sampled frames, or 'background', the median of only "
         "the samples in which background removal dropped the patch (the arm never enters it), the "
         "plain median where no sample did",
@@ -172,6 +171,7 @@ STAGE = Stage(
     name="motion",
     params=Params,
     reads=("frames/image", "frames/episode_index", "frames/frame_index", "attend/grid_shape"),
+    optional_reads=("background/keep",),
     writes=("motion/moving",),
     compute=compute,
     fit=fit,

@@ -56,6 +56,14 @@ class Params:
         0.5, help="most summed centroid-step difference, as a fraction of the mean path, to merge"
     )
     merge_min_motion: float = param(0.05, help="least centroid path (fraction of the image) of each track")
+    join_moving: bool = param(
+        True,
+        help="with stage motion on, segments that touch in a frame and both move there are one body "
+        "in that frame (they share its track id)",
+    )
+    moving_threshold: float = param(
+        0.5, help="least mean motion/moving over a segment's patches for join_moving to count it as moving"
+    )
 
     def __post_init__(self) -> None:
         if self.window < 1:
@@ -66,6 +74,8 @@ class Params:
             raise ConfigError(f"track.merge_min_frames must be >= 2, got {self.merge_min_frames}")
         if self.merge_motion < 0 or self.merge_min_motion < 0:
             raise ConfigError("track.merge_motion and track.merge_min_motion must be >= 0")
+        if not 0 < self.moving_threshold <= 1:
+            raise ConfigError(f"track.moving_threshold must be in (0, 1], got {self.moving_threshold}")
 
 
 # --- linking ----------------------------------------------------------------------------------
@@ -157,11 +167,43 @@ def merge_groups(tracks: list[Track], labels: np.ndarray, p: Params) -> np.ndarr
     return group
 
 
+def moving_bodies(label_map: np.ndarray, ids: np.ndarray, moving: np.ndarray, threshold: float) -> np.ndarray:
+    """(len(ids),) index of the slot that stands for each slot's body in one frame: segments that
+    touch (8-connected on the patch grid) and both move (mean `moving` over their patches at least
+    `threshold`) are one body, represented by its largest segment. A frame without a cue (NaN)
+    joins nothing.
+
+    A rigid arm's links and its gripper move together in every frame, while what the gripper only
+    passes stays still; so in one frame, touching and moving is what a body's pieces share and two
+    objects do not, except an object the gripper carries (docs/discovery.md measures that cost).
+    """
+    n = ids.size
+    rep = np.arange(n)
+    m = np.asarray(moving, dtype=np.float32).reshape(label_map.shape)
+    if n < 2 or not np.isfinite(m).all():
+        return rep
+    masks = [label_map == j for j in ids]
+    area = np.array([mk.sum() for mk in masks])
+    moves = np.array([m[mk].mean() >= threshold if mk.any() else False for mk in masks])
+    joined = np.eye(n, dtype=bool)
+    for i in np.flatnonzero(moves):
+        near = scipy.ndimage.binary_dilation(masks[i], structure=EIGHT)
+        for j in np.flatnonzero(moves):
+            if j != i and (near & masks[j]).any():
+                joined[i, j] = joined[j, i] = True
+    _, comp = scipy.sparse.csgraph.connected_components(joined, directed=False)
+    for c in np.unique(comp):
+        members = np.flatnonzero(comp == c)
+        rep[members] = members[np.argmax(area[members])]
+    return rep
+
+
 def episode_track_ids(
-    slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params
+    slots: np.ndarray, valid: np.ndarray, labels: np.ndarray, p: Params, moving: np.ndarray | None = None
 ) -> tuple[np.ndarray, int]:
     """(T, K) int16 track id (1.. in order of first appearance, 0 = no slot) of each slot of an episode,
-    and how many tracks co-motion merged into another."""
+    and how many tracks co-motion merged into another. With `moving` (T, gh·gw) from stage motion and
+    `join_moving`, a frame's touching moving segments share the id of the largest (`moving_bodies`)."""
     tracks, slot_ids = link_episode(slots, valid, labels, p)
     groups = merge_groups(tracks, labels, p)
     first = {}
@@ -172,6 +214,10 @@ def episode_track_ids(
         for t, lab in tr.frames.items():
             s = int(np.flatnonzero(slot_ids[t] == lab)[0])
             out[t, s] = first[int(groups[i])]
+    if moving is not None and p.join_moving:
+        for t, ids in enumerate(slot_ids):
+            rep = moving_bodies(labels[t], ids, moving[t], p.moving_threshold)
+            out[t, : ids.size] = out[t, rep]
     return out, len(tracks) - len(first)
 
 
@@ -194,12 +240,14 @@ def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
     valid = np.asarray(inputs["describe/valid"], dtype=bool)
     slots = np.asarray(inputs["describe/slots"])
     labels = np.asarray(inputs["cluster/labels"])
+    moving = inputs.get("motion/moving")
     ids = np.zeros(valid.shape, dtype=np.int16)
     merged = 0
     for e in np.unique(episodes):
         rows = np.flatnonzero(episodes == e)
         rows = rows[np.argsort(frames[rows], kind="stable")]
-        ids[rows], n = episode_track_ids(slots[rows], valid[rows], labels[rows], p)
+        ep_moving = None if moving is None else np.asarray(moving[rows], dtype=np.float32)
+        ids[rows], n = episode_track_ids(slots[rows], valid[rows], labels[rows], p, ep_moving)
         merged += n
     return {"keys": frame_keys(episodes, frames), "ids": ids, "merged": np.array([merged], np.int64)}
 
@@ -264,6 +312,7 @@ STAGE = Stage(
     name="track",
     params=Params,
     reads=("cluster/labels", "frames/episode_index", "frames/frame_index"),
+    optional_reads=("motion/moving",),
     writes=("track/ids", "track/labels"),
     compute=compute,
     fit=fit,
@@ -273,6 +322,7 @@ STAGE = Stage(
         "cluster/labels",
         "frames/episode_index",
         "frames/frame_index",
+        "motion/moving",
     ),
     select_fit_frames=select_fit_frames,
     enabled=describe_enabled,

@@ -170,6 +170,7 @@ class OnlineFeatures:
             raise ConfigError(
                 f"online: unknown stage(s) to skip {sorted(unknown)}; stages: {', '.join(by_name)}"
             )
+        skip |= self._episode_only(by_name)
         active = {n for n, s in by_name.items() if n not in skip and is_enabled(s, self.config)}
         target = _producer(self.output)
         if target not in active:
@@ -181,6 +182,24 @@ class OnlineFeatures:
         self.config = _without_unread_rollout(self.config, self.stages)
         root = self.store.root_group() if any(s.fit for s in self.stages) else None
         self.state = {s.name: read_fit_state(root, s.name) for s in self.stages if s.fit}
+
+    def _episode_only(self, by_name: dict[str, Stage]) -> set[str]:
+        """Stages that need a whole episode (motion's still picture): a rollout's new episode has none.
+
+        They are left out where no stage online changes with them: cluster ignores motion at
+        `motion_cut` 1, the default, and track, which reads it too, is no BC input. A store whose
+        cluster does use motion cannot give a rollout the vectors it was built with: refused.
+        """
+        if "motion" not in by_name or not is_enabled(by_name["motion"], self.config):
+            return set()
+        cut = self.config.params("cluster").motion_cut
+        if cut < 1:
+            raise ConfigError(
+                f"online: store {self.store_path} was built with stage motion feeding cluster "
+                f"(cluster.motion_cut={cut}); motion needs each episode's still picture, which a new "
+                "episode does not have. Build the store with cluster.motion_cut=1 (the default) for rollouts"
+            )
+        return {"motion"}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
         """The active stages that make an array the output is computed from (the planner's array

@@ -91,6 +91,37 @@ def test_fragments_that_move_together_merge_and_a_still_neighbour_does_not():
     assert _ids_of(apart["track/labels"], truth, 1)[0] != _ids_of(apart["track/labels"], truth, 2)[0]
 
 
+def _moving_of(truth, moving_objects):
+    """motion/moving (T, GH·GW): 1 on the patches of `moving_objects`, 0 elsewhere."""
+    return np.isin(truth, list(moving_objects)).reshape(truth.shape[0], -1).astype(np.float16)
+
+
+def test_touching_segments_that_both_move_are_one_body_and_a_still_neighbour_is_not():
+    # the rod (1) and the hand (2) of one arm look unlike each other, so the slots keep them apart
+    # tracks; a cup (3) against the hand reads still to stage motion; the arm moves right, then stops
+    frames = [[(1, 0, 4, 4 + t, 6 + t), (2, 4, 7, 3 + t, 8 + t), (3, 4, 8, 8 + t, 11 + t)] for t in range(4)]
+    inputs, truth = _episode(frames, _features(3))
+    moving = _moving_of(truth, {1, 2})
+    moving[3] = 0  # the arm paused in the last frame: nothing moves there
+    with_motion = {**inputs, "motion/moving": moving}
+    out = _run(with_motion, Params(merge=False))
+    rod, hand, cup = (_ids_of(out["track/labels"], truth, o) for o in (1, 2, 3))
+    assert rod[:3] == hand[:3]  # one body while it moves
+    assert rod[3] != hand[3]  # a still frame joins nothing
+    assert all(c not in (r, h) for c, r, h in zip(cup, rod, hand))  # the still cup keeps its own id
+    apart = _run(with_motion, Params(merge=False, join_moving=False))
+    assert _ids_of(apart["track/labels"], truth, 1)[0] != _ids_of(apart["track/labels"], truth, 2)[0]
+    no_cue = _run({**inputs, "motion/moving": np.full_like(moving, np.nan)}, Params(merge=False))
+    assert _ids_of(no_cue["track/labels"], truth, 1)[0] != _ids_of(no_cue["track/labels"], truth, 2)[0]
+
+
+def test_moving_segments_that_do_not_touch_stay_apart():
+    frames = [[(1, 2, 5, 1 + t, 4 + t), (2, 7, 10, 1 + t, 4 + t)] for t in range(4)]
+    inputs, truth = _episode(frames, _features(2))
+    out = _run({**inputs, "motion/moving": _moving_of(truth, {1, 2})}, Params(merge=False))
+    assert _ids_of(out["track/labels"], truth, 1)[0] != _ids_of(out["track/labels"], truth, 2)[0]
+
+
 def test_pieces_that_separate_are_not_merged():
     # two objects move right together but a gap of two patches stays between them
     frames = [[(1, 2, 5, 1 + t, 4 + t), (2, 7, 10, 1 + t, 4 + t)] for t in range(6)]
@@ -122,7 +153,7 @@ def test_tracked_masks_carry_cluster_ids_to_track_ids():
 
 def test_declaration_and_parameters():
     assert set(STAGE.writes) == {"track/ids", "track/labels"}
-    for bad in ({"window": 0}, {"merge_min_frames": 1}, {"min_similarity": 2.0}):
+    for bad in ({"window": 0}, {"merge_min_frames": 1}, {"min_similarity": 2.0}, {"moving_threshold": 0}):
         with pytest.raises(ConfigError):
             Params(**bad)
 
