@@ -53,6 +53,11 @@ class Params:
     max_changed: float = param(
         0.6, help="a frame with more changed cells than this fraction has no cue (camera moved)"
     )
+    max_step_change: float = param(
+        0.25,
+        help="an episode whose consecutive frames differ in more than this fraction of cells (median "
+        "over the sampled pairs) is not a video of a fixed camera: no cue for any of its frames",
+    )
     reference: str = param(
         "background",
         help="the still picture: 'median' of the sampled frames, or 'background', the median of only "
@@ -67,17 +72,20 @@ class Params:
             raise ConfigError(f"motion.pixel_threshold must be in (0, 255), got {self.pixel_threshold}")
         if not 0 < self.max_changed <= 1:
             raise ConfigError(f"motion.max_changed must be in (0, 1], got {self.max_changed}")
+        if not 0 < self.max_step_change <= 1:
+            raise ConfigError(f"motion.max_step_change must be in (0, 1], got {self.max_step_change}")
         if self.reference not in ("median", "background"):
             raise ConfigError(f"motion.reference must be 'median' or 'background', got {self.reference!r}")
 
 
 def select_fit_frames(p: Params, ctx: FitContext) -> np.ndarray:
-    """`samples` frames evenly spread over every episode (all of a shorter one)."""
-    picks = [
-        np.unique(np.linspace(a, b - 1, min(p.samples, b - a)).round().astype(np.int64))
-        for a, b in zip(ctx.episode_from, ctx.episode_to)
-        if b > a
-    ]
+    """`samples` frames evenly spread over every episode (all of a shorter one), each with the
+    frame after it, so the fit can tell a video from a batch of unrelated pictures."""
+    picks = []
+    for a, b in zip(ctx.episode_from, ctx.episode_to):
+        if b > a:
+            spread = np.unique(np.linspace(a, b - 1, min(p.samples, b - a)).round().astype(np.int64))
+            picks.append(np.unique(np.concatenate([spread, np.minimum(spread + 1, b - 1)])))
     return np.concatenate(picks) if picks else np.zeros(0, dtype=np.int64)
 
 
@@ -106,21 +114,38 @@ def still_picture(pics: np.ndarray, background: np.ndarray | None) -> np.ndarray
     return np.where(seen, only_background, plain)
 
 
+def step_change(pics: np.ndarray, frame_index: np.ndarray, threshold: float) -> float:
+    """Median fraction of cells that change from a frame to the next one, over the consecutive
+    pairs among `pics`; 0 when there is none. A fixed camera's video changes 2-4% of its cells a
+    step (the arm), a batch of unrelated pictures 66% (docs/discovery.md)."""
+    order = np.argsort(frame_index, kind="stable")
+    f, x = np.asarray(frame_index)[order], pics[order]
+    pairs = np.flatnonzero(np.diff(f) == 1)
+    if pairs.size == 0:
+        return 0.0
+    changed = np.abs(x[pairs + 1] - x[pairs]).max(-1) > threshold
+    return float(np.median(changed.mean((1, 2))))
+
+
 def fit(p: Params, inputs: Arrays) -> dict[str, np.ndarray]:
-    """Per episode, the still picture of its sampled frames."""
+    """Per episode, the still picture of its sampled frames, and whether it is a video at all."""
     episodes = np.asarray(inputs["frames/episode_index"])
+    frame_index = np.asarray(inputs["frames/frame_index"])
     grid = _grid(inputs["attend/grid_shape"])
     keep = inputs.get("background/keep") if p.reference == "background" else None
     ids = np.unique(episodes)
     medians = np.zeros((ids.size, grid[0] * p.cells, grid[1] * p.cells, 3), dtype=np.uint8)
+    video = np.zeros(ids.size, dtype=bool)
     for i, e in enumerate(ids):
         rows = np.flatnonzero(episodes == e)
+        pics = pictures(inputs["frames/image"][rows], grid, p.cells)
+        video[i] = step_change(pics, frame_index[rows], p.pixel_threshold) <= p.max_step_change
         background = None
         if keep is not None:
             dropped = ~np.asarray(keep[rows], dtype=bool)[:, : grid[0] * grid[1]].reshape(-1, *grid)
             background = dropped.repeat(p.cells, axis=1).repeat(p.cells, axis=2)
-        medians[i] = still_picture(pictures(inputs["frames/image"][rows], grid, p.cells), background).round()
-    return {"episodes": ids.astype(np.int64), "median": medians}
+        medians[i] = still_picture(pics, background).round()
+    return {"episodes": ids.astype(np.int64), "median": medians, "video": video}
 
 
 def moving_fraction(frames: np.ndarray, median: np.ndarray, grid: tuple[int, int], p: Params) -> np.ndarray:
@@ -139,6 +164,7 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     grid = _grid(inputs["attend/grid_shape"])
     known = np.asarray(state["episodes"])
     medians = np.asarray(state["median"])
+    video = np.asarray(state["video"], dtype=bool) if "video" in state else None
     if medians.shape[1:3] != (grid[0] * p.cells, grid[1] * p.cells):
         raise ValueError(
             f"motion: the fitted pictures are {medians.shape[1:3]} but the patch grid {grid} at "
@@ -152,6 +178,9 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
             raise ValueError(
                 f"motion: episode {int(e)} (frame {int(frames[rows[0]])}) is not in the fit; rerun the stage"
             )
+        if video is not None and not video[at]:
+            out[rows] = np.nan  # not a video: nothing is still, so nothing moves either
+            continue
         out[rows] = moving_fraction(np.asarray(inputs["frames/image"][rows]), medians[at], grid, p)
     return {"motion/moving": out}
 
@@ -175,7 +204,13 @@ STAGE = Stage(
     writes=("motion/moving",),
     compute=compute,
     fit=fit,
-    fit_reads=("frames/image", "frames/episode_index", "attend/grid_shape", "background/keep"),
+    fit_reads=(
+        "frames/image",
+        "frames/episode_index",
+        "frames/frame_index",
+        "attend/grid_shape",
+        "background/keep",
+    ),
     select_fit_frames=select_fit_frames,
     summary=summary,
     summary_reads=("motion/moving", "motion/fit/episodes"),

@@ -116,11 +116,22 @@ def test_a_frame_where_most_of_the_picture_changed_has_no_cue():
     assert np.isfinite(np.delete(moving, 4, axis=0)).all()
 
 
+def test_a_batch_of_unrelated_pictures_is_no_video_and_has_no_cue():
+    # shapestacks-like: every "frame" of the episode is another scene, so nothing is still
+    scenes = np.stack([_table(seed) for seed in range(12)])
+    out = compute(Params(), _inputs(scenes), _fit(scenes))["motion/moving"].astype(np.float32)
+    assert np.isnan(out).all()
+    frames, _, _ = _episode()
+    assert np.isfinite(
+        compute(Params(), _inputs(frames), _fit(frames))["motion/moving"].astype(np.float32)
+    ).all()
+
+
 def test_fit_samples_every_episode_spread_in_time():
     p = Params(samples=4)
     ctx = FitContext(np.array([0, 1, 2]), np.array([0, 20, 22]), np.array([20, 22, 22]), 22)
     rows = select_fit_frames(p, ctx)
-    np.testing.assert_array_equal(rows, [0, 6, 13, 19, 20, 21])
+    np.testing.assert_array_equal(rows, [0, 1, 6, 7, 13, 14, 19, 20, 21])  # each with its next frame
 
 
 def test_an_episode_the_fit_did_not_see_is_an_error_naming_it():
@@ -144,6 +155,7 @@ def test_a_fit_on_another_grid_is_an_error():
         {"pixel_threshold": 300},
         {"max_changed": 0},
         {"reference": "mode"},
+        {"max_step_change": 0},
     ],
 )
 def test_bad_params_are_config_errors(kw):
