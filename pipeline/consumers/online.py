@@ -170,7 +170,8 @@ class OnlineFeatures:
             raise ConfigError(
                 f"online: unknown stage(s) to skip {sorted(unknown)}; stages: {', '.join(by_name)}"
             )
-        skip |= self._episode_only(by_name)
+        episode_only = self._episode_only(by_name) - skip
+        skip |= episode_only
         active = {n for n, s in by_name.items() if n not in skip and is_enabled(s, self.config)}
         target = _producer(self.output)
         if target not in active:
@@ -178,6 +179,7 @@ class OnlineFeatures:
                 f"online: {self.output} comes from stage {target}, which is disabled or skipped"
             )
         self.stages = self._needed(target, by_name, active)
+        self._check_episode_only(episode_only)
         self._check_published()
         self.config = _without_unread_rollout(self.config, self.stages)
         root = self.store.root_group() if any(s.fit for s in self.stages) else None
@@ -186,20 +188,22 @@ class OnlineFeatures:
     def _episode_only(self, by_name: dict[str, Stage]) -> set[str]:
         """Stages that need a whole episode (motion's still picture): a rollout's new episode has none.
 
-        They are left out where no stage online changes with them: cluster ignores motion at
-        `motion_cut` 1, the default, and track, which reads it too, is no BC input. A store whose
-        cluster does use motion cannot give a rollout the vectors it was built with: refused.
+        They are left out; what reads them online must not change with them (`_check_episode_only`).
         """
-        if "motion" not in by_name or not is_enabled(by_name["motion"], self.config):
-            return set()
+        motion = by_name.get("motion")
+        return {"motion"} if motion is not None and is_enabled(motion, self.config) else set()
+
+    def _check_episode_only(self, left_out: set[str]) -> None:
+        """cluster ignores motion at `motion_cut` 1, the default, and track, which reads it too, is
+        no BC input. A store whose cluster does use motion cannot give a rollout the vectors it was
+        built with: refused."""
         cut = self.config.params("cluster").motion_cut
-        if cut < 1:
+        if "motion" in left_out and "cluster" in self.stage_names and cut < 1:
             raise ConfigError(
                 f"online: store {self.store_path} was built with stage motion feeding cluster "
                 f"(cluster.motion_cut={cut}); motion needs each episode's still picture, which a new "
                 "episode does not have. Build the store with cluster.motion_cut=1 (the default) for rollouts"
             )
-        return {"motion"}
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
         """The active stages that make an array the output is computed from (the planner's array

@@ -325,8 +325,9 @@ def _execute(config, store, source, index, plans, scheduler, progress) -> dict[s
         if s.fit is not None:
             fit_key = ("fit", s.name)
             if p.needs_fit:
-                job = _fit_job(p, ctx, n, str(out_root), lambda r: location(r)[0])
-                deps = _upstream_keys(s.fit_reads, np.asarray(job.frames) // chunk, location)
+                fit_reads = _fit_reads(p, by_name)
+                job = _fit_job(p, ctx, n, str(out_root), lambda r: location(r)[0], fit_reads)
+                deps = _upstream_keys(fit_reads, np.asarray(job.frames) // chunk, location)
                 graph[fit_key] = (run_fit, job, *deps)
                 targets.append(fit_key)
                 frames_per_key[fit_key] = (s.name, 0)
@@ -375,22 +376,35 @@ def gpu_resources(config: Config, keys: Iterable[Any]) -> dict[Any, dict[str, fl
     return {k: {name: 1} for k in keys if k[1] in on_device}
 
 
+def _enabled_optional(r: str, by_name: dict[str, StagePlan]) -> bool:
+    return not r.startswith(SOURCE_PREFIX) and by_name[SPECS[r].stage].status != Status.DISABLED
+
+
 def _chunk_reads(p: StagePlan, by_name: dict[str, StagePlan]) -> list[str]:
     """What a chunk of `p`'s stage reads: its reads and the optional ones whose stage is enabled."""
     s = p.stage
-    return list(s.reads) + [
-        r
-        for r in s.optional_reads
-        if not r.startswith(SOURCE_PREFIX) and by_name[SPECS[r].stage].status != Status.DISABLED
-    ]
+    return list(s.reads) + [r for r in s.optional_reads if _enabled_optional(r, by_name)]
 
 
-def _fit_job(p: StagePlan, ctx: FitContext, n: int, out_root: Any, root_of: Callable[[str], Any]) -> FitJob:
+def _fit_reads(p: StagePlan, by_name: dict[str, StagePlan]) -> list[str]:
+    """What `p`'s fit reads: its fit reads, less the optional ones whose stage is disabled."""
+    s = p.stage
+    return [r for r in s.fit_reads if r not in s.optional_reads or _enabled_optional(r, by_name)]
+
+
+def _fit_job(
+    p: StagePlan,
+    ctx: FitContext,
+    n: int,
+    out_root: Any,
+    root_of: Callable[[str], Any],
+    reads: list[str],
+) -> FitJob:
     s = p.stage
     frames = np.unique(np.asarray(s.select_fit_frames(p.params, ctx), dtype=np.int64))
     if frames.size == 0 or frames.min() < 0 or frames.max() >= n:
         raise ConfigError(f"stage {s.name}: fit selected no valid frames")
-    fit_inputs = tuple((r, root_of(r)) for r in s.fit_reads)
+    fit_inputs = tuple((r, root_of(r)) for r in reads)
     return FitJob(s.name, p.params, tuple(int(f) for f in frames), out_root, fit_inputs)
 
 
@@ -578,8 +592,9 @@ def _build_versioned(
     committed. A failure commits the chunks that finished before it is raised."""
     chunk, n = config.run.chunk_frames, index.n_frames
     s = p.stage
-    reads = _chunk_reads(p, {q.stage.name: q for q in plans})
-    inputs = {group_of(r) for r in [*reads, *s.fit_reads] if not r.startswith(SOURCE_PREFIX)}
+    by_name = {q.stage.name: q for q in plans}
+    reads, fit_reads = _chunk_reads(p, by_name), _fit_reads(p, by_name)
+    inputs = {group_of(r) for r in [*reads, *fit_reads] if not r.startswith(SOURCE_PREFIX)}
     build = store.begin_build(
         s.name, p.fingerprint, p.groups, restart=p.status == Status.FORCED, inputs=inputs
     )
@@ -590,7 +605,7 @@ def _build_versioned(
         store.write_build(build, lambda root: _write_episode_table(root, index), "episode table")
     phases: list[list[ChunkJob | FitJob]] = []
     if p.needs_fit:
-        phases.append([_fit_job(p, fit_context(index), n, None, lambda r: None)])
+        phases.append([_fit_job(p, fit_context(index), n, None, lambda r: None, fit_reads)])
     jobs = [_chunk_job(p, i, n, chunk, None, reads, lambda r: None, source, False) for i in p.todo]
     if jobs and not build.done:
         phases.append([dataclasses.replace(jobs[0], create=True)])

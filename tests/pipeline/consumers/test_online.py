@@ -146,6 +146,26 @@ def test_a_stage_whose_upstream_was_rebuilt_is_refused(shapes_store, tmp_path, m
     OnlineFeatures(store, "soft")  # the original store is untouched and current
 
 
+def test_motion_is_left_out_online_unless_cluster_uses_it(shapes_store, tmp_path, monkeypatch):
+    """motion needs each episode's still picture, which a rollout's new episode lacks: online leaves
+    it out while cluster ignores it (motion_cut 1, the default), and refuses a store whose cluster
+    was built reading it."""
+    import shutil
+
+    store, source = shapes_store
+    assert "motion" in {s for s in zarr.open_group(str(store), mode="r").group_keys()}
+    assert "motion" not in OnlineFeatures(store, "soft").stage_names
+    copy = tmp_path / "s.zarr"
+    shutil.copytree(store, copy)
+    shutil.copytree(store.with_name(store.name + ".soft"), copy.with_name(copy.name + ".soft"))
+    monkeypatch.setenv("SOFT_DATASETS", str(store.parent / "reg"))
+    config = build_config("tiny_shapes", list(all_stages()), [*SETS, "cluster.motion_cut=0.5"])
+    run(config, copy, source, progress=False, echo=lambda s: None)
+    with pytest.raises(ConfigError, match=r"cluster.motion_cut=0.5.*still picture"):
+        OnlineFeatures(copy, "soft")
+    assert OnlineFeatures(copy, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+
+
 def test_optional_reads_change_only_the_writes_declared(shapes_store):
     """`Stage.optional_changes` is what lets online features leave a stage out: with and without
     its optional reads, every other write of the stage is identical."""
