@@ -35,10 +35,12 @@ Clusters smaller than `min_area` (fraction of all patches) are merged into the
 cluster they are most affine to, or dropped to background. Labels are 1..n in
 order of decreasing area; 0 is background.
 
-With stage `motion` on (`motion.enabled=true`, off by default), A is multiplied by
-1 - (1 - motion_cut)·|m_i - m_j|, m the fraction of each patch that differs from its
-episode's median picture: it only separates a moving patch from a still one (a cup in the
-gripper's jaws from the gripper) and never joins what the rollout keeps apart.
+With `motion_cut` < 1 (default 1: off), A is multiplied by 1 - (1 - motion_cut)·|m_i - m_j|,
+m the fraction of each patch that differs from its episode's still picture (stage motion): it
+only separates a moving patch from a still one (a cup in the gripper's jaws from the gripper)
+and never joins what the rollout keeps apart. It lifts pickupcup and splits robosuite's arm
+between its still base and moving links (docs/discovery.md, "Motion"), and a store built with
+it cannot feed rollouts, so it stays off; `track` uses the cue instead.
 
 Backbones without attention (ConvNeXt, the paper's SOFT*) have no rollout: R is
 then the cosine similarity of the patch features (negative values clipped to 0),
@@ -86,8 +88,8 @@ class Params:
     )
     motion_cut: float = param(
         1.0,
-        help="affinity of a moving and a still patch is scaled towards this when stage motion is on "
-        "(motion.enabled=true); 1 = ignore motion",
+        help="affinity of a moving and a still patch is scaled towards this (stage motion's cue); "
+        "1 = ignore motion (the default; a store built with < 1 cannot feed eval-bc's rollouts)",
     )
     seed: int = param(0, help="k-means seed")
     n_init: int = param(4, help="k-means restarts")

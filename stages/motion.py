@@ -12,18 +12,28 @@ an object that stays put (a nail box, a button box, a cube under the gripper). S
 tells the robot from what it works on, and what was carried from what was not; it does not
 tell a still object from the table, which is why `background` does not use it alone.
 
-`cluster` reads `motion/moving`, when this stage is on, to keep moving and still patches apart
-(`cluster.motion_cut`). It is off by default: on the tuning scenes it lifts FG-ARI where a still
-object touches the gripper (+0.10 on pickupcup) and costs 0.01-0.03 elsewhere, because the
-median picture holds the arm where it hovers, so its textureless interior reads "still" there
-and the cut splits the arm (docs/discovery.md, "Motion").
-A frame in which most pixels changed (a moved camera, a light switched) has no cue: its
-row is NaN and the clustering ignores it.
+`track` reads `motion/moving` (on by default): two segments that touch in a frame and both
+move there are one body in that frame, so the arm's rod and the hand the rollout tells apart
+share an id (docs/discovery.md, "track"). `cluster` can read it too (`cluster.motion_cut` < 1,
+off by default): the cut lifts pickupcup and splits an arm whose base stays still.
 
-Online features (a rollout's new episode) have no median picture yet, so a store built with
-this stage on cannot feed `eval-bc`'s rollouts: the stage names the episode it has no fit for.
+**The still picture** (`reference`). The plain per-pixel median holds the arm wherever it
+hovers for more than half of the samples; its textureless interior then reads "still".
+`background` (the default) takes each cell's median over only the samples in which background
+removal dropped its patch, so the arm, which removal keeps, never enters it; a cell kept in
+every sample (an object that never moves, furniture removal keeps) falls back to the plain
+median and so reads still, as it should.
 
-The median is taken over `samples` frames spread over each episode (`fit`), at `cells`
+**No video, no cue.** A frame in which most pixels changed (a moved camera, a light switched)
+has no cue: its row is NaN. An "episode" whose consecutive frames differ in most cells is no
+video of a fixed camera at all (shapestacks_sim's batches of independent renders: 66% of cells
+a step, against 2-4% on the robot videos): every row of it is NaN. The fit therefore samples
+each frame with the one after it.
+
+Online features (a rollout's new episode) have no still picture, so they leave this stage
+out; they refuse a store whose cluster read it (`pipeline/consumers/online.py`).
+
+The still picture is taken over `samples` frames spread over each episode (`fit`), at `cells`
 cells per patch side, so the state is small: one (gh·cells, gw·cells, 3) picture an episode.
 """
 

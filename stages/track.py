@@ -21,6 +21,13 @@ already pooled):
   of their mean path length. A wrist and a gripper, or two links of a rigid arm
   moving as one, merge; a hand passing an object that stays put does not, and
   nothing that never moves merges with its neighbour.
+- **Moving bodies** (`join_moving`, with stage motion). Segment centroids are too noisy for
+  co-motion to fire on real frames (docs/discovery.md), so a patch-level cue does it per
+  frame: two segments that touch and both move there (stage motion's `motion/moving`, mean
+  over the segment at least `moving_threshold`) are one body in that frame and share the id
+  of the larger. A still object beside the hand keeps its own; an object the gripper carries
+  moves with it and joins it while carried. Frames without a cue (a moved camera, or a
+  "video" of unrelated pictures) join nothing. Several slots of a frame can then share one id.
 
 Track ids are 1..T per episode in order of first appearance; 0 is background or
 a segment without a slot (beyond describe's K). The linking runs in `fit` over
