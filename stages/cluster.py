@@ -40,7 +40,7 @@ m the fraction of each patch that differs from its episode's still picture (stag
 only separates a moving patch from a still one (a cup in the gripper's jaws from the gripper)
 and never joins what the rollout keeps apart. It lifts pickupcup and splits robosuite's arm
 between its still base and moving links (docs/discovery.md, "Motion"), and a store built with
-it cannot feed rollouts, so it stays off; `track` uses the cue instead.
+it cannot feed rollouts, so it stays off; with `motion.enabled=true`, `track` uses the cue.
 
 Backbones without attention (ConvNeXt, the paper's SOFT*) have no rollout: R is
 then the cosine similarity of the patch features (negative values clipped to 0),

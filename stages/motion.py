@@ -12,10 +12,13 @@ an object that stays put (a nail box, a button box, a cube under the gripper). S
 tells the robot from what it works on, and what was carried from what was not; it does not
 tell a still object from the table, which is why `background` does not use it alone.
 
-`track` reads `motion/moving` (on by default): two segments that touch in a frame and both
-move there are one body in that frame, so the arm's rod and the hand the rollout tells apart
-share an id (docs/discovery.md, "track"). `cluster` can read it too (`cluster.motion_cut` < 1,
-off by default): the cut lifts pickupcup and splits an arm whose base stays still.
+`track` reads `motion/moving` when this stage is on (`motion.enabled=true`, off by default):
+two segments that touch in a frame and both move there are one body in that frame, so the
+arm's rod and the hand the rollout tells apart share an id. That lifts sim_pickupcup's tracked
+FG-ARI from 0.586 to 0.639 and drops mw_hammer's from 0.817 to 0.590, where the hammer rides
+in the gripper for most of the episode and joins the arm (docs/discovery.md, "track"); hence
+off. `cluster` can read it too (`cluster.motion_cut` < 1, off by default): the cut lifts
+pickupcup and splits an arm whose base stays still.
 
 **The still picture** (`reference`). The plain per-pixel median holds the arm wherever it
 hovers for more than half of the samples; its textureless interior then reads "still".
@@ -52,8 +55,9 @@ from pipeline.core.stage import Arrays, FitContext, Stage, param
 @dataclass(frozen=True)
 class Params:
     enabled: bool = param(
-        True,
-        help="find moving patches against each episode's still picture (read by track; cluster with motion_cut < 1)",
+        False,
+        help="find moving patches against each episode's still picture, for track's moving bodies "
+        "(off by default: they join a carried object to the arm; docs/discovery.md)",
     )
     samples: int = param(12, help="frames spread over each episode that the median is taken over")
     cells: int = param(7, help="cells per patch side the pictures are compared at (area-averaged)")

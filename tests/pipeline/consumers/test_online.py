@@ -153,17 +153,20 @@ def test_motion_is_left_out_online_unless_cluster_uses_it(shapes_store, tmp_path
     import shutil
 
     store, source = shapes_store
-    assert "motion" in {s for s in zarr.open_group(str(store), mode="r").group_keys()}
-    assert "motion" not in OnlineFeatures(store, "soft").stage_names
-    copy = tmp_path / "s.zarr"
-    shutil.copytree(store, copy)
-    shutil.copytree(store.with_name(store.name + ".soft"), copy.with_name(copy.name + ".soft"))
     monkeypatch.setenv("SOFT_DATASETS", str(store.parent / "reg"))
-    config = build_config("tiny_shapes", list(all_stages()), [*SETS, "cluster.motion_cut=0.5"])
-    run(config, copy, source, progress=False, echo=lambda s: None)
-    with pytest.raises(ConfigError, match=r"cluster.motion_cut=0.5.*still picture"):
-        OnlineFeatures(copy, "soft")
-    assert OnlineFeatures(copy, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+    for name, sets, refused in (("on", [], False), ("cut", ["cluster.motion_cut=0.5"], True)):
+        copy = tmp_path / f"{name}.zarr"
+        shutil.copytree(store, copy)
+        shutil.copytree(store.with_name(store.name + ".soft"), copy.with_name(copy.name + ".soft"))
+        config = build_config("tiny_shapes", list(all_stages()), [*SETS, "motion.enabled=true", *sets])
+        run(config, copy, source, progress=False, echo=lambda s: None)
+        assert "motion" in set(zarr.open_group(str(copy), mode="r").group_keys())
+        if refused:
+            with pytest.raises(ConfigError, match=r"cluster.motion_cut=0.5.*still picture"):
+                OnlineFeatures(copy, "soft")
+        else:
+            assert "motion" not in OnlineFeatures(copy, "soft").stage_names
+        assert OnlineFeatures(copy, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
 
 
 def test_optional_reads_change_only_the_writes_declared(shapes_store):
