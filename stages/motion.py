@@ -43,6 +43,7 @@ cells per patch side, so the state is small: one (gh·cells, gw·cells, 3) pictu
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 import torch
@@ -72,7 +73,7 @@ class Params:
         help="an episode whose consecutive frames differ in more than this fraction of cells (median "
         "over the sampled pairs) is not a video of a fixed camera: no cue for any of its frames",
     )
-    reference: str = param(
+    reference: Literal["median", "background"] = param(
         "background",
         help="the still picture: 'median' of the sampled frames, or 'background', the median of only "
         "the samples in which background removal dropped the patch (the arm never enters it), the "
