@@ -361,5 +361,19 @@ def test_motion_is_off_by_default_and_turning_it_on_reruns_only_motion_and_downs
     moving = g["motion/moving"][...]
     n = int(np.prod(g["attend/grid_shape"][0]))
     assert moving.shape == (g["frames/image"].shape[0], n)
-    assert np.nanmin(moving) >= 0 and np.nanmax(moving) <= 1
-    assert features("tiny", store, [*keep, "motion.enabled=true"]).status("cluster") == "fresh"
+    # the tiny fixture's frames change in most cells from one to the next: no video, so no cue,
+    # and exactly the rows of the episodes the fit found to be no video are NaN
+    video = dict(zip(g["motion/fit/episodes"][...], g["motion/fit/video"][...]))
+    is_video = np.array([video[e] for e in g["frames/episode_index"][...]])
+    assert np.isnan(moving[~is_video]).all()
+    assert not is_video.any()
+    # taken as a video whatever its steps, it gets fractions in [0, 1] (NaN only where a frame
+    # changed in most cells)
+    features("tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1"])
+    moving = zarr.open_group(str(store), mode="r")["motion/moving"][...].astype(np.float32)
+    assert np.isfinite(moving).any()
+    assert (moving[np.isfinite(moving)] >= 0).all() and (moving[np.isfinite(moving)] <= 1).all()
+    assert (
+        features("tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1"]).status("cluster")
+        == "fresh"
+    )
