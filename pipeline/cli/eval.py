@@ -46,6 +46,7 @@ def bc_protocol(args: argparse.Namespace):
     given = {
         "demos": args.demos,
         "seeds": args.seeds,
+        "first_seed": args.first_seed,
         "screen": args.screen,
         "fresh": args.fresh,
         "horizon": args.horizon,
@@ -189,6 +190,12 @@ def add_parser(subparsers) -> None:
         "--demos", type=int, help="training demonstrations (default: mw_hammer 10, sim_pickupcup 100)"
     )
     b.add_argument("--seeds", type=int, help="seeds: demo draw, policy init, scenes (default 3; --quick 1)")
+    b.add_argument(
+        "--first-seed",
+        type=int,
+        help="run seeds N..N+seeds-1 (default 0): a suite's seeds split over runs or machines, "
+        "whose rows join in one --out folder",
+    )
     b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 3; --quick 2)")
     b.add_argument("--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 15; --quick 8)")
     b.add_argument(

@@ -89,6 +89,9 @@ HORIZON_FACTOR = 3  # default horizon: 3x the longest demonstration, capped
 class Protocol:
     demos: int | None = None  # None: DEFAULT_DEMOS of the simulator
     seeds: int = 3
+    # The first seed: seeds first_seed..first_seed + seeds - 1, so one suite's seeds can be split over
+    # several runs or machines; every row is keyed by its own seed, so the rows join into one report.
+    first_seed: int = 0
     # Sized so the default (4 feature sets + 2 calibration rows, 3 seeds) fits in 2 hours on 2 CPU cores
     # at the measured ~0.15 s (soft) / ~0.12 s (flat) per rollout step: docs/eval.md.
     screen: int = 3  # scenes per checkpoint, shared by checkpoints and feature sets
@@ -104,6 +107,10 @@ class Protocol:
     shifts: tuple[str, ...] = ()
     shift_strength: float = 1.0
 
+    @property
+    def seed_range(self) -> range:
+        return range(self.first_seed, self.first_seed + self.seeds)
+
     @classmethod
     def quick(cls, **kw: Any) -> Protocol:
         """One seed, two checkpoints of 5k steps, 2 + 8 scenes: a check in under 20 minutes."""
@@ -117,10 +124,14 @@ class Protocol:
             raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
         if self.train.steps < 1 or self.train.checkpoints < 1:
             raise ConfigError("eval-bc: --train-steps and --checkpoints must be >= 1")
-        if not 0 <= self.scene_offset <= FRESH_BASE - SCREEN_BASE - self.seeds:
+        if self.first_seed < 0:
+            raise ConfigError(f"eval-bc: --first-seed must be >= 0, got {self.first_seed}")
+        last = self.first_seed + self.seeds
+        if not 0 <= self.scene_offset <= FRESH_BASE - SCREEN_BASE - last:
             raise ConfigError(
-                f"eval-bc: --scene-offset must be in 0..{FRESH_BASE - SCREEN_BASE - self.seeds} with "
-                f"{self.seeds} seeds, so screening and fresh scenes never overlap; got {self.scene_offset}"
+                f"eval-bc: --scene-offset must be in 0..{FRESH_BASE - SCREEN_BASE - last} with seeds "
+                f"{self.first_seed}..{last - 1}, so screening and fresh scenes never overlap; "
+                f"got {self.scene_offset}"
             )
         if self.horizon is not None and not 1 <= self.horizon <= HORIZON_CAP:
             raise ConfigError(f"eval-bc: horizon must be in 1..{HORIZON_CAP}, got {self.horizon}")
@@ -495,14 +506,15 @@ def row_key(
     seed: int,
 ) -> str:
     """Everything that defines one (feature set, seed) row: the dataset, the fingerprints of the
-    stages its input is computed from (`row_stages`), the protocol (not `seeds`, which only says
-    how many rows, nor `envs`, which only batches the same episodes), the demos and the horizon."""
+    stages its input is computed from (`row_stages`), the protocol (not `seeds` and `first_seed`,
+    which only say which rows, nor `envs`, which only batches the same episodes), the demos and the
+    horizon."""
     import hashlib
     import json
 
     spec = dataclasses.asdict(protocol)
-    spec.pop("seeds")
-    spec.pop("envs")
+    for which_rows in ("seeds", "first_seed", "envs"):
+        spec.pop(which_rows)
     spec.update(demos=demos, horizon=horizon)
     body = {
         "version": ROW_VERSION,
@@ -604,7 +616,8 @@ def eval_bc(
     n_ckpt = len(protocol.train.checkpoint_steps())
     per_set = n_ckpt * protocol.screen + protocol.fresh * (1 + len(protocol.shifts))
     echo(
-        f"eval-bc {dataset}: {len(sets)} feature sets x {protocol.seeds} seeds x {per_set} episodes "
+        f"eval-bc {dataset}: {len(sets)} feature sets x seeds {protocol.first_seed}..{protocol.seed_range[-1]} x "
+        f"{per_set} episodes "
         f"(horizon {horizon}, {protocol.envs} environments in lockstep"
         + (f", scene bases shifted by {protocol.scene_offset})" if protocol.scene_offset else ")")
     )
@@ -660,7 +673,7 @@ def eval_bc(
             bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
 
         try:
-            for seed in range(protocol.seeds):
+            for seed in protocol.seed_range:
                 seed_now[0] = seed
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
                 data = all_frames.select(episode_rows(fs, chosen))

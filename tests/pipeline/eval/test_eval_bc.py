@@ -170,6 +170,8 @@ def test_command_line_protocol():
     steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
     assert steps.train.checkpoint_steps() == [100, 200, 300]
     assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
+    split = bc_protocol(parser().parse_args(["eval-bc", "--first-seed", "2", "--seeds", "1"]))
+    assert list(split.seed_range) == [2]
 
 
 def test_protocol_refuses_what_cannot_run():
@@ -182,6 +184,10 @@ def test_protocol_refuses_what_cannot_run():
     Protocol(scene_offset=997).check()  # 3 seeds: screening bases up to 1999, fresh from 2997
     with pytest.raises(ConfigError, match="scene-offset must be in 0..997"):
         Protocol(scene_offset=998).check()
+    with pytest.raises(ConfigError, match=r"scene-offset must be in 0..995 with seeds 2..4"):
+        Protocol(first_seed=2, scene_offset=997).check()
+    with pytest.raises(ConfigError, match="first-seed must be >= 0"):
+        Protocol(first_seed=-1).check()
 
 
 def test_shifted_rollouts_pair_with_the_fresh_scenes(hammer_registry):
@@ -318,6 +324,23 @@ def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registr
     calls.clear()
     _suite(tmp, out, dataclasses.replace(TINY_SUITE, fresh=3))
     assert calls == ["soft_geom", "flat_cls"]
+
+
+def test_a_suite_split_over_runs_by_first_seed_joins_in_one_report(hammer_registry, monkeypatch):
+    """--first-seed runs a later seed alone; a run over all seeds then computes only the others and
+    reports every seed, the split-off rows unchanged."""
+    tmp = hammer_registry
+    out = tmp / "out_split"
+    calls: list[str] = []
+    _record_rows(monkeypatch, calls, [])
+    later = _suite(tmp, out, dataclasses.replace(TINY_SUITE, first_seed=1))
+    assert calls == ["soft_geom", "flat_cls"] and {r.seed for r in later.results} == {1}
+
+    calls.clear()
+    both = _suite(tmp, out, dataclasses.replace(TINY_SUITE, seeds=2))
+    assert calls == ["soft_geom", "flat_cls"] and both.rows_reused == 2  # seed 0 computed, seed 1 reused
+    assert {r.seed for r in both.results} == {0, 1}
+    assert [r for r in both.results if r.seed == 1] == later.results
 
 
 def test_rows_resume_after_a_run_that_rebuilt_a_stage_and_outlive_stages_they_do_not_read(
