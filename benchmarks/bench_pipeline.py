@@ -102,7 +102,7 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
         if not is_enabled(s, config):
             continue
         params = config.params(s.name)
-        names = [r for r in (*s.reads, *s.optional_reads) if not r.startswith(SOURCE_PREFIX)]
+        names = [r for r in s.chunk_inputs(params) if not r.startswith(SOURCE_PREFIX)]
         inputs_spec = tuple((r, str(store)) for r in names)
         fit_s = 0.0
         state = {}
@@ -110,7 +110,9 @@ def stage_compute_times(config, store: Path, source, n: int) -> dict[str, tuple[
             from pipeline.engine.runner import fit_context
 
             frames = np.unique(np.asarray(s.select_fit_frames(params, fit_context(source.scan()))))
-            fit_in = read_inputs(tuple((r, str(store)) for r in s.fit_reads), frames, s.optional_reads)
+            fit_in = read_inputs(
+                tuple((r, str(store)) for r in s.fit_inputs(params)), frames, s.optional_reads
+            )
             t = time.process_time()
             with threadpool_limits(limits=1):  # as run_fit runs it (the stage contract)
                 s.fit(params, fit_in)

@@ -41,6 +41,8 @@ only separates a moving patch from a still one (a cup in the gripper's jaws from
 and never joins what the rollout keeps apart. It lifts pickupcup and splits robosuite's arm
 between its still base and moving links (docs/discovery.md, "Motion"), and a store built with
 it cannot feed rollouts, so it stays off; with `motion.enabled=true`, `track` uses the cue.
+At 1 cluster does not read the cue at all (`uses_optional`): enabling motion leaves cluster,
+and what is built on it, fresh.
 
 Backbones without attention (ConvNeXt, the paper's SOFT*) have no rollout: R is
 then the cosine similarity of the patch features (negative values clipped to 0),
@@ -398,11 +400,17 @@ def compute(p: Params, inputs: Arrays, state: Arrays) -> dict[str, np.ndarray]:
     return {"cluster/labels": labels, "cluster/n_objects": n_objects, "cluster/eigvals": eigvals}
 
 
+def uses_optional(p: Params) -> tuple[str, ...]:
+    """motion's cue only with a cut: at `motion_cut` 1 enabling motion must not rebuild cluster."""
+    return ("attend/rollout", "background/keep") + (("motion/moving",) if p.motion_cut < 1 else ())
+
+
 STAGE = Stage(
     name="cluster",
     params=Params,
     reads=("attend/grid_shape", "attend/feats", "frames/episode_index", "frames/frame_index"),
     optional_reads=("attend/rollout", "background/keep", "motion/moving"),
+    uses_optional=uses_optional,
     writes=("cluster/labels", "cluster/n_objects", "cluster/eigvals"),
     helpers=("stages.spectral", "pipeline.models.devices"),
     compute=compute,

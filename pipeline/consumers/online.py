@@ -210,7 +210,7 @@ class OnlineFeatures:
         walk), in registry order; a required read of an inactive stage is an error. A stage whose
         optional reads change nothing the output needs is left out (refine, for the BC vectors)."""
         stages = all_stages()
-        self.arrays = arrays_needed(self.output, [s for s in stages if s.name in active])
+        self.arrays = arrays_needed(self.output, [s for s in stages if s.name in active], self.config)
         need = {s.name for s in stages for w in s.writes + s.optional_writes if w in self.arrays}
         by_group = writers(stages)
         for name in sorted(need):
@@ -275,9 +275,9 @@ class OnlineFeatures:
         raw.update({k: np.asarray(v) for k, v in source.items() if k != "image"})
         arrays: dict[str, np.ndarray] = {SOURCE_PREFIX + k: v for k, v in raw.items()}
         for s in self.stages:
-            inputs = {r: arrays[r] for r in s.reads}
-            inputs.update({r: arrays[r] for r in s.optional_reads if r in arrays})
             params, state = self.config.params(s.name), self.state.get(s.name, {})
+            inputs = {r: arrays[r] for r in s.reads}
+            inputs.update({r: arrays[r] for r in s.optional_used(params) if r in arrays})
             arrays.update(call_stage(s, params, inputs, state, b, f"an online batch of {b} frames"))
         # a needed stage's other writes may lack a skipped optional read (describe's pixel geometry
         # without the CRF): only the arrays the output is computed from are returned
@@ -310,7 +310,7 @@ class OnlineFeatures:
 def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
     """Skip the attention rollout when no needed stage reads it (flat feature sets): it changes no
     other attend array and costs about a quarter of attend's time per frame."""
-    reads = {r for s in stages for r in (*s.reads, *s.optional_reads)}
+    reads = {r for s in stages for r in s.chunk_inputs(config.params(s.name))}
     if "attend/rollout" in reads or "attend" not in config.stage_params:
         return config
     params = dict(config.stage_params)

@@ -9,7 +9,7 @@ keeps each one testable on small arrays and each run incremental.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -68,6 +68,11 @@ class Stage:
     optional_changes: the writes that `optional_reads` change (None: all of them). Online
               features skip a producer of an optional read when no array they need
               is among these (describe's CRF masks change only its pixel geometry).
+    uses_optional: optional ``uses_optional(params) -> names``: the optional reads
+              these parameters use (None: all of them). An optional read the
+              parameters ignore (cluster's motion at ``motion_cut=1``) can change
+              nothing, so it is not read, its stage is not upstream (a rebuild of it
+              does not rebuild this one) and online features need not have it.
     optional_writes: arrays a stage may or may not produce (ground truth
               exists only for some sources).
     fit:      optional ``fit(params, inputs) -> state`` over the frames chosen
@@ -100,6 +105,7 @@ class Stage:
     fit: Callable[[Any, Arrays], dict[str, np.ndarray]] | None = None
     fit_reads: tuple[str, ...] = ()
     select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None
+    uses_optional: Callable[[Any], Collection[str]] | None = None
     enabled: Callable[[Any], bool] | None = None
     summary: Callable[[Arrays], str] | None = None
     summary_reads: tuple[str, ...] = ()
@@ -113,6 +119,31 @@ class Stage:
 
     @property
     def upstream_groups(self) -> set[str]:
-        """Store groups (stage names) this stage depends on."""
+        """Store groups (stage names) this stage may depend on, whatever its parameters."""
         names = self.reads + self.optional_reads + self.fit_reads
         return {n.split("/", 1)[0] for n in names}
+
+    def optional_used(self, params: Any) -> tuple[str, ...]:
+        """The optional reads `params` use (`uses_optional`), in declared order; all without the hook."""
+        if self.uses_optional is None:
+            return self.optional_reads
+        used = set(self.uses_optional(params))
+        unknown = used - set(self.optional_reads)
+        if unknown:
+            raise RuntimeError(
+                f"stage {self.name!r}: uses_optional names {sorted(unknown)}, which are not optional_reads"
+            )
+        return tuple(r for r in self.optional_reads if r in used)
+
+    def chunk_inputs(self, params: Any) -> tuple[str, ...]:
+        """What `compute` may read under `params`: the reads and the optional reads they use."""
+        return self.reads + self.optional_used(params)
+
+    def fit_inputs(self, params: Any) -> tuple[str, ...]:
+        """What `fit` may read under `params`: `fit_reads` less the optional reads they ignore."""
+        used = self.optional_used(params)
+        return tuple(r for r in self.fit_reads if r not in self.optional_reads or r in used)
+
+    def inputs(self, params: Any) -> tuple[str, ...]:
+        """Every array the stage may read under `params`, chunks and fit together (its upstream)."""
+        return tuple(dict.fromkeys(self.chunk_inputs(params) + self.fit_inputs(params)))

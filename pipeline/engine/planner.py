@@ -6,8 +6,9 @@ the source's identity come in as values, so tests can plan toy stages on a hand-
 
 A stage's fingerprint hashes its name, version, code identity (pipeline/core/fingerprints.py),
 result-defining parameters and the fingerprints of the stages it reads; ingest adds the
-source's identity. Equal to the published one: fresh. Otherwise it resumes, recomputes or is
-new, and `reason` says what differs.
+source's identity. An optional read the stage's parameters ignore (`Stage.uses_optional`) is not
+a read: its stage is not upstream, so enabling or rebuilding it leaves this stage fresh. Equal to
+the published one: fresh. Otherwise it resumes, recomputes or is new, and `reason` says what differs.
 """
 
 from __future__ import annotations
@@ -123,39 +124,56 @@ def writers(stages: tuple[Stage, ...] | list[Stage]) -> dict[str, str]:
     return {group_of(a): s.name for s in stages for a in s.writes + s.optional_writes}
 
 
-def producers_of(stage: Stage, by_group: dict[str, str]) -> set[str]:
-    return {by_group[g] for g in stage.upstream_groups if g in by_group} - {stage.name}
+def producers_of(stage: Stage, by_group: dict[str, str], params: Any = None) -> set[str]:
+    """The stages `stage` reads from: under `params`, only those of the optional reads it uses
+    (`Stage.inputs`); without, all it declares (the registry's order)."""
+    groups = stage.upstream_groups if params is None else {group_of(r) for r in stage.inputs(params)}
+    return {by_group[g] for g in groups if g in by_group} - {stage.name}
 
 
-def downstream(name: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
-    """`name` and every stage that depends on it, directly or not (stages in dependency order)."""
+def downstream(name: str, stages: tuple[Stage, ...] | list[Stage], config: Config | None = None) -> set[str]:
+    """`name` and every stage that depends on it, directly or not (stages in dependency order);
+    with `config`, through the optional reads its parameters use only."""
     by_group = writers(stages)
     out = {name}
     for s in stages:
-        if producers_of(s, by_group) & out:
+        if producers_of(s, by_group, config.params(s.name) if config else None) & out:
             out.add(s.name)
     return out
 
 
-def arrays_needed(array: str, stages: tuple[Stage, ...] | list[Stage]) -> set[str]:
+def needed_by(
+    array: str, stages: tuple[Stage, ...] | list[Stage], config: Config | None = None
+) -> dict[str, str]:
+    """`arrays_needed`, each with the needed array whose computation reads it (`array`: itself), so
+    a caller can say which stage needs an array."""
+    by_array = {w: s for s in stages for w in s.writes + s.optional_writes}
+    out: dict[str, str] = {}
+    todo = [(array, array)]
+    while todo:
+        a, by = todo.pop()
+        if a in out or a not in by_array:
+            continue
+        out[a] = by
+        s = by_array[a]
+        reads = s.reads
+        if s.optional_changes is None or a in s.optional_changes:
+            reads += s.optional_reads if config is None else s.optional_used(config.params(s.name))
+        todo += [(r, a) for r in reads]
+    return out
+
+
+def arrays_needed(
+    array: str, stages: tuple[Stage, ...] | list[Stage], config: Config | None = None
+) -> set[str]:
     """`array` and every array among `stages`' writes it is computed from, directly or not.
 
     A stage's required reads are always needed; its optional reads only for the writes they change
-    (`Stage.optional_changes`). Online features use this to leave out stages that change nothing
+    (`Stage.optional_changes`) and, with `config`, only those its parameters use
+    (`Stage.uses_optional`). Online features use this to leave out stages that change nothing
     they return (the CRF, for the BC vectors).
     """
-    by_array = {w: s for s in stages for w in s.writes + s.optional_writes}
-    out, todo = set(), [array]
-    while todo:
-        a = todo.pop()
-        if a in out or a not in by_array:
-            continue
-        out.add(a)
-        s = by_array[a]
-        todo += s.reads
-        if s.optional_changes is None or a in s.optional_changes:
-            todo += s.optional_reads
-    return out
+    return set(needed_by(array, stages, config))
 
 
 # --- planning ------------------------------------------------------------------------------------------
@@ -184,7 +202,7 @@ def plan(
             raise ConfigError(f"{flag} {value!r}: no such stage; stages: {', '.join(names)}")
     forced: set[str] = set()
     if from_stage:
-        forced |= downstream(from_stage, stages)
+        forced |= downstream(from_stage, stages, config)
     if force:
         forced |= {only} if only else set(names)
     by_group = writers(stages)
@@ -198,7 +216,7 @@ def plan(
                 s, params, "", Status.DISABLED, "disabled in the configuration", n_chunks
             )
             continue
-        ups = sorted(producers_of(s, by_group))
+        ups = sorted(producers_of(s, by_group, params))
         for u in ups:
             if plans[u].status == Status.DISABLED and any(group_of(r) in plans[u].groups for r in s.reads):
                 raise ConfigError(f"stage {s.name} needs {u}, which is disabled")
@@ -242,7 +260,7 @@ def plan(
         for name, p in plans.items():
             if name == only or not p.runs:
                 continue
-            if only in downstream(name, stages):
+            if only in downstream(name, stages, config):
                 raise ConfigError(
                     f"--only {only}: upstream stage {name} is not up to date ({p.reason}); "
                     f"run without --only, or with --from {name}"
@@ -296,7 +314,7 @@ def _plan_restores(
         if not p.runs:
             continue
         s = p.stage
-        needed = set(s.reads) | set(s.optional_reads) | (set(s.fit_reads) if p.needs_fit else set())
+        needed = set(s.chunk_inputs(p.params)) | (set(s.fit_inputs(p.params)) if p.needs_fit else set())
         by_owner: dict[str, list[str]] = {}
         for r in sorted(needed):
             if r.startswith(SOURCE_PREFIX) or r not in owner:

@@ -187,11 +187,7 @@ def apply_retention(store: StoreWriter, plans: list[StagePlan], retention: str) 
         names = [
             a
             for a in sorted(n for n in published if n in drop and owner.get(n) == p.stage.name)
-            if all(
-                q.stage.name in current
-                for q in live
-                if a in (*q.stage.reads, *q.stage.optional_reads, *q.stage.fit_reads)
-            )
+            if all(q.stage.name in current for q in live if a in q.stage.inputs(q.params))
         ]
         if names:
             dropped += store.drop_arrays(names, retention).items()
@@ -381,15 +377,17 @@ def _enabled_optional(r: str, by_name: dict[str, StagePlan]) -> bool:
 
 
 def _chunk_reads(p: StagePlan, by_name: dict[str, StagePlan]) -> list[str]:
-    """What a chunk of `p`'s stage reads: its reads and the optional ones whose stage is enabled."""
+    """What a chunk of `p`'s stage reads: its reads and the optional ones its parameters use
+    (`Stage.uses_optional`) whose stage is enabled; the planner's upstream is the same."""
     s = p.stage
-    return list(s.reads) + [r for r in s.optional_reads if _enabled_optional(r, by_name)]
+    return list(s.reads) + [r for r in s.optional_used(p.params) if _enabled_optional(r, by_name)]
 
 
 def _fit_reads(p: StagePlan, by_name: dict[str, StagePlan]) -> list[str]:
-    """What `p`'s fit reads: its fit reads, less the optional ones whose stage is disabled."""
+    """What `p`'s fit reads: its fit reads, less the optional ones its parameters ignore or whose
+    stage is disabled."""
     s = p.stage
-    return [r for r in s.fit_reads if r not in s.optional_reads or _enabled_optional(r, by_name)]
+    return [r for r in s.fit_inputs(p.params) if r not in s.optional_reads or _enabled_optional(r, by_name)]
 
 
 def _fit_job(

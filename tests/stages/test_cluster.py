@@ -298,3 +298,31 @@ def test_motion_never_joins_and_a_frame_without_a_cue_is_clustered_as_without_mo
 def test_motion_cut_out_of_range_is_a_config_error():
     with pytest.raises(ConfigError, match="motion_cut"):
         Params(motion_cut=1.5)
+
+
+def test_cluster_uses_motion_only_with_a_cut_and_so_does_its_fingerprint():
+    """`uses_optional`: at motion_cut 1 (the default; compute ignores the cue, test above) turning
+    motion on leaves cluster's fingerprint, and so everything built on it, as it was; with a cut,
+    motion is upstream."""
+    from pathlib import Path
+
+    from pipeline.engine.config import Config, DatasetEntry, RunParams
+    from pipeline.engine.planner import PublishedState, plan
+    from pipeline.engine.registry import all_stages
+    from stages.motion import Params as MotionParams
+
+    assert "motion/moving" not in STAGE.optional_used(Params())
+    assert STAGE.optional_used(Params(motion_cut=0.5)) == STAGE.optional_reads
+    stages = all_stages()
+
+    def fingerprints(motion: bool, cut: float) -> dict[str, str]:
+        params = {s.name: s.params() for s in stages}
+        params["motion"], params["cluster"] = MotionParams(enabled=motion), Params(motion_cut=cut)
+        config = Config(DatasetEntry("toy", "lerobot", {}, {}, Path("toy.toml")), params, RunParams())
+        plans = plan(stages, config, PublishedState(), {"source": {}, "code": {}}, 100)
+        return {p.stage.name: p.fingerprint for p in plans}
+
+    for cut, moved in ((1.0, False), (0.5, True)):
+        off, on = fingerprints(False, cut), fingerprints(True, cut)
+        for name in ("cluster", "refine", "describe", "bind"):
+            assert (on[name] != off[name]) is moved, (cut, name)

@@ -203,3 +203,65 @@ def test_arrays_needed_follows_optional_reads_only_into_the_writes_they_change()
     assert arrays_needed("geo/out", stages) == {"geo/out", "desc/geometry", "crf/masks", "frames/x"}
     undeclared = [dataclasses.replace(s, optional_changes=None) for s in stages]
     assert "crf/masks" in arrays_needed("vec/out", undeclared)  # by default an optional read changes all
+
+
+def optional_stages() -> list[Stage]:
+    """ingest -> m, and c reading m's attend/keys (a name retention "compact" drops) optionally,
+    only when c.x > 1 (`Stage.uses_optional`)."""
+    return [
+        Stage("ingest", Toy, ("source/x",), ("frames/x",), _copy),
+        Stage("m", Toy, ("frames/x",), ("attend/keys",), _copy),
+        Stage(
+            "c",
+            Toy,
+            ("frames/x",),
+            ("c/out",),
+            _copy,
+            optional_reads=("attend/keys",),
+            uses_optional=lambda p: ("attend/keys",) if p.x > 1 else (),
+        ),
+    ]
+
+
+def optional_config(m: Toy = Toy(), c: Toy = Toy()) -> Config:
+    entry = DatasetEntry("toy", "lerobot", {}, {}, Path("toy.toml"))
+    return Config(entry, {"ingest": Toy(), "m": m, "c": c}, RunParams(chunk_frames=CHUNK))
+
+
+def test_an_optional_read_the_parameters_ignore_is_not_upstream():
+    """Enabling or rebuilding the producer of an optional read the reader's parameters ignore
+    leaves the reader's fingerprint alone; once its parameters use the read, it counts."""
+
+    def c_plan(m: Toy, c: Toy, published: PublishedState | None = None, **kw):
+        published = published or PublishedState()
+        return by_name(plan(optional_stages(), optional_config(m, c), published, SOURCE, N_FRAMES, **kw))
+
+    off, on = Toy(enabled=False), Toy()
+    assert c_plan(on, Toy())["c"].fingerprint == c_plan(off, Toy())["c"].fingerprint
+    assert c_plan(on, Toy())["c"].identity["upstream"].keys() == {"ingest"}
+    assert c_plan(on, Toy(x=2))["c"].fingerprint != c_plan(off, Toy(x=2))["c"].fingerprint
+    assert c_plan(on, Toy(x=2))["c"].identity["upstream"].keys() == {"ingest", "m"}
+    for x, rebuilt in ((1, False), (2, True)):
+        published = published_from(
+            plan(optional_stages(), optional_config(on, Toy(x=x)), PublishedState(), SOURCE, N_FRAMES)
+        )
+        p = c_plan(Toy(x=5), Toy(x=x), published)
+        assert p["m"].status == Status.STALE
+        assert p["c"].status == (Status.STALE if rebuilt else Status.FRESH), x
+        forced = c_plan(on, Toy(x=x), published, from_stage="m")
+        assert {n for n, q in forced.items() if q.status == Status.FORCED} == (
+            {"m", "c"} if rebuilt else {"m"}
+        )
+    built = plan(optional_stages(), optional_config(on, Toy(x=3)), PublishedState(), SOURCE, N_FRAMES)
+    dropped = published_from(built, missing={"attend": frozenset({"attend/keys"})}, retention="compact")
+    assert c_plan(on, Toy(x=1), dropped)["m"].status == Status.FRESH  # c runs, and ignores attend/keys
+    assert c_plan(on, Toy(x=2), dropped)["m"].status == Status.RESTORE
+
+
+def test_arrays_needed_follows_only_the_optional_reads_the_parameters_use():
+    from pipeline.engine.planner import arrays_needed, needed_by
+
+    stages = optional_stages()
+    assert arrays_needed("c/out", stages) == {"c/out", "frames/x", "attend/keys"}  # without a config: all
+    assert arrays_needed("c/out", stages, optional_config()) == {"c/out", "frames/x"}
+    assert needed_by("c/out", stages, optional_config(c=Toy(x=2)))["attend/keys"] == "c/out"

@@ -346,9 +346,10 @@ def test_failing_stage_keeps_finished_stages_and_the_earlier_store(registry, tmp
     assert report.status("cluster") == "new"
 
 
-def test_motion_is_off_by_default_and_turning_it_on_reruns_only_motion_and_downstream(registry, tmp_path):
-    """stage motion (opt-in) writes one moving fraction per patch; cluster reads it when it is on,
-    so switching it rebuilds cluster and what follows, never attend."""
+def test_motion_is_off_by_default_and_turning_it_on_reruns_only_the_stages_that_use_it(registry, tmp_path):
+    """stage motion (opt-in) writes one moving fraction per patch. track reads it; cluster only with
+    motion_cut < 1 (`Stage.uses_optional`), so switching motion on rebuilds motion and track, never
+    attend, nor cluster and what is built on it until a cut asks for the cue."""
     store = tmp_path / "s.zarr"
     keep = [*FAST, "run.retention=all"]  # attend's rollout stays: cluster reruns without restoring it
     first = features("tiny", store, keep)
@@ -356,24 +357,26 @@ def test_motion_is_off_by_default_and_turning_it_on_reruns_only_motion_and_downs
     assert "motion" not in zarr.open_group(str(store), mode="r")
     on = features("tiny", store, [*keep, "motion.enabled=true"])
     assert on.status("attend") == "fresh" and on.status("motion") == "new"
-    assert on.status("cluster") != "fresh"
+    assert on.status("track") == "recomputed"
+    assert {on.status(s) for s in ("cluster", "refine", "describe", "bind")} == {"fresh"}
     g = zarr.open_group(str(store), mode="r")
     moving = g["motion/moving"][...]
     n = int(np.prod(g["attend/grid_shape"][0]))
     assert moving.shape == (g["frames/image"].shape[0], n)
-    # the tiny fixture's frames change in most cells from one to the next: no video, so no cue,
-    # and exactly the rows of the episodes the fit found to be no video are NaN
-    video = dict(zip(g["motion/fit/episodes"][...], g["motion/fit/video"][...]))
-    is_video = np.array([video[e] for e in g["frames/episode_index"][...]])
-    assert np.isnan(moving[~is_video]).all()
-    assert not is_video.any()
+    # the tiny fixture's frames change in most cells from one to the next: the fit takes neither
+    # episode for a video, so no frame has a cue
+    assert g["motion/fit/episodes"].shape == (2,) and not g["motion/fit/video"][...].any()
+    assert np.isnan(moving).all()
     # taken as a video whatever its steps, it gets fractions in [0, 1] (NaN only where a frame
-    # changed in most cells)
-    features("tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1"])
-    moving = zarr.open_group(str(store), mode="r")["motion/moving"][...].astype(np.float32)
+    # changed in most cells); cluster, which does not read them, stays fresh
+    video = features("tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1"])
+    assert video.status("motion") == "recomputed" and video.status("cluster") == "fresh"
+    g = zarr.open_group(str(store), mode="r")
+    assert g["motion/fit/video"][...].all()
+    moving = g["motion/moving"][...].astype(np.float32)
     assert np.isfinite(moving).any()
     assert (moving[np.isfinite(moving)] >= 0).all() and (moving[np.isfinite(moving)] <= 1).all()
-    assert (
-        features("tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1"]).status("cluster")
-        == "fresh"
+    cut = features(
+        "tiny", store, [*keep, "motion.enabled=true", "motion.max_step_change=1", "cluster.motion_cut=0.5"]
     )
+    assert cut.status("motion") == "fresh" and cut.status("cluster") == "recomputed"
