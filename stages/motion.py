@@ -33,8 +33,8 @@ video of a fixed camera at all (shapestacks_sim's batches of independent renders
 a step, against 2-4% on the robot videos): every row of it is NaN. The fit therefore samples
 each frame with the one after it.
 
-Online features (a rollout's new episode) have no still picture, so they leave this stage
-out; they refuse a store whose cluster read it (`pipeline/consumers/online.py`).
+Online features (a rollout's new episode) have no still picture (`fit_per_episode`), so they
+leave this stage out; they refuse a store whose cluster read it (`pipeline/consumers/online.py`).
 
 The still picture is taken over `samples` frames spread over each episode (`fit`), at `cells`
 cells per patch side, so the state is small: one (gh·cells, gw·cells, 3) picture an episode.
@@ -227,6 +227,7 @@ STAGE = Stage(
         "background/keep",
     ),
     select_fit_frames=select_fit_frames,
+    fit_per_episode=True,  # one still picture per episode: a rollout's new episode has none
     summary=summary,
     summary_reads=("motion/moving", "motion/fit/episodes"),
     doc="Fraction of each patch that differs from its episode's median picture (what moves now).",

@@ -22,6 +22,12 @@ for its pixel geometry, which no BC vector reads, so ``soft``, ``soft_geom`` and
 backbone. The tests check the vectors are the store's. ``skip`` leaves further
 stages out as if disabled: their arrays are absent and downstream
 ``optional_reads`` are missing, exactly as the runner does.
+
+A stage whose fit state is keyed by the dataset's episodes (`Stage.fit_per_episode`: motion's
+still picture per episode) has nothing for a rollout's new episode, so it is left out too. A
+store whose feature set is computed from such a stage's arrays, through a read its reader's
+parameters use (`Stage.uses_optional`: cluster reads motion only with ``motion_cut`` < 1), is
+refused, naming the reader, the array and the parameters to build with instead.
 """
 
 from __future__ import annotations
@@ -45,7 +51,16 @@ from pipeline.engine.config import (
     override,
     split_override,
 )
-from pipeline.engine.planner import INGEST, Status, arrays_needed, group_of, is_enabled, plan, writers
+from pipeline.engine.planner import (
+    INGEST,
+    Status,
+    arrays_needed,
+    group_of,
+    is_enabled,
+    needed_by,
+    plan,
+    writers,
+)
 from pipeline.engine.registry import all_stages
 from pipeline.engine.runner import published_state
 from pipeline.engine.tasks import SOURCE_PREFIX, call_stage, read_fit_state
@@ -170,39 +185,47 @@ class OnlineFeatures:
             raise ConfigError(
                 f"online: unknown stage(s) to skip {sorted(unknown)}; stages: {', '.join(by_name)}"
             )
-        episode_only = self._episode_only(by_name) - skip
-        skip |= episode_only
-        active = {n for n, s in by_name.items() if n not in skip and is_enabled(s, self.config)}
+        enabled = {n for n, s in by_name.items() if n not in skip and is_enabled(s, self.config)}
+        per_episode = {n for n in enabled if by_name[n].fit_per_episode}
+        active = enabled - per_episode
         target = _producer(self.output)
         if target not in active:
+            why = "fits per episode: a new episode has no fit state" if target in per_episode else ""
             raise ConfigError(
-                f"online: {self.output} comes from stage {target}, which is disabled or skipped"
+                f"online: {self.output} comes from stage {target}, which {why or 'is disabled or skipped'}"
             )
+        self._check_per_episode(per_episode, active)
         self.stages = self._needed(target, by_name, active)
-        self._check_episode_only(episode_only)
         self._check_published()
         self.config = _without_unread_rollout(self.config, self.stages)
         root = self.store.root_group() if any(s.fit for s in self.stages) else None
         self.state = {s.name: read_fit_state(root, s.name) for s in self.stages if s.fit}
 
-    def _episode_only(self, by_name: dict[str, Stage]) -> set[str]:
-        """Stages that need a whole episode (motion's still picture): a rollout's new episode has none.
-
-        They are left out; what reads them online must not change with them (`_check_episode_only`).
-        """
-        motion = by_name.get("motion")
-        return {"motion"} if motion is not None and is_enabled(motion, self.config) else set()
-
-    def _check_episode_only(self, left_out: set[str]) -> None:
-        """cluster ignores motion at `motion_cut` 1, the default, and track, which reads it too, is
-        no BC input. A store whose cluster does use motion cannot give a rollout the vectors it was
-        built with: refused."""
-        cut = self.config.params("cluster").motion_cut
-        if "motion" in left_out and "cluster" in self.stage_names and cut < 1:
+    def _check_per_episode(self, left_out: set[str], active: set[str]) -> None:
+        """Refuse a store whose output is computed from an array of a left-out per-episode stage
+        (`Stage.fit_per_episode`): a rollout's new episode has no fit state, so online features
+        cannot give it the values the store was built with. Only reads the reading stage's
+        parameters use count (`Stage.uses_optional`: cluster ignores motion at `motion_cut` 1,
+        the default), through the planner's array walk."""
+        stages = [s for s in all_stages() if s.name in active | left_out]
+        by_array = {w: s for s in stages for w in s.writes + s.optional_writes}
+        for array, by in needed_by(self.output, stages, self.config).items():
+            producer, reader = by_array[array], by_array[by]
+            if producer.name not in left_out or reader.name in left_out:
+                continue
+            using = _parameters_using(reader, self.config.params(reader.name), array)
+            built = ", ".join(f"{reader.name}.{k}={v}" for k, v, _ in using)
+            fix = ", ".join(f"{reader.name}.{k}={d}" for k, _, d in using)
             raise ConfigError(
-                f"online: store {self.store_path} was built with stage motion feeding cluster "
-                f"(cluster.motion_cut={cut}); motion needs each episode's still picture, which a new "
-                "episode does not have. Build the store with cluster.motion_cut=1 (the default) for rollouts"
+                f"online: store {self.store_path} was built with stage {reader.name} reading {array}"
+                f"{f' ({built})' if built else ''}, which {self.output} is computed from; stage "
+                f"{producer.name} fits per episode (its fit state is keyed by the dataset's episodes) and "
+                "a rollout's new episode has none. "
+                + (
+                    f"Build the store with the default {fix} for rollouts"
+                    if fix
+                    else f"No rollout can get this store's {self.output}"
+                )
             )
 
     def _needed(self, target: str, by_name: dict[str, Stage], active: set[str]) -> list[Stage]:
@@ -316,3 +339,23 @@ def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:
     params = dict(config.stage_params)
     params["attend"] = dataclasses.replace(params["attend"], rollout_dtype="none")
     return dataclasses.replace(config, stage_params=params)
+
+
+def _parameters_using(stage: Stage, params: Any, array: str) -> list[tuple[str, Any, Any]]:
+    """(name, value, default) of each of `params` whose default alone would have `stage` ignore the
+    optional read `array` (`Stage.uses_optional`): cluster's motion_cut for motion/moving."""
+    if stage.uses_optional is None or array not in stage.optional_used(params):
+        return []
+    defaults = stage.params()
+    out = []
+    for f in dataclasses.fields(params):
+        value, default = getattr(params, f.name), getattr(defaults, f.name)
+        if value == default:
+            continue
+        try:
+            ignored = array not in stage.optional_used(dataclasses.replace(params, **{f.name: default}))
+        except ValueError:  # the default clashes with another setting (k_min > k_max): not alone
+            ignored = False
+        if ignored:
+            out.append((f.name, value, default))
+    return out

@@ -86,6 +86,10 @@ class Stage:
     summary:  optional ``summary(arrays) -> str``: one line for the run summary
               after the stage ran, from its published `summary_reads` (whole
               arrays; fit state as "<stage>/fit/<key>").
+    fit_per_episode: the fit state is keyed by the dataset's episodes (motion's
+              still picture per episode), so a frame of an episode outside the
+              fit, a rollout's, cannot be computed: online features leave the
+              stage out, and refuse a store whose feature set needs it.
 
     `compute` and `fit` run with the BLAS and OpenMP pools of numpy, scipy and
     scikit-learn limited to one thread: Dask already runs one task per worker in
@@ -105,6 +109,7 @@ class Stage:
     fit: Callable[[Any, Arrays], dict[str, np.ndarray]] | None = None
     fit_reads: tuple[str, ...] = ()
     select_fit_frames: Callable[[Any, FitContext], np.ndarray] | None = None
+    fit_per_episode: bool = False
     uses_optional: Callable[[Any], Collection[str]] | None = None
     enabled: Callable[[Any], bool] | None = None
     summary: Callable[[Arrays], str] | None = None

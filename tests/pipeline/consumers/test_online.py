@@ -147,9 +147,9 @@ def test_a_stage_whose_upstream_was_rebuilt_is_refused(shapes_store, tmp_path, m
 
 
 def test_motion_is_left_out_online_unless_cluster_uses_it(shapes_store, tmp_path, monkeypatch):
-    """motion needs each episode's still picture, which a rollout's new episode lacks: online leaves
-    it out while cluster ignores it (motion_cut 1, the default), and refuses a store whose cluster
-    was built reading it."""
+    """motion needs each episode's still picture (`fit_per_episode`), which a rollout's new episode
+    lacks: online leaves it out while cluster ignores it (motion_cut 1, the default: `uses_optional`),
+    and refuses a store whose cluster was built reading it, naming the parameter to change."""
     import shutil
 
     store, source = shapes_store
@@ -162,11 +162,37 @@ def test_motion_is_left_out_online_unless_cluster_uses_it(shapes_store, tmp_path
         run(config, copy, source, progress=False, echo=lambda s: None)
         assert "motion" in set(zarr.open_group(str(copy), mode="r").group_keys())
         if refused:
-            with pytest.raises(ConfigError, match=r"cluster.motion_cut=0.5.*still picture"):
+            with pytest.raises(
+                ConfigError,
+                match=r"stage cluster reading motion/moving \(cluster.motion_cut=0.5\).*stage motion fits "
+                r"per episode.*with the default cluster.motion_cut=1.0 for rollouts",
+            ):
                 OnlineFeatures(copy, "soft")
         else:
             assert "motion" not in OnlineFeatures(copy, "soft").stage_names
         assert OnlineFeatures(copy, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+
+
+def test_any_per_episode_stage_is_left_out_and_a_store_needing_it_refused(shapes_store, monkeypatch):
+    """The declaration decides, not a stage's name: with background declared `fit_per_episode`,
+    online leaves it out, flat_cls (which does not need it) still runs, and soft, whose cluster reads
+    background/keep whatever its parameters, is refused."""
+    import dataclasses
+
+    from pipeline.consumers import online as online_module
+
+    store, _ = shapes_store
+    stages = tuple(dataclasses.replace(s, fit_per_episode=s.name == "background") for s in all_stages())
+    monkeypatch.setattr(online_module, "all_stages", lambda: stages)
+    assert OnlineFeatures(store, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+    with pytest.raises(
+        ConfigError,
+        match=r"stage cluster reading background/keep, which bind/vector is computed from; stage "
+        r"background fits per episode.*No rollout can get this store's bind/vector",
+    ):
+        OnlineFeatures(store, "soft")
+    with pytest.raises(ConfigError, match="comes from stage background, which fits per episode"):
+        OnlineFeatures(store, "background/keep")
 
 
 def test_optional_reads_change_only_the_writes_declared(shapes_store):
