@@ -74,6 +74,10 @@ def warm_up() -> None:
     closes that window. The runner also calls this from a Dask worker plugin, before a worker's
     first task (pipeline/engine/scheduling.py); the call at the top of each task covers the
     threads and processes schedulers and is a flag check after the first.
+
+    Every stage module is imported too (`all_stages`), with what each imports at its top
+    (scikit-learn, scipy), so two threads never load a stage for the first time together. A
+    source's module needs no entry: unpickling the task's source object imports it.
     """
     global _warm_done
     if _warm_done:
@@ -82,6 +86,7 @@ def warm_up() -> None:
         if not _warm_done:
             for name in WARM_MODULES:
                 importlib.import_module(name)
+            importlib.import_module("pipeline.engine.registry").all_stages()
             _warm_done = True
 
 

@@ -82,6 +82,24 @@ def test_without_warm_up_the_script_reproduces_the_race():
     assert "partially initialized module 'pandas'" in run_script("cold")
 
 
+def test_warm_up_imports_every_stage_module_once_per_process():
+    """Stage modules are loaded lazily (the registry), so a worker's first two tasks could load one
+    together; warm_up loads them all, and scikit-learn with them, before any task runs."""
+    script = (
+        "import sys; from pipeline.engine import tasks, registry; import stages\n"
+        "before = [m for m in stages.STAGE_MODULES if f'stages.{m}' in sys.modules]\n"
+        "tasks.warm_up(); tasks.warm_up()\n"
+        "after = [m for m in stages.STAGE_MODULES if f'stages.{m}' not in sys.modules]\n"
+        "print(len(before), after, 'sklearn.cluster' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=400, check=True
+    )
+    n_before, rest = out.stdout.split(" ", 1)
+    assert rest.strip() == "[] True"
+    assert int(n_before) < len(__import__("stages").STAGE_MODULES)  # the test does test something
+
+
 def test_call_stage_runs_compute_on_one_blas_and_openmp_thread_and_restores_them():
     """The stage contract holds for an online batch too (it runs in the caller's process), and the
     caller's pools are as they were afterwards."""
