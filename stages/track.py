@@ -25,9 +25,13 @@ already pooled):
   co-motion to fire on real frames (docs/discovery.md), so a patch-level cue does it per
   frame: two segments that touch and both move there (stage motion's `motion/moving`, mean
   over the segment at least `moving_threshold`) are one body in that frame and share the id
-  of the larger. A still object beside the hand keeps its own; an object the gripper carries
-  moves with it and joins it while carried. Frames without a cue (a moved camera, or a
-  "video" of unrelated pictures) join nothing. Several slots of a frame can then share one id.
+  of the larger. A still object beside the hand keeps its own. An object the gripper carries
+  moves with it, but it was apart from the gripper before the grasp: two tracks apart (not
+  touching) in at least `apart_frames` frames and touching in another are two objects and never
+  end in one body, not even through a third piece touching both (pairs join longest border
+  first, and a join that would bring such a pair together is skipped). Pieces of one body either
+  always touch or never do (a link and a finger), so they stay joinable. Frames without a cue (a moved camera, or
+  a "video" of unrelated pictures) join nothing. Several slots of a frame can then share one id.
 
 Track ids are 1..T per episode in order of first appearance; 0 is background or
 a segment without a slot (beyond describe's K). The linking runs in `fit` over
@@ -71,6 +75,11 @@ class Params:
     moving_threshold: float = param(
         0.5, help="least mean motion/moving over a segment's patches for join_moving to count it as moving"
     )
+    apart_frames: int = param(
+        4,
+        help="two tracks apart (not touching) in at least this many frames and touching in another are "
+        "two objects (a carried object and the hand), which join_moving never puts in one body (0: no such rule)",
+    )
 
     def __post_init__(self) -> None:
         if self.window < 1:
@@ -83,6 +92,8 @@ class Params:
             raise ConfigError("track.merge_motion and track.merge_min_motion must be >= 0")
         if not 0 < self.moving_threshold <= 1:
             raise ConfigError(f"track.moving_threshold must be in (0, 1], got {self.moving_threshold}")
+        if self.apart_frames < 0:
+            raise ConfigError(f"track.apart_frames must be >= 0, got {self.apart_frames}")
 
 
 # --- linking ----------------------------------------------------------------------------------
@@ -174,35 +185,88 @@ def merge_groups(tracks: list[Track], labels: np.ndarray, p: Params) -> np.ndarr
     return group
 
 
-def moving_bodies(label_map: np.ndarray, ids: np.ndarray, moving: np.ndarray, threshold: float) -> np.ndarray:
+def contacts(label_map: np.ndarray, ids: np.ndarray) -> np.ndarray:
+    """(n, n) int: how many patches of each segment of a frame border the other (8-connected on
+    the patch grid); > 0 where two segments touch."""
+    masks = [label_map == j for j in ids]
+    near = [scipy.ndimage.binary_dilation(m, structure=EIGHT) for m in masks]
+    out = np.array([[int((near[i] & masks[j]).sum()) for j in range(len(ids))] for i in range(len(ids))])
+    out = out.reshape(len(ids), len(ids))
+    np.fill_diagonal(out, 0)
+    return out + out.T
+
+
+def moving_bodies(
+    label_map: np.ndarray,
+    ids: np.ndarray,
+    moving: np.ndarray,
+    threshold: float,
+    contact: np.ndarray | None = None,
+    apart: np.ndarray | None = None,
+) -> np.ndarray:
     """(len(ids),) index of the slot that stands for each slot's body in one frame: segments that
     touch (8-connected on the patch grid) and both move (mean `moving` over their patches at least
     `threshold`) are one body, represented by its largest segment. A frame without a cue (NaN)
-    joins nothing.
+    joins nothing. Pairs `apart` marks (two objects: `two_objects`) never end in one body: touching
+    pairs join longest border first, and a join that would put such a pair in one body is skipped,
+    so a carried object does not reach the arm through a piece touching both.
 
     A rigid arm's links and its gripper move together in every frame, while what the gripper only
     passes stays still; so in one frame, touching and moving is what a body's pieces share and two
-    objects do not, except an object the gripper carries (docs/discovery.md measures that cost).
+    objects do not, except an object the gripper carries, which was apart from it before the grasp.
     """
     n = ids.size
     rep = np.arange(n)
-    m = np.asarray(moving, dtype=np.float32).reshape(label_map.shape)
-    if n < 2 or not np.isfinite(m).all():
+    m = np.asarray(moving, dtype=np.float64).reshape(label_map.shape)
+    if n < 2 or np.isnan(m).all():
         return rep
     masks = [label_map == j for j in ids]
     area = np.array([mk.sum() for mk in masks])
     moves = np.array([m[mk].mean() >= threshold if mk.any() else False for mk in masks])
-    joined = np.eye(n, dtype=bool)
-    for i in np.flatnonzero(moves):
-        near = scipy.ndimage.binary_dilation(masks[i], structure=EIGHT)
-        for j in np.flatnonzero(moves):
-            if j != i and (near & masks[j]).any():
-                joined[i, j] = joined[j, i] = True
-    _, comp = scipy.sparse.csgraph.connected_components(joined, directed=False)
-    for c in np.unique(comp):
-        members = np.flatnonzero(comp == c)
+    contact = contacts(label_map, ids) if contact is None else contact
+    apart = np.zeros((n, n), dtype=bool) if apart is None else apart
+    body = np.arange(n)
+    pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if contact[i, j] and moves[i] and moves[j]]
+    for i, j in sorted(pairs, key=lambda ij: (-contact[ij], ij)):
+        a, b = body == body[i], body == body[j]
+        if body[i] != body[j] and not apart[np.ix_(a, b)].any():
+            body[b] = body[i]
+    for c in np.unique(body):
+        members = np.flatnonzero(body == c)
         rep[members] = members[np.argmax(area[members])]
     return rep
+
+
+def contact_counts(
+    tracks: list[Track], slot_ids: list[np.ndarray], contact: list[np.ndarray]
+) -> tuple[np.ndarray, np.ndarray]:
+    """(T, T) int twice: in how many frames each pair of tracks was present and apart (not
+    touching), and in how many it touched."""
+    n = len(tracks)
+    apart, touched = np.zeros((n, n), dtype=np.int64), np.zeros((n, n), dtype=np.int64)
+    per_frame: dict[int, list[tuple[int, int]]] = {}
+    for i, tr in enumerate(tracks):
+        for t, lab in tr.frames.items():
+            per_frame.setdefault(t, []).append((i, int(np.flatnonzero(slot_ids[t] == lab)[0])))
+    for t, present in per_frame.items():
+        for a, (i, si) in enumerate(present):
+            for j, sj in present[a + 1 :]:
+                out = touched if contact[t][si, sj] else apart
+                out[i, j] += 1
+                out[j, i] += 1
+    return apart, touched
+
+
+def two_objects(
+    tracks: list[Track], slot_ids: list[np.ndarray], contact: list[np.ndarray], p: Params
+) -> np.ndarray:
+    """(T, T) bool: pairs of tracks that came apart and together over the episode, apart in at least
+    `apart_frames` frames and touching in another: a carried object and the hand. Pieces of one body
+    either always touch (neighbours) or never do (a link and a finger), so neither is marked."""
+    apart, touched = contact_counts(tracks, slot_ids, contact)
+    if not p.apart_frames:
+        return np.zeros(apart.shape, dtype=bool)
+    return (apart >= p.apart_frames) & (touched > 0)
 
 
 def episode_track_ids(
@@ -222,8 +286,15 @@ def episode_track_ids(
             s = int(np.flatnonzero(slot_ids[t] == lab)[0])
             out[t, s] = first[int(groups[i])]
     if moving is not None and p.join_moving:
+        contact = [contacts(labels[t], ids) for t, ids in enumerate(slot_ids)]
+        separate = two_objects(tracks, slot_ids, contact, p)
+        track_of = [np.zeros(ids.size, dtype=np.int64) for ids in slot_ids]
+        for i, tr in enumerate(tracks):
+            for t, lab in tr.frames.items():
+                track_of[t][slot_ids[t] == lab] = i
         for t, ids in enumerate(slot_ids):
-            rep = moving_bodies(labels[t], ids, moving[t], p.moving_threshold)
+            apart = separate[np.ix_(track_of[t], track_of[t])]
+            rep = moving_bodies(labels[t], ids, moving[t], p.moving_threshold, contact[t], apart)
             out[t, : ids.size] = out[t, rep]
     return out, len(tracks) - len(first)
 

@@ -122,6 +122,39 @@ def test_moving_segments_that_do_not_touch_stay_apart():
     assert _ids_of(out["track/labels"], truth, 1)[0] != _ids_of(out["track/labels"], truth, 2)[0]
 
 
+def _carry_episode(bridge: bool):
+    """A rod (1) over a hand (2) moves right towards a cup (3) resting apart (frames 0-5), then the
+    hand carries the cup (6-9), the three touching and moving. With `bridge`, a strap (4) under the
+    hand and the cup while carried touches both and is never apart from either."""
+    frames = []
+    for t in range(10):
+        if t < 6:
+            frames.append([(1, 0, 4, 1 + t, 4 + t), (2, 4, 7, t, 5 + t), (3, 4, 7, 12, 15)])
+        else:
+            d = t - 6
+            boxes = [(1, 0, 4, 7 + d, 10 + d), (2, 4, 7, 7 + d, 12 + d), (3, 4, 7, 12 + d, 15 + d)]
+            frames.append(boxes + ([(4, 7, 8, 8 + d, 14 + d)] if bridge else []))
+    inputs, truth = _episode(frames, _features(4))
+    moving = _moving_of(truth, {1, 2, 4})
+    moving[6:] = _moving_of(truth[6:], {1, 2, 3, 4})
+    return {**inputs, "motion/moving": moving}, truth
+
+
+@pytest.mark.parametrize("bridge", [False, True])
+def test_a_carried_object_seen_apart_before_the_grasp_keeps_its_own_id(bridge):
+    inputs, truth = _carry_episode(bridge)
+    out = _run(inputs, Params(merge=False))
+    rod, hand, cup = (_ids_of(out["track/labels"], truth, o) for o in (1, 2, 3))
+    assert rod == hand  # the body's pieces touch and move in every frame: one id
+    assert all(c != h for c, h in zip(cup, hand))  # apart in 6 frames, so never joined, bridge or not
+    assert len(set(cup)) == 1
+    joined = _run(inputs, Params(merge=False, apart_frames=0))  # no such rule: carried means joined
+    hand0, cup0 = (_ids_of(joined["track/labels"], truth, o) for o in (2, 3))
+    assert cup0[6:] == hand0[6:] and cup0[0] != hand0[0]
+    later = _run(inputs, Params(merge=False, apart_frames=7))  # apart in fewer frames than asked
+    assert _ids_of(later["track/labels"], truth, 3)[6:] == _ids_of(later["track/labels"], truth, 2)[6:]
+
+
 def test_pieces_that_separate_are_not_merged():
     # two objects move right together but a gap of two patches stays between them
     frames = [[(1, 2, 5, 1 + t, 4 + t), (2, 7, 10, 1 + t, 4 + t)] for t in range(6)]
