@@ -155,6 +155,34 @@ def test_an_interrupted_stage_resumes_from_its_batch_commits(registry, tmp_path,
     assert VersionedStore(path).unfinished_builds() == {}
 
 
+def test_a_held_lock_refuses_a_second_run_on_a_local_icechunk_store_and_keeps_it(
+    registry, tmp_path, tiny_icechunk
+):
+    """Local-disk Icechunk commits are not safe under concurrency, so a local repository takes the
+    runner's lock file as a directory store does: a second run is refused, naming the holder, and
+    main keeps its snapshot and arrays."""
+    import json
+    import os
+    import shutil
+    import socket
+    import time
+
+    from pipeline.store.lock import LockError
+
+    path = tmp_path / "s.icechunk"
+    shutil.copytree(tiny_icechunk[0], path)
+    before = VersionedStore(path).snapshot_id
+    work = VersionedStore(path).work
+    work.mkdir(parents=True, exist_ok=True)
+    holder = {"pid": os.getpid(), "host": socket.gethostname(), "started": time.time()}
+    (work / "lock").write_text(json.dumps(holder))
+    with pytest.raises(LockError, match=f"pid {os.getpid()}"):
+        build_store("tiny", path, ["ingest.size=16"])
+    after = VersionedStore(path)
+    assert after.snapshot_id == before
+    assert_same_store(after.root_group(), VersionedStore(tiny_icechunk[0]).root_group())
+
+
 def test_export_zarr_writes_the_same_arrays_for_plain_zarr_and_the_loader(
     tiny_icechunk, tiny_store, tmp_path
 ):
