@@ -248,7 +248,9 @@ class Store:
         return dict(self.root_group().attrs) if self.exists() else {}
 
     def check_schema(self) -> None:
-        """Refuse stores written under another schema version; validate array shapes."""
+        """Refuse stores written under another schema version; validate array shapes, except in
+        stale groups (`stale_groups`): a run that rebuilt an upstream stage at another size and then
+        stopped leaves them, and the next run rebuilds them rather than refusing the store."""
         if not self.exists():
             return
         version = self.attrs().get("schema_version")
@@ -258,7 +260,30 @@ class Store:
                 f"rebuild it: delete {self.path} (and {self.work}) and run `soft features` again, "
                 f"or pass --store to write a new one"
             )
-        validate_arrays(self.published_arrays(), str(self.path))
+        stale = self.stale_groups()
+        arrays = {n: a for n, a in self.published_arrays().items() if n.split("/", 1)[0] not in stale}
+        validate_arrays(arrays, str(self.path))
+
+    def stale_groups(self) -> set[str]:
+        """Published groups built on what is no longer published: their manifest's upstream
+        fingerprints differ from the upstream stages' groups now, directly or through another stale
+        group. (The planner rebuilds them; readers refuse them as not current.)"""
+        manifests = {name: m for name, _ in self.root_group().groups() if (m := self.manifest(name))}
+        published: dict[str, set[str]] = {}
+        for m in manifests.values():
+            published.setdefault(m.get("stage"), set()).add(m.get("fingerprint"))
+        stale: set[str] = set()
+        grew = True
+        while grew:
+            grew = False
+            for m in manifests.values():
+                upstream = (m.get("upstream") or {}).items()
+                if m.get("stage") not in stale and any(
+                    u in stale or published.get(u) != {fp} for u, fp in upstream
+                ):
+                    stale.add(m.get("stage"))
+                    grew = True
+        return {name for name, m in manifests.items() if m.get("stage") in stale}
 
     def published_arrays(self) -> dict[str, tuple[tuple[int, ...], str]]:
         out = {}

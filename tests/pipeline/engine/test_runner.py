@@ -346,6 +346,28 @@ def test_failing_stage_keeps_finished_stages_and_the_earlier_store(registry, tmp
     assert report.status("cluster") == "new"
 
 
+def test_a_run_that_failed_after_resizing_ingest_leaves_a_store_the_next_run_rebuilds(registry, tmp_path):
+    """The failing run above, on a store built before at another size: it publishes ingest and attend
+    at 16 px and fails in background, so the store holds 56 px masks from the earlier run beside
+    16 px frames. Those groups are stale (built on an ingest no longer published), so the next run
+    rebuilds them instead of refusing the store's shapes."""
+    from pipeline.engine.tasks import StageError
+    from pipeline.store import open_store
+
+    store = tmp_path / "s.zarr"
+    features("tiny", store)
+    with pytest.raises(StageError, match="background failed fitting"):
+        features("tiny", store, ["background.enabled=true", "ingest.size=16"])
+    stale = open_store(store).stale_groups()
+    assert {"cluster", "refine", "bind"} <= stale and not {"frames", "attend"} & stale
+    report = features("tiny", store, ["ingest.size=16"])
+    assert report.status("ingest") == "fresh" and report.status("attend") == "fresh"
+    assert report.status("refine") == "recomputed"
+    assert open_store(store).stale_groups() == set()
+    g = zarr.open_group(str(store), mode="r")
+    assert g["refine/masks"].shape[1:] == g["frames/image"].shape[1:3]
+
+
 def test_motion_is_off_by_default_and_turning_it_on_reruns_only_the_stages_that_use_it(registry, tmp_path):
     """stage motion (opt-in) writes one moving fraction per patch. track reads it; cluster only with
     motion_cut < 1 (`Stage.uses_optional`), so switching motion on rebuilds motion and track, never

@@ -183,6 +183,30 @@ def test_a_held_lock_refuses_a_second_run_on_a_local_icechunk_store_and_keeps_it
     assert_same_store(after.root_group(), VersionedStore(tiny_icechunk[0]).root_group())
 
 
+def test_a_failing_stage_keeps_the_earlier_snapshot_and_the_stages_that_finished(
+    registry, tmp_path, tiny_icechunk
+):
+    """background's fit fails on these 16 px gradient images (no background patches). On an Icechunk
+    store the stages that finished are published, the failing one is not, the snapshot from before
+    the run still reads every earlier array, and a re-run reuses what was published."""
+    import shutil
+
+    from pipeline.engine.tasks import StageError
+
+    path = tmp_path / "s.icechunk"
+    shutil.copytree(tiny_icechunk[0], path)
+    before = VersionedStore(path).snapshot_id
+    with pytest.raises(StageError, match="background failed fitting"):
+        build_store("tiny", path, ["background.enabled=true", "ingest.size=16"])
+    assert "background" not in VersionedStore(path).current_stages()
+    assert_same_store(
+        VersionedStore(path, snapshot=before).root_group(), VersionedStore(tiny_icechunk[0]).root_group()
+    )
+    report = build_store("tiny", path, ["ingest.size=16"])
+    assert report.status("ingest") == "fresh" and report.status("attend") == "fresh"
+    assert report.status("cluster") != "fresh"
+
+
 def test_export_zarr_writes_the_same_arrays_for_plain_zarr_and_the_loader(
     tiny_icechunk, tiny_store, tmp_path
 ):
