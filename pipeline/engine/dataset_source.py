@@ -13,7 +13,9 @@ BUILTIN_KEYS = ("generator", "source")  # how to make the data, not how to read 
 
 
 def resolve_path(value: str) -> Path:
-    return Path(value).expanduser()
+    """Absolute, so a worker whose working directory is not the client's (a `dask worker` on
+    another machine or folder) reads the same files; `describe` resolves it for the fingerprint."""
+    return Path(value).expanduser().absolute()
 
 
 def open_source(entry: DatasetEntry, on_error: str = "raise", progress: bool = True) -> Source:

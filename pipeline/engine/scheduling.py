@@ -205,7 +205,8 @@ def _run_distributed(
         for fut in as_completed(futures):
             if fut.status == "error":
                 for other in futures:
-                    other.cancel()
+                    if other.key != fut.key:  # cancelling the failed one too would hide its error
+                        other.cancel()
                 fut.result()  # re-raises the task's exception
             if on_result is not None:
                 on_result(fut.result())

@@ -265,3 +265,25 @@ def test_moving_a_builtin_root_moves_the_path_read_inside_it():
     assert mcap["root"] == "/data/elsewhere" and mcap["path"] == "/data/elsewhere"
     hdf5 = build_config("mw_hammer_hdf5", stages, ["dataset.root=/data/h"]).dataset.settings
     assert hdf5["path"] == "/data/h/mw_hammer.hdf5"
+
+
+def test_a_relative_dataset_root_is_read_from_another_working_directory(
+    registry, tmp_path, monkeypatch, tiny_lerobot
+):
+    """A registry's relative root is the client's; a `dask worker` started in another folder gets the
+    pickled source and must read the same files (it once failed: 'data file of episode 0 not found')."""
+    import os
+    import pickle
+
+    import numpy as np
+
+    monkeypatch.chdir(tmp_path)
+    registry(
+        "rel", f'kind = "lerobot"\nroot = "{os.path.relpath(tiny_lerobot, tmp_path)}"\nrepo_id = "test/r"\n'
+    )
+    source = open_source(build_config("rel", list(all_stages()), []).dataset, progress=False)
+    want = source.read(0, 2)["image"]
+    elsewhere = tmp_path / "worker"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(source)).read(0, 2)["image"], want)

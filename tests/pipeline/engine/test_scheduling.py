@@ -60,3 +60,22 @@ def test_a_resource_no_worker_offers_is_refused_before_anything_runs():
         n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None, resources={"GPU": 1}
     ) as gpu:
         assert set(_run_on(gpu, graph)) == {"attend"}
+
+
+def _bad_frame(x: int) -> int:
+    raise ValueError(f"episode 0 frame {x}: not decodable")
+
+
+@pytest.mark.parametrize("n_good", [0, 3])
+def test_a_failing_task_on_a_cluster_raises_its_own_error_not_a_cancellation(n_good):
+    """The runner cancels the rest of a graph when a task fails; the failed task's own error (which
+    names the file, episode or frame) is what the user sees, not 'cancelled for reason: unknown'."""
+    from distributed import LocalCluster
+
+    graph = {("chunk", "ingest", 0): (_bad_frame, 7)}
+    graph.update({("chunk", "ingest", i): (_one, i) for i in range(1, 1 + n_good)})
+    keys = list(graph)
+    frames = {k: ("ingest", 1) for k in keys}
+    cluster = LocalCluster(n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None)
+    with cluster, pytest.raises(ValueError, match="episode 0 frame 7: not decodable"):
+        execute_graph(graph, keys, frames, {"ingest": len(keys)}, cluster.scheduler_address, 1, False)
