@@ -895,9 +895,7 @@ def moto_s3(monkeypatch, tmp: Path, bucket: str = "soft-test"):
     one server to the next: the server is reset first, so no object of an earlier test is there."""
     import urllib.request
 
-    import pytest
-
-    boto3 = pytest.importorskip("boto3")
+    import boto3  # a dev dependency (pyproject): missing, the S3 tests fail rather than skip unseen
     from moto.server import ThreadedMotoServer
 
     port = _free_port()
