@@ -14,6 +14,8 @@ from threadpoolctl import threadpool_limits
 
 from stages import bind, describe, maskcut, odin
 
+PATCH = 14  # DINOv2-S/14: pixels per patch side
+
 
 def _scene(frames: int, grid: int, d: int, seed: int = 0) -> dict[str, np.ndarray]:
     """Frames with 4 rectangular objects whose keys/features share a direction per object."""
@@ -24,7 +26,10 @@ def _scene(frames: int, grid: int, d: int, seed: int = 0) -> dict[str, np.ndarra
         labels[:, r * q + 1 : r * q + q + 1, c * q + 1 : c * q + q + 1] = j + 1
     dirs = rng.normal(size=(5, d))
     x = dirs[labels.reshape(frames, -1)] + rng.normal(scale=0.5, size=(frames, grid * grid, d))
+    colours = rng.integers(0, 256, size=(5, 3), dtype=np.uint8)
+    image = colours[labels.repeat(PATCH, axis=1).repeat(PATCH, axis=2)]  # describe's colour term reads it
     return {
+        "frames/image": image,
         "attend/feats": x.astype(np.float16),
         "attend/keys": x.astype(np.float16),
         "attend/grid_shape": np.tile(np.array([grid, grid], np.int16), (frames, 1)),
@@ -55,7 +60,7 @@ def main() -> None:
     rows = {
         "describe": lambda: describe.compute(dp, inp, {}),
         "bind.fit": lambda: bind.fit(bp, inp | desc),
-        "bind": lambda: bind.compute(bp, desc, state),
+        "bind": lambda: bind.compute(bp, inp | desc, state),
         "odin (eigengap k)": lambda: odin.compute(odin.OdinParams(), inp, {}),
         "odin (k=5)": lambda: odin.compute(odin.OdinParams(k=5), inp, {}),
         "maskcut": lambda: maskcut.compute(maskcut.MaskCutParams(), inp, {}),

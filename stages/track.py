@@ -106,6 +106,7 @@ class Track:
     last: int  # frame (within the episode) last seen
     n: int = 1
     frames: dict[int, int] = field(default_factory=dict)  # frame -> label id in that frame
+    slots: dict[int, int] = field(default_factory=dict)  # frame -> slot index in that frame
 
 
 def _unit(x: np.ndarray) -> np.ndarray:
@@ -146,23 +147,22 @@ def link_episode(
                     tr.slot = tr.slot + (x[r] - tr.slot) / (tr.n + 1)
                     tr.n += 1
                     tr.patches, tr.last = masks[r], t
-                    tr.frames[t] = int(ids[r])
+                    tr.frames[t], tr.slots[t] = int(ids[r]), int(r)
                     taken.add(r)
         for r in range(ids.size):
             if r not in taken:
-                tracks.append(Track(x[r].copy(), masks[r], t, frames={t: int(ids[r])}))
+                tracks.append(Track(x[r].copy(), masks[r], t, frames={t: int(ids[r])}, slots={t: r}))
     return tracks, slot_ids
 
 
-def co_moving(a: Track, b: Track, labels: np.ndarray, p: Params) -> bool:
+def co_moving(a: Track, b: Track, labels: np.ndarray, contact: list[np.ndarray], p: Params) -> bool:
     """Whether tracks a and b touch in every frame they share and move alike (module doc)."""
     shared = sorted(set(a.frames) & set(b.frames))
     if len(shared) < p.merge_min_frames:
         return False
     ca, cb = [], []
     for t in shared:
-        ma, mb = labels[t] == a.frames[t], labels[t] == b.frames[t]
-        if not (scipy.ndimage.binary_dilation(ma, structure=EIGHT) & mb).any():
+        if not contact[t][a.slots[t], b.slots[t]]:
             return False  # they separate in this frame: two objects
         ca.append(geometry(labels[t], [a.frames[t]])[0][0])
         cb.append(geometry(labels[t], [b.frames[t]])[0][0])
@@ -173,14 +173,14 @@ def co_moving(a: Track, b: Track, labels: np.ndarray, p: Params) -> bool:
     return float(np.linalg.norm(da - db, axis=1).sum()) <= p.merge_motion * 0.5 * (path_a + path_b)
 
 
-def merge_groups(tracks: list[Track], labels: np.ndarray, p: Params) -> np.ndarray:
+def merge_groups(tracks: list[Track], labels: np.ndarray, contact: list[np.ndarray], p: Params) -> np.ndarray:
     """(len(tracks),) group of each track after co-motion merging: connected components of co-moving pairs."""
     n = len(tracks)
     joined = np.eye(n, dtype=bool)
     if p.merge:
         for i in range(n):
             for j in range(i + 1, n):
-                joined[i, j] = co_moving(tracks[i], tracks[j], labels, p)
+                joined[i, j] = co_moving(tracks[i], tracks[j], labels, contact, p)
     _, group = scipy.sparse.csgraph.connected_components(joined, directed=False)
     return group
 
@@ -237,33 +237,34 @@ def moving_bodies(
     return rep
 
 
-def contact_counts(
-    tracks: list[Track], slot_ids: list[np.ndarray], contact: list[np.ndarray]
-) -> tuple[np.ndarray, np.ndarray]:
-    """(T, T) int twice: in how many frames each pair of tracks was present and apart (not
-    touching), and in how many it touched."""
-    n = len(tracks)
-    apart, touched = np.zeros((n, n), dtype=np.int64), np.zeros((n, n), dtype=np.int64)
-    per_frame: dict[int, list[tuple[int, int]]] = {}
+def slot_tracks(tracks: list[Track], n_slots: list[int]) -> list[np.ndarray]:
+    """Per frame, the track of each of its slots (every slot starts a track or joins one)."""
+    out = [np.zeros(n, dtype=np.int64) for n in n_slots]
     for i, tr in enumerate(tracks):
-        for t, lab in tr.frames.items():
-            per_frame.setdefault(t, []).append((i, int(np.flatnonzero(slot_ids[t] == lab)[0])))
-    for t, present in per_frame.items():
-        for a, (i, si) in enumerate(present):
-            for j, sj in present[a + 1 :]:
-                out = touched if contact[t][si, sj] else apart
-                out[i, j] += 1
-                out[j, i] += 1
-    return apart, touched
+        for t, s in tr.slots.items():
+            out[t][s] = i
+    return out
 
 
-def two_objects(
-    tracks: list[Track], slot_ids: list[np.ndarray], contact: list[np.ndarray], p: Params
-) -> np.ndarray:
-    """(T, T) bool: pairs of tracks that came apart and together over the episode, apart in at least
+def contact_counts(
+    track_of: list[np.ndarray], contact: list[np.ndarray], n: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, n) int twice: in how many frames each pair of the n tracks was present and apart (not
+    touching), and in how many it touched. A frame holds each track at most once."""
+    apart, touched = np.zeros((n, n), dtype=np.int64), np.zeros((n, n), dtype=np.int64)
+    for of, c in zip(track_of, contact):
+        i, j = np.triu_indices(of.size, 1)
+        touch = c[i, j] > 0
+        np.add.at(touched, (of[i[touch]], of[j[touch]]), 1)
+        np.add.at(apart, (of[i[~touch]], of[j[~touch]]), 1)
+    return apart + apart.T, touched + touched.T
+
+
+def two_objects(track_of: list[np.ndarray], contact: list[np.ndarray], n: int, p: Params) -> np.ndarray:
+    """(n, n) bool: pairs of tracks that came apart and together over the episode, apart in at least
     `apart_frames` frames and touching in another: a carried object and the hand. Pieces of one body
     either always touch (neighbours) or never do (a link and a finger), so neither is marked."""
-    apart, touched = contact_counts(tracks, slot_ids, contact)
+    apart, touched = contact_counts(track_of, contact, n)
     if not p.apart_frames:
         return np.zeros(apart.shape, dtype=bool)
     return (apart >= p.apart_frames) & (touched > 0)
@@ -276,22 +277,18 @@ def episode_track_ids(
     and how many tracks co-motion merged into another. With `moving` (T, gh·gw) from stage motion and
     `join_moving`, a frame's touching moving segments share the id of the largest (`moving_bodies`)."""
     tracks, slot_ids = link_episode(slots, valid, labels, p)
-    groups = merge_groups(tracks, labels, p)
+    contact = [contacts(labels[t], ids) for t, ids in enumerate(slot_ids)]
+    track_of = slot_tracks(tracks, [ids.size for ids in slot_ids])
+    groups = merge_groups(tracks, labels, contact, p)
     first = {}
     for g in groups:  # tracks are in order of first appearance, so their roots are too
         first.setdefault(int(g), len(first) + 1)
+    track_id = np.array([first[int(g)] for g in groups], dtype=np.int16)
     out = np.zeros(valid.shape, dtype=np.int16)
-    for i, tr in enumerate(tracks):
-        for t, lab in tr.frames.items():
-            s = int(np.flatnonzero(slot_ids[t] == lab)[0])
-            out[t, s] = first[int(groups[i])]
+    for t, of in enumerate(track_of):
+        out[t, : of.size] = track_id[of]
     if moving is not None and p.join_moving:
-        contact = [contacts(labels[t], ids) for t, ids in enumerate(slot_ids)]
-        separate = two_objects(tracks, slot_ids, contact, p)
-        track_of = [np.zeros(ids.size, dtype=np.int64) for ids in slot_ids]
-        for i, tr in enumerate(tracks):
-            for t, lab in tr.frames.items():
-                track_of[t][slot_ids[t] == lab] = i
+        separate = two_objects(track_of, contact, len(tracks), p)
         for t, ids in enumerate(slot_ids):
             apart = separate[np.ix_(track_of[t], track_of[t])]
             rep = moving_bodies(labels[t], ids, moving[t], p.moving_threshold, contact[t], apart)

@@ -402,7 +402,7 @@ class StoreWriter(Store):
 
     def set_root_attrs(self, **attrs: Any) -> None:
         root = open_root(self.path, "a")
-        root.attrs.update(json.loads(json.dumps(attrs, default=str)))
+        root.update_attributes(json.loads(json.dumps(attrs, default=str)))
 
     def discard_building(self, stage: str, keep: str | None = None) -> None:
         """Remove a stage's unfinished builds (all but fingerprint `keep`)."""

@@ -383,12 +383,12 @@ class VersionedWriter(VersionedStore):
 
         def update(root: zarr.Group, others: list[Change]) -> None:
             if "stages" not in new:
-                root.attrs.update(new)
+                root.update_attributes(new)
                 return
             theirs = {c.meta.get("stage") for c in others if c.meta.get("kind") == "publish"}
             mine = set(new["stages"]) - theirs
             stages = merged_stages(new["stages"], root.attrs.get("stages"), mine)
-            root.attrs.update({**new, "stages": stages})
+            root.update_attributes({**new, "stages": stages})
 
         self._commit_on_main("record the run", {"kind": "run", "time": _now()}, update)
 
@@ -494,7 +494,7 @@ class VersionedWriter(VersionedStore):
         }
         for g in built:
             root[g].attrs[MANIFEST_ATTR] = manifest
-        root.attrs.update(_json(root_attrs))
+        root.update_attributes(_json(root_attrs))
         meta = {
             "kind": "publish",
             "stage": build.stage,
@@ -539,7 +539,7 @@ class VersionedWriter(VersionedStore):
                     del root[g]
                 copy_hierarchy(src[g], root.require_group(g))
             stages = merged_stages(root_attrs.get("stages"), root.attrs.get("stages"), [build.stage])
-            root.attrs.update({**_json(root_attrs), "stages": _json(stages)})
+            root.update_attributes({**_json(root_attrs), "stages": _json(stages)})
             rebased = {"from": sid, "onto": s.snapshot_id, "over": [c.snapshot for c in changes]}
             try:
                 return s.commit(
@@ -676,11 +676,11 @@ def copy_hierarchy(src: zarr.Group, dst: zarr.Group) -> int:
     """Every group and array of `src` into `dst` with the same paths, codecs, chunks, dimension
     names and attributes, one chunk row at a time (a whole array never sits in memory); the
     number of arrays copied. Export and import both go through it, so the two layouts match."""
-    dst.attrs.update(dict(src.attrs))
+    dst.update_attributes(dict(src.attrs))
     arrays = 0
     for name, node in _members(src):
         if isinstance(node, zarr.Group):
-            dst.require_group(name).attrs.update(dict(node.attrs))
+            dst.require_group(name).update_attributes(dict(node.attrs))
             continue
         a = dst.create_array(
             name,

@@ -605,3 +605,96 @@ def test_two_runs_on_one_s3_store_land_when_their_stages_differ_and_the_later_is
     again = build_store("tiny", url, ["bind.colour_weight=0.7"])
     assert again.status("bind") == "recomputed"
     assert VersionedStore(url).manifest("bind")["fingerprint"] != theirs_fp
+
+
+# ---- two `soft features` processes at once on one S3 store ------------------------------------
+
+# Each child is a real `soft features` in its own process and working directory, sharing only the
+# S3 server. The hooks fix the interleaving with events, not timing: the second run signals once its
+# build branch exists; the first publishes only after that, and the second publishes only after the
+# first has. So the second's build starts from a main that the first then moves.
+TWO_RUNS = """
+import sys, time
+from pathlib import Path
+import pipeline.store.versioned as versioned
+
+role, began, published = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+begin_build, publish_build = versioned.VersionedWriter.begin_build, versioned.VersionedWriter.publish_build
+
+def wait_for(event):
+    deadline = time.monotonic() + 300  # only against a hung sibling; the order comes from the events
+    while not event.exists():
+        if time.monotonic() > deadline:
+            sys.exit(f"{role}: no {event.name} after 300 s")
+        time.sleep(0.05)
+
+def begin_then_signal(self, *a, **kw):
+    build = begin_build(self, *a, **kw)
+    if role == "second":
+        began.write_text(build.branch)
+    return build
+
+def publish_in_order(self, build, *a, **kw):
+    wait_for(began if role == "first" else published)
+    sid = publish_build(self, build, *a, **kw)
+    if role == "first":
+        published.write_text(sid)
+    return sid
+
+versioned.VersionedWriter.begin_build = begin_then_signal
+versioned.VersionedWriter.publish_build = publish_in_order
+from pipeline.cli import main
+sys.exit(main(sys.argv[4:]))
+"""
+
+
+def test_two_soft_features_processes_at_once_on_one_s3_store_both_land(registry, s3_bucket, tmp_path):
+    """Two `soft features` processes re-run different stages of one S3 store at the same time, each
+    in its own working directory: the second's build began before the first published, and its
+    publish is rebased onto the first's. Both land as they were built, each names its own process,
+    and a run with both changes finds nothing to do."""
+    import os
+    import subprocess
+    import sys
+
+    url = f"s3://{s3_bucket}/stores/two-processes"
+    base = ["run.retention=all"]  # odin's input (attend/keys) stays on main for the odin run
+    build_store("tiny", url, base)
+    changes = {"first": ["bind.colour_weight=0.5"], "second": ["odin.seed=1"]}
+    began, published = tmp_path / "began", tmp_path / "published"
+    env = dict(os.environ, SOFT_DATASETS=str(registry.dir))  # the AWS_* variables point at moto
+    procs, logs = {}, {}
+    for role, sets in changes.items():
+        args = ["features", "--dataset", "tiny", "--store", url, "--no-progress", "--no-report"]
+        for s_ in (*FAST_STORE, *base, *sets):
+            args += ["--set", s_]
+        cwd = tmp_path / role
+        cwd.mkdir()
+        logs[role] = cwd / "run.log"
+        cmd = [sys.executable, "-c", TWO_RUNS, role, str(began), str(published), *args]
+        with open(logs[role], "w") as out:
+            procs[role] = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=out, stderr=subprocess.STDOUT)
+    for role, proc in procs.items():
+        assert proc.wait(timeout=600) == 0, logs[role].read_text()[-3000:]
+
+    store = VersionedStore(url)
+    publishes = {s.metadata["stage"]: s for s in reversed(store.log()) if s.kind == "publish"}  # newest
+    first, second = publishes["bind"], publishes["odin"]
+    assert first.id == published.read_text()
+    assert "rebased" not in first.metadata
+    rebased = second.metadata["rebased"]
+    # the second was rebased over the first's publish, and over nothing but the first's commits (the
+    # first may record its run on main before or after the second reads main's tip)
+    by_id = {s.id: s for s in store.log()}
+    assert first.id in rebased["over"]
+    over = {by_id[sid].metadata["writer"]["pid"] for sid in [*rebased["over"], rebased["onto"]]}
+    assert over == {procs["first"].pid}
+    pids = {first.metadata["writer"]["pid"], second.metadata["writer"]["pid"]}
+    assert pids == {procs["first"].pid, procs["second"].pid}
+    # each stage on main is what its run built, and its fingerprint is current on main
+    built = VersionedStore(url, snapshot=rebased["from"])
+    assert_same_store(store.root_group()["odin"], built.root_group()["odin"])
+    assert_same_store(store.root_group()["bind"], VersionedStore(url, snapshot=first.id).root_group()["bind"])
+    both = build_store("tiny", url, [*base, *changes["first"], *changes["second"]], dry_run=True)
+    assert {r.status for r in both.stages} <= {"fresh", "disabled"}
+    assert store.unfinished_builds() == {}
