@@ -23,7 +23,7 @@ whole group folders. The loader therefore:
   be half way through a swap at that moment; a lock left by a dead process is
   ignored;
 - pins the version of every group it reads when it opens (inode and mtime of
-  the group's zarr.json) and checks the pin before and after every read, in
+  the group's zarr.json; pipeline/store/pins.py, one `Store.pin()` call) and checks the pin before and after every read, in
   every worker. A writer that starts later may compute freely; as soon as it
   publishes a group being read, the read that overlapped the swap, and every
   later one, raises `StoreChangedError` instead of returning data that mixes
@@ -36,7 +36,6 @@ and later publishes never change what it sees (`fs.snapshot_id` says which one).
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
@@ -49,7 +48,9 @@ from torch.utils.data import Dataset
 
 from pipeline.core.errors import ConfigError
 from pipeline.store import Store, open_store
-from pipeline.store.lock import LockError, _holder_alive
+from pipeline.store.pins import Pins, StoreBusyError, StoreChangedError
+
+__all__ = ["Episode", "FeatureStore", "FrameDataset", "LoaderError", "StoreBusyError", "StoreChangedError"]
 from schemas import SPECS
 from schemas.specs import FEATURE_SETS
 
@@ -59,35 +60,6 @@ EPISODE_ARRAYS = ("episodes/index", "episodes/from", "episodes/to", "episodes/ta
 
 class LoaderError(ConfigError):
     """The store cannot give what was asked (missing store, feature set, state...)."""
-
-
-class StoreBusyError(LockError):
-    """A live `soft features` holds the store's lock."""
-
-
-class StoreChangedError(LockError):
-    """A writer published a new version of a group after the loader pinned it."""
-
-
-def lock_holder(store: Store) -> dict | None:
-    """The lock's holder info when a live process holds the store, else None."""
-    path = store.work / "lock"
-    try:
-        info = json.loads(path.read_text() or "{}")
-    except (OSError, json.JSONDecodeError):
-        return None  # no lock, or one being written / broken: the writer replaces it (see lock.py)
-    return info if info and _holder_alive(info) else None
-
-
-def _busy_message(store: Store, info: dict) -> str:
-    import time
-
-    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("started", 0)))
-    return (
-        f"store {store.path} is being written by pid {info.get('pid')} on {info.get('host')} "
-        f"(started {since}); wait for `soft features` to finish, then open it again. "
-        f"Lock file: {store.work / 'lock'}"
-    )
 
 
 def resolve(feature: str) -> str:
@@ -121,17 +93,14 @@ class _Reader:
     store has none: its snapshot is the pin).
     """
 
-    def __init__(
-        self, store: Store, names: Sequence[str], pins: dict[str, tuple[int, int]], cache_bytes: int = 0
-    ):
+    def __init__(self, store: Store, names: Sequence[str], pins: Pins, cache_bytes: int = 0):
         self.store = store
         self.path = store.path
         self.names = tuple(dict.fromkeys(names))
-        self.pins = dict(pins)
+        self.pins = pins.only(SPECS[n].group for n in self.names)
         self.cache_bytes = int(cache_bytes)
         self._arrays: dict[str, Any] | None = None
         self._cache: dict[str, np.ndarray] = {}
-        self._pin_files: dict[str, str] | None = None
         self._pid = -1
 
     def __getstate__(self) -> dict:
@@ -158,26 +127,7 @@ class _Reader:
         return self._cache[name]
 
     def check(self) -> None:
-        if self._pin_files is None:
-            self._pin_files = {g: os.path.join(self.path, g, "zarr.json") for g in self.pins}
-        for g, f in self._pin_files.items():
-            try:
-                st = os.stat(f)
-            except FileNotFoundError:
-                break
-            if (st.st_ino, st.st_mtime_ns) != self.pins[g]:
-                break
-        else:
-            return
-        now = _pins(self.path, self.pins)
-        changed = sorted(g for g in self.pins if now.get(g) != self.pins[g])
-        if changed:
-            holder = lock_holder(self.store)
-            who = f" by pid {holder.get('pid')} on {holder.get('host')}" if holder else ""
-            raise StoreChangedError(
-                f"store {self.path}: group(s) {', '.join(changed)} were republished{who} after the loader "
-                f"opened it; reopen the store (FeatureStore) to read the new version"
-            )
+        self.pins.check()
 
     def shape(self, name: str) -> tuple[int, ...]:
         return tuple(self._open()[name].shape)
@@ -206,17 +156,6 @@ class _Reader:
         return rows[inverse].reshape(*np.shape(index), *rows.shape[1:])
 
 
-def _pins(path: Path, groups) -> dict[str, tuple[int, int]]:
-    out = {}
-    for g in groups:
-        try:
-            st = os.stat(path / g / "zarr.json")
-        except FileNotFoundError:
-            continue
-        out[g] = (st.st_ino, st.st_mtime_ns)
-    return out
-
-
 class FeatureStore:
     """A feature store opened read-only for training."""
 
@@ -235,11 +174,9 @@ class FeatureStore:
         self.path = self.store.path
         if not self.store.exists():
             raise LoaderError(f"{self.path}: no feature store there (run `soft features` to make one)")
-        # the snapshot read from here on (None: a directory store, pinned group by group below)
+        # the snapshot read from here on (None: a directory store, pinned group by group)
         self.snapshot_id: str | None = getattr(self.store, "snapshot_id", None)
-        holder = None if self.store.versioned else lock_holder(self.store)
-        if holder:
-            raise StoreBusyError(_busy_message(self.store, holder))
+        self.pins = self.store.pin()  # refused while a writer holds a directory store
         self.store.check_schema()
         self.attrs = self.store.attrs()
         self._present = self._present_arrays()
@@ -249,13 +186,8 @@ class FeatureStore:
                 f"{self.path}: the ingest stage is not current (missing {', '.join(missing)}); "
                 f"run `soft features` on it"
             )
-        groups = {SPECS[n].group for n in self._present}
-        self.pins = {} if self.store.versioned else _pins(self.path, groups)
-        # re-check after pinning: a writer that took the lock meanwhile may be swapping groups
-        holder = None if self.store.versioned else lock_holder(self.store)
-        if holder:
-            raise StoreBusyError(_busy_message(self.store, holder))
-        ep = _Reader(self.store, EPISODE_ARRAYS, self._pins_for(EPISODE_ARRAYS))
+        self.pins.check()  # nothing was republished while the store's state was read
+        ep = _Reader(self.store, EPISODE_ARRAYS, self.pins)
         n_ep = ep.shape("episodes/index")[0]
         self.episode_ids = ep.slice("episodes/index", 0, n_ep).astype(np.int64)
         self.episode_from = ep.slice("episodes/from", 0, n_ep).astype(np.int64)
@@ -313,11 +245,8 @@ class FeatureStore:
     def has_state(self) -> bool:
         return STATE in self._present and self._reader([STATE]).shape(STATE)[1] > 0
 
-    def _pins_for(self, names) -> dict[str, tuple[int, int]]:
-        return {g: self.pins[g] for g in {SPECS[n].group for n in names} if g in self.pins}
-
     def _reader(self, names: Sequence[str]) -> _Reader:
-        return _Reader(self.store, names, self._pins_for(names), self.cache_bytes)
+        return _Reader(self.store, names, self.pins, self.cache_bytes)
 
     def _names(self, feature: str, state: bool) -> tuple[str, list[str]]:
         name = self.array_name(feature)
@@ -368,7 +297,7 @@ class FeatureStore:
     def rows(self, name: str, rows: np.ndarray) -> np.ndarray:
         """Rows `rows` of any published per-frame array (e.g. "ground_truth/masks"), pinned like
         every other read. Nothing is cached: a few rows never load a whole array."""
-        reader = _Reader(self.store, [name], self._pins_for([name]))
+        reader = _Reader(self.store, [name], self.pins)
         return reader.gather(name, np.asarray(rows, dtype=np.int64))
 
     def array(self, feature: str) -> np.ndarray:

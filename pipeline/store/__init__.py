@@ -33,6 +33,7 @@ from zarr.codecs import BloscCodec, ZstdCodec
 
 from pipeline.core.errors import ConfigError
 from pipeline.store.lock import StoreLock
+from pipeline.store.pins import Pins, pin_groups
 from schemas import SCHEMA_VERSION, SPECS, SchemaError, validate_arrays
 from schemas.specs import RETENTION
 
@@ -232,6 +233,11 @@ class Store:
         if self.work is None:
             return contextlib.nullcontext()
         return StoreLock(self.work / "lock", f"store {self.path}")
+
+    def pin(self) -> Pins:
+        """What a reader checks after each read to know that no group changed under it: every
+        group's version now (pipeline/store/pins.py). Refused while a writer holds the lock."""
+        return pin_groups(self.path, self.work)
 
     # ---- published state -------------------------------------------------
     def root_group(self) -> zarr.Group:

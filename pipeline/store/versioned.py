@@ -33,6 +33,7 @@ import numpy as np
 import zarr
 
 from pipeline.store import MANIFEST_ATTR, Store, StoreError
+from pipeline.store.pins import Pins
 from pipeline.store.writers import (
     Change,
     StoreConflictError,
@@ -244,6 +245,10 @@ class VersionedStore(Store):
     def snapshot_id(self) -> str | None:
         s = self.session()
         return s.snapshot_id if s is not None else None
+
+    def pin(self) -> Pins:
+        """Nothing to check: the snapshot this view reads is the pin."""
+        return Pins(self.location)
 
     # ---- what Store reads, through the snapshot --------------------------------------------
     def root_group(self) -> zarr.Group:
