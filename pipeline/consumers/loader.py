@@ -23,9 +23,9 @@ whole group folders. The loader therefore:
   be half way through a swap at that moment; a lock left by a dead process is
   ignored;
 - pins the version of every group it reads when it opens (inode and mtime of
-  the group's zarr.json; pipeline/store/pins.py, one `Store.pin()` call) and checks the pin before and after every read, in
-  every worker. A writer that starts later may compute freely; as soon as it
-  publishes a group being read, the read that overlapped the swap, and every
+  the group's zarr.json: `Store.pin()`, pipeline/store/pins.py) and checks the
+  pin before and after every read, in every worker. A writer that starts later
+  may compute freely; as soon as it publishes a group being read, the read that overlapped the swap, and every
   later one, raises `StoreChangedError` instead of returning data that mixes
   two versions. Reopen the store to read the new version.
 
@@ -49,10 +49,11 @@ from torch.utils.data import Dataset
 from pipeline.core.errors import ConfigError
 from pipeline.store import Store, open_store
 from pipeline.store.pins import Pins, StoreBusyError, StoreChangedError
-
-__all__ = ["Episode", "FeatureStore", "FrameDataset", "LoaderError", "StoreBusyError", "StoreChangedError"]
 from schemas import SPECS
 from schemas.specs import FEATURE_SETS
+
+# the two lock errors live with the store's pins (pipeline/store/pins.py); users import them from here
+__all__ = ["Episode", "FeatureStore", "FrameDataset", "LoaderError", "StoreBusyError", "StoreChangedError"]
 
 ACTION, STATE = "frames/action", "frames/state"
 EPISODE_ARRAYS = ("episodes/index", "episodes/from", "episodes/to", "episodes/task")
