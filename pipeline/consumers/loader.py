@@ -25,8 +25,8 @@ whole group folders. The loader therefore:
 - pins the version of every group it reads when it opens (inode and mtime of
   the group's zarr.json: `Store.pin()`, pipeline/store/pins.py) and checks the
   pin before and after every read, in every worker. A writer that starts later
-  may compute freely; as soon as it publishes a group being read, the read that overlapped the swap, and every
-  later one, raises `StoreChangedError` instead of returning data that mixes
+  may compute freely; as soon as it publishes a group being read, the read
+  that overlapped the swap, and every later one, raises `StoreChangedError` instead of returning data that mixes
   two versions. Reopen the store to read the new version.
 
 An Icechunk store (s3://, gs://, PATH.icechunk) needs none of that: the loader reads one snapshot,
