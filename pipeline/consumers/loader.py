@@ -26,8 +26,8 @@ whole group folders. The loader therefore:
   the group's zarr.json: `Store.pin()`, pipeline/store/pins.py) and checks the
   pin before and after every read, in every worker. A writer that starts later
   may compute freely; as soon as it publishes a group being read, the read
-  that overlapped the swap, and every later one, raises `StoreChangedError` instead of returning data that mixes
-  two versions. Reopen the store to read the new version.
+  that overlapped the swap, and every later one, raises `StoreChangedError`
+  instead of returning data that mixes two versions. Reopen the store to read the new version.
 
 An Icechunk store (s3://, gs://, PATH.icechunk) needs none of that: the loader reads one snapshot,
 main's tip when it opens or the one asked for (`FeatureStore(path, snapshot=ID)` or `tag=NAME`),
