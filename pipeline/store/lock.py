@@ -27,6 +27,20 @@ def _holder_alive(info: dict) -> bool:
     return proc.create_time() <= float(info.get("started", 0)) + 1.0 and proc.status() != psutil.STATUS_ZOMBIE
 
 
+def live_holder(path: Path) -> dict | None:
+    """The holder info of the lock file at `path` when a live process holds it; None when there
+    is no lock, a broken or half-written one, or one whose holder is gone."""
+    try:
+        info = json.loads(path.read_text() or "{}")
+    except (OSError, json.JSONDecodeError):
+        return None
+    return info if info and _holder_alive(info) else None
+
+
+def held_since(info: dict) -> str:
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("started", 0)))
+
+
 class StoreLock:
     """Context manager: `with StoreLock(path): ...` holds `path` exclusively."""
 
@@ -41,15 +55,11 @@ class StoreLock:
             try:
                 fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                try:
-                    info = json.loads(self.path.read_text() or "{}")
-                except (OSError, json.JSONDecodeError):
-                    info = {}
-                if info and _holder_alive(info):
-                    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("started", 0)))
+                info = live_holder(self.path)
+                if info:
                     raise LockError(
                         f"{self.what} is in use by pid {info.get('pid')} on {info.get('host')} "
-                        f"(started {since}); wait for it to finish or stop it. Lock file: {self.path}"
+                        f"(started {held_since(info)}); wait for it to finish or stop it. Lock file: {self.path}"
                     ) from None
                 self.path.unlink(missing_ok=True)  # stale: its holder is gone
                 continue

@@ -9,14 +9,12 @@ reads one snapshot, which later publishes never change, so its pin is empty.
 
 from __future__ import annotations
 
-import json
 import os
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.store.lock import LockError, _holder_alive
+from pipeline.store.lock import LockError, held_since, live_holder
 
 
 class StoreBusyError(LockError):
@@ -29,20 +27,13 @@ class StoreChangedError(LockError):
 
 def lock_holder(work: Path | None) -> dict | None:
     """The lock's holder info when a live process holds the store whose work folder is `work`."""
-    if work is None:
-        return None
-    try:
-        info = json.loads((work / "lock").read_text() or "{}")
-    except (OSError, json.JSONDecodeError):
-        return None  # no lock, or one being written / broken: the writer replaces it (see lock.py)
-    return info if info and _holder_alive(info) else None
+    return None if work is None else live_holder(work / "lock")
 
 
 def busy_message(path: Path | str, work: Path, info: dict) -> str:
-    since = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(info.get("started", 0)))
     return (
         f"store {path} is being written by pid {info.get('pid')} on {info.get('host')} "
-        f"(started {since}); wait for `soft features` to finish, then open it again. "
+        f"(started {held_since(info)}); wait for `soft features` to finish, then open it again. "
         f"Lock file: {work / 'lock'}"
     )
 
