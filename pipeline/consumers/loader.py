@@ -88,10 +88,13 @@ class Episode:
 class _Reader:
     """Lazily opened zarr arrays with pin checks; picklable (reopens in each process).
 
-    Arrays of at most `cache_bytes` are read whole on first use and kept (per
-    process): random access to single frames would otherwise decode a whole
-    chunk per row. The pins are still checked on every read (an Icechunk
-    store has none: its snapshot is the pin).
+    Arrays of at most `cache_bytes` are read whole on first use and kept: random
+    access to single frames would otherwise decode a whole chunk per row. A
+    forked process (a DataLoader worker) keeps the cache it inherited, the same
+    data, so `preload` before the fork spares every worker the read, and lets
+    workers forked from an Icechunk reader work at all (Icechunk's I/O threads
+    do not survive fork()). The pins are still checked on every read (an
+    Icechunk store has none: its snapshot is the pin).
     """
 
     def __init__(self, store: Store, names: Sequence[str], pins: Pins, cache_bytes: int = 0):
@@ -114,17 +117,21 @@ class _Reader:
             self.check()
             root = self.store.root_group()
             self._arrays = {n: root[n] for n in self.names}
-            self._cache = {}
             self._pid = os.getpid()
         return self._arrays
 
+    def preload(self) -> None:
+        """Read every array that fits `cache_bytes` now, in this process."""
+        for name in self.names:
+            self._cached(name)
+
     def _cached(self, name: str) -> np.ndarray | None:
-        arrays = self._open()
-        if name not in self._cache:
-            a = arrays[name]
-            if a.nbytes > self.cache_bytes:
-                return None
-            self._cache[name] = np.asarray(a[...])
+        if name in self._cache:
+            return self._cache[name]
+        a = self._open()[name]
+        if a.nbytes > self.cache_bytes:
+            return None
+        self._cache[name] = np.asarray(a[...])
         return self._cache[name]
 
     def check(self) -> None:
@@ -315,10 +322,13 @@ class FeatureStore:
         state: bool | None = None,
         episodes: Sequence[int] | None = None,
     ) -> FrameDataset:
-        """A torch Dataset over frames (of `episodes`, default all); see FrameDataset."""
+        """A torch Dataset over frames (of `episodes`, default all); see FrameDataset. The arrays
+        that fit `cache_bytes` are read here, so DataLoader workers forked later share them."""
         state = self.has_state() if state is None else state
         name, names = self._names(feature, state)
-        return FrameDataset(self._reader(names), self._index(episodes), name, history, state)
+        reader = self._reader(names)
+        reader.preload()
+        return FrameDataset(reader, self._index(episodes), name, history, state)
 
     def batches(
         self,
@@ -388,8 +398,11 @@ class FrameDataset(Dataset):
     feature (row of the feature array), action, state (when asked), history (h
     rows: the features of frames t-h..t-1 of the same episode, oldest first;
     before the episode's first frame the first frame repeats), index (global
-    frame), episode (episode id). Picklable: each DataLoader worker opens the
-    zarr arrays itself on first use.
+    frame), episode (episode id). Picklable: a spawned DataLoader worker opens
+    the zarr arrays itself on first use; a forked one shares the arrays read
+    when the dataset was made (those within `cache_bytes`). On an Icechunk
+    store a forked worker can read nothing else: pass the DataLoader
+    `multiprocessing_context="forkserver"` when the arrays exceed the cache.
     """
 
     def __init__(self, reader: _Reader, index: _FrameIndex, name: str, history: int, state: bool):

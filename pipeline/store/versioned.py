@@ -58,6 +58,29 @@ COMMIT_SECONDS = 300.0
 # array's whole manifest (docs/scale.md: 65 instead of 189 bytes per chunk reference after 16 commits)
 MANIFEST_SPLIT = 64
 
+# The process that has used Icechunk here. Its I/O runtime (tokio's threads) does not survive fork():
+# a forked child that touches the repository waits forever, so it gets an error instead.
+_RUNTIME_PID: int | None = None
+
+FORK_HINT = (
+    "in a torch DataLoader pass multiprocessing_context='forkserver' (or 'spawn'), or num_workers=0, "
+    "or give FeatureStore a cache_bytes that holds the arrays read (they are then read before the "
+    "workers start); with multiprocessing, use a 'forkserver' or 'spawn' context"
+)
+
+
+def check_not_forked(location: str) -> None:
+    """Refuse Icechunk in a process forked from one that had used it, which would hang, not fail."""
+    global _RUNTIME_PID
+    pid = os.getpid()
+    if _RUNTIME_PID is not None and pid != _RUNTIME_PID:
+        raise StoreError(
+            f"store {location}: this process (pid {pid}) was forked from pid {_RUNTIME_PID} after that "
+            f"one had opened an Icechunk store, and Icechunk's I/O threads do not survive fork(): "
+            f"{FORK_HINT}"
+        )
+    _RUNTIME_PID = pid
+
 
 def repository_config(split: int = MANIFEST_SPLIT) -> icechunk.RepositoryConfig | None:
     """A writer's repository settings: Icechunk's manifest splitting, one shard per `split` chunks
@@ -92,6 +115,7 @@ def storage_for(location: str) -> icechunk.Storage:
     """The Icechunk storage of a `--store` value. Credentials come the ordinary way (environment
     variables, the standard config files); an S3-compatible endpoint from AWS_ENDPOINT_URL and
     plain http from AWS_ALLOW_HTTP=1."""
+    check_not_forked(location)
     if "://" not in location:
         return icechunk.local_filesystem_storage(str(Path(location).resolve()))
     scheme, bucket, prefix = split_url(location)
@@ -221,6 +245,7 @@ class VersionedStore(Store):
         return None
 
     def repository(self) -> icechunk.Repository | None:
+        check_not_forked(self.location)
         if self._repo is None:
             storage = storage_for(self.location)
             if not icechunk.Repository.exists(storage):
@@ -230,6 +255,7 @@ class VersionedStore(Store):
 
     def session(self) -> icechunk.Session | None:
         """The read-only session this view reads (None: no repository there yet)."""
+        check_not_forked(self.location)
         if self._session is None:
             repo = self.repository()
             if repo is None:
@@ -344,6 +370,7 @@ class VersionedWriter(VersionedStore):
         return repository_config()
 
     def repository(self, create: bool = False) -> icechunk.Repository | None:
+        check_not_forked(self.location)
         if self._repo is None and create:
             self._repo = icechunk.Repository.open_or_create(storage_for(self.location), config=self._config())
         return super().repository()

@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 import torch
 import zarr
-from fixtures_data import build_store, expected_action, expected_state
+from fixtures_data import build_store, build_tiny_once, expected_action, expected_state
 
 from pipeline.consumers.loader import FeatureStore, LoaderError, StoreBusyError, StoreChangedError
+from pipeline.store import StoreError
 from pipeline.store.lock import StoreLock
 
 pytestmark = pytest.mark.integration  # builds real stores with the embedded backbone
@@ -212,3 +213,45 @@ def test_opens_from_another_process(store):
     out = subprocess.run([sys.executable, "-c", code, str(store)], capture_output=True, text=True, check=True)
     n, total = out.stdout.split()
     assert int(n) == 20 and float(total) == float(raw(store, "bind/vector").astype(np.float64).sum())
+
+
+# ---- DataLoader workers on an Icechunk store: its I/O threads do not survive fork() ------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_icechunk(tmp_path_factory, tiny_lerobot):
+    """The tiny dataset built into a local Icechunk store (shared with other modules). Read it only."""
+    return build_tiny_once(tmp_path_factory, tiny_lerobot, "tiny.icechunk")
+
+
+def every_item(ds, context: str, **kw) -> dict[int, np.ndarray]:
+    """Feature row of every item, read by 2 DataLoader workers started by `context`."""
+    loader = torch.utils.data.DataLoader(
+        ds, batch_size=4, num_workers=2, multiprocessing_context=context, timeout=120, **kw
+    )
+    return {int(i): f for b in loader for i, f in zip(b["index"].numpy(), b["feature"].numpy(), strict=True)}
+
+
+def test_forked_workers_read_an_icechunk_store_from_the_arrays_read_before_the_fork(tiny_icechunk, store):
+    want = raw(store, "bind/vector")
+    fs = FeatureStore(tiny_icechunk)
+    fs.array("soft")  # this process has used Icechunk before the workers fork
+    got = every_item(fs.torch_dataset("soft"), "fork")
+    assert sorted(got) == list(range(20))
+    for i, row in got.items():
+        np.testing.assert_array_equal(row, want[i])
+
+
+def test_a_forked_worker_that_must_read_icechunk_gets_an_error_naming_the_fix(tiny_icechunk):
+    ds = FeatureStore(tiny_icechunk, cache_bytes=0).torch_dataset("soft")  # nothing held in memory
+    ds[0]
+    with pytest.raises(StoreError, match=r"forked from pid \d+ .*multiprocessing_context='forkserver'"):
+        every_item(ds, "fork")
+
+
+def test_forkserver_workers_read_an_icechunk_store_that_exceeds_the_cache(tiny_icechunk, store):
+    want = raw(store, "bind/vector")
+    got = every_item(FeatureStore(tiny_icechunk, cache_bytes=0).torch_dataset("soft"), "forkserver")
+    assert sorted(got) == list(range(20))
+    for i, row in got.items():
+        np.testing.assert_array_equal(row, want[i])
