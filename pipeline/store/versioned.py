@@ -370,7 +370,6 @@ class VersionedWriter(VersionedStore):
         return repository_config()
 
     def repository(self, create: bool = False) -> icechunk.Repository | None:
-        check_not_forked(self.location)
         if self._repo is None and create:
             self._repo = icechunk.Repository.open_or_create(storage_for(self.location), config=self._config())
         return super().repository()
