@@ -11,6 +11,12 @@ the twin; and per ground-truth object, over the frames where it is visible and b
 the share where it sits in the twin's slot ("same slot": what the policy was trained to read),
 and the share where no bound slot holds it ("lost"; out of view counts, as the camera shift can
 turn an object out of the picture).
+
+A slot can hold the right object and still tell the policy something else: a shift that lets
+furniture into the object's segment moves its centroid and grows its area, which is what
+`soft_where` reads. So per object, over the frames where it keeps the twin's slot, it also reports
+how far that slot's centroid moved (in patches) and the median ratio of its area to the twin's,
+and per shift the share of furniture patches (at least half furniture) inside any segment.
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ from __future__ import annotations
 import csv
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -52,6 +58,42 @@ class ShiftRow:
     presence_agrees: float  # share of (frame, slot) whose presence equals the unshifted twin's
     same_slot: dict[int, float]  # GT id -> share of its bound twin frames in the twin's slot
     lost: dict[int, float]  # GT id -> share of its bound twin frames in no slot (or out of view)
+    furniture_in_segments: float = float("nan")  # share of furniture patches inside a segment
+    moved: dict[int, float] = field(default_factory=dict)  # GT id -> mean centroid move, patches
+    area_ratio: dict[int, float] = field(default_factory=dict)  # GT id -> median area / twin's
+
+
+@dataclass
+class SlotGeometry:
+    """What the policy reads of each bound slot, per condition: centroid (F, k*, 2) in patches
+    (NaN where the slot is missing), area (F, k*) in patches, and per frame the share of furniture
+    patches inside a segment (F,)."""
+
+    centroid: np.ndarray
+    area: np.ndarray
+    furniture_in_segments: np.ndarray
+
+
+def slot_geometry(
+    labels: np.ndarray, assignment: np.ndarray, n_slots: int, masks: np.ndarray, ids: Sequence[int]
+) -> SlotGeometry:
+    """The bound slots' centroid and area on the patch grid (bind's own `patch_geometry`), and the
+    furniture let into segments: patches at least half outside every GT object (`ids`) that carry a
+    cluster label. masks (F, H, W) with H, W multiples of the grid."""
+    from stages.bind import patch_geometry
+
+    f, gh, gw = labels.shape
+    _, h, w = masks.shape
+    geom = patch_geometry(labels, n_slots)  # (F, K, 7): centroid row, col, area, box; [0, 1] units
+    picked = geom[np.arange(f)[:, None], np.maximum(assignment, 0)]
+    missing = assignment < 0
+    centroid = picked[..., :2] * np.array([gh, gw], np.float32)
+    centroid[missing] = np.nan
+    area = np.where(missing, np.nan, picked[..., 2] * gh * gw)
+    objects = np.isin(masks, list(ids)).reshape(f, gh, h // gh, gw, w // gw).mean(axis=(2, 4))
+    furniture = objects < 0.5
+    inside = (furniture & (labels > 0)).sum(axis=(1, 2)) / np.maximum(1, furniture.sum(axis=(1, 2)))
+    return SlotGeometry(centroid, area, inside.astype(np.float64))
 
 
 def expert_frames(
@@ -106,20 +148,27 @@ def bound_slots(online: OnlineFeatures, images: np.ndarray) -> tuple[np.ndarray,
 
 
 def shift_rows(
-    slots: dict[str, np.ndarray], assignment: dict[str, np.ndarray], ids: Sequence[int]
+    slots: dict[str, np.ndarray],
+    assignment: dict[str, np.ndarray],
+    ids: Sequence[int],
+    geometry: dict[str, SlotGeometry] | None = None,
 ) -> list[ShiftRow]:
     """The report's rows from per-condition object slots ((F, n_ids): slot, -1 none, -2 not visible)
-    and bind assignments ((F, k*), -1 missing), each condition against the unshifted one."""
+    and bind assignments ((F, k*), -1 missing), each condition against the unshifted one; with
+    `geometry`, also how the slots an object kept moved and grew."""
     base_slots, base_present = slots[NONE], assignment[NONE] >= 0
     rows = []
     for c in slots:
         present = assignment[c] >= 0
-        same, lost = {}, {}
+        same, lost, moved, ratio = {}, {}, {}, {}
         for j, i in enumerate(ids):
             bound = base_slots[:, j] >= 0  # visible and bound in the unshifted twin
             n = max(1, int(bound.sum()))
-            same[i] = float((slots[c][bound, j] == base_slots[bound, j]).sum() / n)
+            kept = bound & (slots[c][:, j] == base_slots[:, j])
+            same[i] = float(kept.sum() / n)
             lost[i] = float((slots[c][bound, j] < 0).sum() / n)
+            if geometry is not None:
+                moved[i], ratio[i] = _kept_slot_change(geometry[c], geometry[NONE], kept, base_slots[:, j])
         rows.append(
             ShiftRow(
                 c,
@@ -128,9 +177,25 @@ def shift_rows(
                 float((present == base_present).mean()),
                 same,
                 lost,
+                float(geometry[c].furniture_in_segments.mean()) if geometry is not None else float("nan"),
+                moved,
+                ratio,
             )
         )
     return rows
+
+
+def _kept_slot_change(
+    shifted: SlotGeometry, twin: SlotGeometry, kept: np.ndarray, slot: np.ndarray
+) -> tuple[float, float]:
+    """(mean centroid distance in patches, median area ratio) of the slot an object kept, over the
+    frames `kept` where it sits in the twin's bound slot `slot` (F,); NaN when there are none."""
+    t = np.nonzero(kept)[0]
+    if t.size == 0:
+        return float("nan"), float("nan")
+    b = slot[t]
+    dist = np.linalg.norm(shifted.centroid[t, b] - twin.centroid[t, b], axis=1)
+    return float(dist.mean()), float(np.median(shifted.area[t, b] / twin.area[t, b]))
 
 
 def shift_table(rows: Sequence[ShiftRow], gt_names: dict[int, str]) -> str:
@@ -150,18 +215,40 @@ def shift_table(rows: Sequence[ShiftRow], gt_names: dict[int, str]) -> str:
     return "\n".join(aligned([head, *body]))
 
 
+def geometry_table(rows: Sequence[ShiftRow], gt_names: dict[int, str]) -> str:
+    """The second table: furniture let into segments, and per object how far the slot it kept moved
+    (patches) and how its area changed against the twin (x)."""
+    ids = sorted(gt_names)
+    head = ["shift", "furniture in segments"] + [f"{gt_names[i]}: moved / area" for i in ids]
+    body = [
+        [
+            r.shift,
+            f"{100 * r.furniture_in_segments:.0f}%",
+            *(f"{r.moved.get(i, np.nan):.2f} / {r.area_ratio.get(i, np.nan):.2f}x" for i in ids),
+        ]
+        for r in rows
+    ]
+    return "\n".join(aligned([head, *body]))
+
+
 def write_shift_csv(rows: Sequence[ShiftRow], gt_names: dict[int, str], path: Path) -> None:
     with path.open("w", newline="") as f:
         w = csv.writer(f)
         w.writerow(
-            ["shift", "frames", "slots_present", "presence_agrees", "gt_id", "object", "same_slot", "lost"]
+            [
+                *("shift", "frames", "slots_present", "presence_agrees", "furniture_in_segments"),
+                *("gt_id", "object", "same_slot", "lost", "moved_patches", "area_ratio"),
+            ]
         )
         for r in rows:
             for i in sorted(gt_names):
                 w.writerow(
                     [
                         *(r.shift, r.frames, f"{r.slots_present:.4f}", f"{r.presence_agrees:.4f}"),
+                        f"{r.furniture_in_segments:.4f}",
                         *(i, gt_names[i], f"{r.same_slot[i]:.4f}", f"{r.lost[i]:.4f}"),
+                        f"{r.moved.get(i, np.nan):.4f}",
+                        f"{r.area_ratio.get(i, np.nan):.4f}",
                     ]
                 )
 
@@ -191,11 +278,12 @@ def probe_shifts(
             simulator, scenes, shifts, every=every, horizon=horizon, strength=strength, progress=bar.update
         )
     ids = sorted(gt_names)
-    slots, assignment = {}, {}
+    slots, assignment, geometry = {}, {}, {}
     for c, images in tqdm(frames.images.items(), desc="shift probe: online", disable=not progress):
         labels, assignment[c], n_slots = bound_slots(online, images)
         slots[c] = object_slots(labels, assignment[c], n_slots, frames.masks[c], ids)
-    return shift_rows(slots, assignment, ids), time.perf_counter() - t0
+        geometry[c] = slot_geometry(labels, assignment[c], n_slots, frames.masks[c], ids)
+    return shift_rows(slots, assignment, ids, geometry), time.perf_counter() - t0
 
 
 def eval_probe_shifts(
@@ -259,5 +347,7 @@ def eval_probe_shifts(
         f"state every {every} steps, each pictured unshifted and under {', '.join(shifts)}"
     )
     echo(shift_table(rows, gt_names))
+    echo("the slot each object kept, against the twin (centroid moved in patches, area ratio):")
+    echo(geometry_table(rows, gt_names))
     echo(f"wall time {seconds:.1f} s; {out / 'probe_shift.csv'}")
     return rows

@@ -43,6 +43,7 @@ def shapes_store(tmp_path_factory):
         ("soft", ()),
         ("soft", ("refine",)),
         ("soft_geom", ("refine",)),
+        ("soft_where", ()),
         ("flat_cls", ()),
         ("flat_pool", ()),
     ],
@@ -70,7 +71,7 @@ def test_online_equals_store(shapes_store, feature_set, skip):
 
 
 @pytest.mark.parametrize("batch", [2, 4, 6])
-@pytest.mark.parametrize("feature_set", ["soft_geom", "flat_pool"])
+@pytest.mark.parametrize("feature_set", ["soft_geom", "soft_where", "flat_pool"])
 def test_online_equals_store_whatever_the_batch_size(shapes_store, feature_set, batch):
     """eval-bc batches frames of several environments; the vectors must not depend on the batch."""
     store, source = shapes_store
@@ -84,6 +85,21 @@ def test_online_equals_store_whatever_the_batch_size(shapes_store, feature_set, 
     )
     stored = zarr.open_group(str(store), mode="r")[feature_array(feature_set)][...]
     np.testing.assert_array_equal(got, stored)
+
+
+def test_soft_compact_sees_the_same_input_online_and_stored(shapes_store):
+    """soft_compact is soft_geom through a projection fitted on the stored rows; at rollout the same
+    projection runs on the online soft_geom, so the policy's input must be the stored one."""
+    from pipeline.eval.bc_inputs import SlotProjection
+
+    store, source = shapes_store
+    raw = source.read(0, 6)
+    stored = zarr.open_group(str(store), mode="r")[feature_array("soft_geom")][...]
+    slots = int(zarr.open_group(str(store), mode="r")["bind/fit/reference"].shape[0])
+    projection = SlotProjection.fit(stored, slots)
+    online = OnlineFeatures(store, "soft_geom").vectors(raw["image"], state=raw["state"])
+    np.testing.assert_array_equal(projection.transform(online), projection.transform(stored))
+    assert projection.transform(stored).shape == (6, projection.out_dim)
 
 
 def test_flat_sets_skip_the_rollout(shapes_store):

@@ -10,7 +10,7 @@ from fixtures_data import FAST_STORE, register_builtin
 
 from pipeline.builtin.errors import BuiltinError
 from pipeline.eval.probe import NOT_VISIBLE, object_slots
-from pipeline.eval.probe_shift import NONE, eval_probe_shifts, shift_rows
+from pipeline.eval.probe_shift import NONE, eval_probe_shifts, shift_rows, slot_geometry
 
 
 def test_object_slots_by_hand():
@@ -45,6 +45,42 @@ def test_shift_rows_by_hand():
     assert tex.same_slot[1] == 0.5 and tex.lost[1] == 0.25
     # object 2 is bound in 2 unshifted frames (frames 0, 1): same slot in frame 0 only
     assert tex.same_slot[2] == 0.5 and tex.lost[2] == 0.0
+
+
+def test_slot_geometry_by_hand():
+    # 1 frame, 4x4 patch grid of 10 px; object 1 is the top-left 2x2 patches, the rest furniture
+    masks = np.zeros((1, 40, 40), np.uint8)
+    masks[0, :20, :20] = 1
+    labels = np.zeros((1, 4, 4), np.int8)
+    labels[0, :2, :2] = 1  # the object's segment
+    labels[0, 3, :] = 2  # a segment on the furniture: 4 of the 12 furniture patches
+    geom = slot_geometry(labels, np.array([[0, -1]], np.int16), 8, masks, [1])
+    np.testing.assert_allclose(geom.centroid[0, 0], [1.0, 1.0])  # patch centres 0.5 and 1.5
+    assert np.isnan(geom.centroid[0, 1]).all() and np.isnan(geom.area[0, 1])
+    assert geom.area[0, 0] == 4
+    assert geom.furniture_in_segments[0] == 4 / 12
+
+
+def test_shift_rows_report_how_a_kept_slot_moved_and_grew():
+    # the object keeps slot 0 in both frames; under texture the furniture joins its segment
+    masks = np.zeros((2, 40, 40), np.uint8)
+    masks[:, :20, :20] = 1
+    base = np.zeros((2, 4, 4), np.int8)
+    base[:, :2, :2] = 1
+    grown = base.copy()
+    grown[:, 2:, :2] = 1  # two more rows of furniture in the object's segment
+    assignment = np.zeros((2, 1), np.int16)
+    geometry = {
+        NONE: slot_geometry(base, assignment, 8, masks, [1]),
+        "texture": slot_geometry(grown, assignment, 8, masks, [1]),
+    }
+    slots = {NONE: np.zeros((2, 1), np.int64), "texture": np.zeros((2, 1), np.int64)}
+    none, tex = shift_rows(slots, {NONE: assignment, "texture": assignment}, [1], geometry)
+    assert none.moved == {1: 0.0} and none.area_ratio == {1: 1.0} and none.furniture_in_segments == 0
+    assert tex.same_slot == {1: 1.0}
+    assert tex.moved[1] == pytest.approx(1.0)  # centroid row 1 -> 2
+    assert tex.area_ratio[1] == 2.0
+    assert tex.furniture_in_segments == 4 / 12
 
 
 def test_unknown_shift_is_refused_before_any_work():
@@ -83,7 +119,8 @@ def test_expert_frames_through_the_store_online_walk(tmp_path, monkeypatch):
     with (tmp_path / "out" / "probe_shift.csv").open() as f:
         written = list(csv.DictReader(f))
     assert len(written) == 3 * len(base.same_slot)
-    assert "same slot / lost" in "\n".join(lines)
+    assert "same slot / lost" in "\n".join(lines) and "moved / area" in "\n".join(lines)
+    assert base.moved and all(v == 0.0 or np.isnan(v) for v in base.moved.values())
 
 
 @pytest.mark.integration
