@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController, threadpool_limits
 
 from pipeline.core.stage import Stage
 from pipeline.store import create_frame_array, mark_chunk_done, open_root, write_small_array
@@ -115,6 +116,22 @@ def one_thread_pools() -> None:
     threadpool_limits(limits=1)
 
 
+_pools: tuple[int, ThreadpoolController] | None = None  # (len(sys.modules) when scanned, controller)
+
+
+def one_thread_while() -> Any:
+    """A context holding the BLAS/OpenMP pools to one thread, restored after.
+
+    `threadpool_limits` scans every loaded shared library on each entry (8 ms here): 6 stages an
+    online batch made that a tenth of a rollout step's feature time. The scan is kept and redone
+    only after an import, which is how a new pool (scikit-learn's OpenMP, scipy's BLAS) arrives."""
+    global _pools
+    loaded = len(sys.modules)
+    if _pools is None or _pools[0] != loaded:
+        _pools = (loaded, ThreadpoolController())
+    return _pools[1].limit(limits=1)
+
+
 def lookup_stage(name: str) -> Stage:
     from pipeline.engine.registry import stage_by_name
 
@@ -175,7 +192,7 @@ def call_stage(
     there scikit-learn's k-means and numpy's small products on 2 busy cores waited on their pools
     for most of cluster's 90-100 ms a frame, against 6 ms on one thread (docs/eval.md)."""
     try:
-        with threadpool_limits(limits=1):
+        with one_thread_while():
             outputs = stage.compute(params, inputs, state)
     except Exception as e:
         raise StageError(f"stage {stage.name} failed on {where}: {e}") from e
