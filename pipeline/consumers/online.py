@@ -33,6 +33,7 @@ refused, naming the reader, the array and the parameters to build with instead.
 from __future__ import annotations
 
 import dataclasses
+import time
 import typing
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -283,20 +284,8 @@ class OnlineFeatures:
         ``episode_index``, ``frame_index`` (B,) and ``timestamp`` (B,): what a Source's
         ``read`` returns.
         """
-        image = np.asarray(source["image"])
-        if image.ndim == 3:
-            raise ValueError(f"online: image must be a batch (B,H,W,3), got {image.shape}; use vector()")
-        b = image.shape[0]
-        raw = {
-            "image": image.astype(np.uint8, copy=False),
-            "episode_index": np.zeros(b, np.int64),
-            "frame_index": np.arange(b, dtype=np.int64),
-            "timestamp": np.zeros(b, np.float64),
-            "action": np.zeros((b, 1), np.float32),
-            "state": np.zeros((b, 1), np.float32),
-        }
-        raw.update({k: np.asarray(v) for k, v in source.items() if k != "image"})
-        arrays: dict[str, np.ndarray] = {SOURCE_PREFIX + k: v for k, v in raw.items()}
+        arrays = source_arrays(source)
+        b = len(arrays[SOURCE_PREFIX + "image"])
         for s in self.stages:
             params, state = self.config.params(s.name), self.state.get(s.name, {})
             inputs = {r: arrays[r] for r in s.reads}
@@ -328,6 +317,90 @@ class OnlineFeatures:
         if state is not None:
             src["state"] = np.asarray(state, np.float32).reshape(1, -1)
         return self.vectors(np.asarray(image)[None], **src)[0]
+
+
+def source_arrays(source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """``source/*`` arrays of a batch of raw frames (`OnlineFeatures.compute`'s `source`), with what a
+    rollout does not have (episode, frame, action) filled in."""
+    image = np.asarray(source["image"])
+    if image.ndim != 4:
+        raise ValueError(f"online: image must be a batch (B,H,W,3), got {image.shape}; use vector()")
+    b = image.shape[0]
+    raw = {
+        "image": image.astype(np.uint8, copy=False),
+        "episode_index": np.zeros(b, np.int64),
+        "frame_index": np.arange(b, dtype=np.int64),
+        "timestamp": np.zeros(b, np.float64),
+        "action": np.zeros((b, 1), np.float32),
+        "state": np.zeros((b, 1), np.float32),
+    }
+    raw.update({k: np.asarray(v) for k, v in source.items() if k != "image"})
+    return {SOURCE_PREFIX + k: v for k, v in raw.items()}
+
+
+class OnlineFeatureSets:
+    """Several feature sets of one store over one batch of frames, each frame read by one of them.
+
+    eval-bc steps the environments of every feature set together, so one batch mixes them, and their
+    walks overlap: the backbone forward for all, background to bind for the soft sets. A stage runs
+    once over every frame whose set reaches it with the same parameters after the same stages, so a
+    frame gets what its set's own `OnlineFeatures` gives it (up to the float rounding of another batch
+    size in ``attend``), and the backbone sees one batch, 1.3-2x cheaper a frame than a few small ones
+    on CPU (docs/eval.md). Keyed by label, so two labels may read one feature set (``soft_compact``
+    reads ``soft_geom``) and share all of it.
+    """
+
+    def __init__(
+        self, store_path: Path | str, feature_sets: Mapping[str, str], *, overrides: Iterable[str] = ()
+    ) -> None:
+        """`feature_sets`: label -> feature set (or store array) name."""
+        by_name = {n: OnlineFeatures(store_path, n, overrides=overrides) for n in set(feature_sets.values())}
+        self.online = {label: by_name[name] for label, name in feature_sets.items()}
+        self.stages = [s for s in all_stages() if any(s.name in o.stage_names for o in by_name.values())]
+
+    def vectors(
+        self, rows: Mapping[str, np.ndarray], images: np.ndarray, **source: np.ndarray
+    ) -> dict[str, tuple[np.ndarray, float]]:
+        """Per label in `rows`, the (len(rows[label]), D) vectors of frames ``images[rows[label]]`` and
+        the seconds of its share of the work (a shared stage's time split by frames)."""
+        arrays = source_arrays({"image": images, **source})
+        b = len(images)
+        rows = {k: np.asarray(v, np.int64) for k, v in rows.items() if len(v)}
+        # a computation: (the frames it ran on, sorted; its arrays), keyed by the stages and parameters
+        # that led to it; per label, the computation holding each array it has so far
+        done: dict[tuple, tuple[np.ndarray, dict[str, np.ndarray]]] = {(): (np.arange(b), arrays)}
+        lineage: dict[str, tuple] = dict.fromkeys(rows, ())
+        where = {label: dict.fromkeys(arrays, ()) for label in rows}
+        seconds = dict.fromkeys(rows, 0.0)
+
+        def take(label: str, name: str, at: np.ndarray) -> np.ndarray:
+            held, values = done[where[label][name]]
+            return values[name][np.searchsorted(held, at)]
+
+        for s in self.stages:
+            groups: dict[tuple, list[str]] = {}
+            for label in rows:
+                online = self.online[label]
+                if s.name in online.stage_names:
+                    key = (*lineage[label], (s.name, online.config.params(s.name)))
+                    groups.setdefault(key, []).append(label)
+            for key, members in groups.items():
+                at = np.unique(np.concatenate([rows[m] for m in members]))
+                online, first = self.online[members[0]], members[0]
+                params, state = online.config.params(s.name), online.state.get(s.name, {})
+                wanted = [*s.reads, *(r for r in s.optional_used(params) if r in where[first])]
+                inputs = {r: take(first, r, at) for r in wanted}
+                t0 = time.perf_counter()
+                out = call_stage(s, params, inputs, state, len(at), f"an online batch of {len(at)} frames")
+                dt = time.perf_counter() - t0
+                done[key] = (at, out)
+                for m in members:
+                    lineage[m] = key
+                    where[m].update(dict.fromkeys(out, key))
+                    seconds[m] += dt * len(rows[m]) / len(at)
+        return {
+            label: (take(label, self.online[label].output, r), seconds[label]) for label, r in rows.items()
+        }
 
 
 def _without_unread_rollout(config: Config, stages: list[Stage]) -> Config:

@@ -34,7 +34,7 @@ import csv
 import dataclasses
 import functools
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -63,7 +63,7 @@ from pipeline.eval.bc_policy import (
 from pipeline.eval.bc_rollout import (
     FRESH_BASE,
     SCREEN_BASE,
-    Featurizer,
+    BatchInputs,
     Job,
     Outcome,
     RolloutEnv,
@@ -411,25 +411,42 @@ def episode_rows(fs: Any, episodes: Sequence[int]) -> np.ndarray:
     return np.concatenate([np.arange(fs.episode_from[pos[e]], fs.episode_to[pos[e]]) for e in episodes])
 
 
-def featurizer(
-    store: Path, feature_set: str, with_state: bool, overrides: Sequence[str]
-) -> tuple[Featurizer, tuple[str, ...]]:
-    """The rollout input of a feature set for a batch of observations, and the store stages it is
-    computed from: ingest (the demos' states and actions) for the calibration rows, and the online
-    walk's stages otherwise."""
-    if feature_set == "blind":
-        return (lambda images, states, objects: states), (INGEST,)
-    if feature_set == "oracle":
-        return (lambda images, states, objects: np.concatenate([states, objects], 1)), (INGEST,)
-    from pipeline.consumers.online import OnlineFeatures
+def rollout_inputs(
+    store: Path, feature_sets: Sequence[str], with_state: bool, overrides: Sequence[str]
+) -> tuple[BatchInputs, dict[str, tuple[str, ...]]]:
+    """The rollout inputs of every feature set for a batch that mixes them, and per set the store
+    stages it is computed from: ingest (the demos' states and actions) for the calibration rows, and
+    the online walk's stages otherwise. The image sets share their walk over the whole batch
+    (`OnlineFeatureSets`: one backbone forward for all)."""
+    from pipeline.consumers.online import OnlineFeatureSets
 
-    online = OnlineFeatures(store, feature_set, overrides=overrides)  # leaves out what changes nothing
+    image_sets = {n: SOURCES.get(n, n) for n in feature_sets if n not in CALIBRATION_SETS}
+    online = OnlineFeatureSets(store, image_sets, overrides=overrides) if image_sets else None
+    stages = {
+        n: (INGEST,)
+        if online is None or n not in image_sets
+        else tuple(sorted({INGEST, *online.online[n].stage_names}))
+        for n in feature_sets
+    }
 
-    def features(images: np.ndarray, states: np.ndarray, objects: np.ndarray) -> np.ndarray:
-        v = online.vectors(images, state=states).reshape(len(images), -1).astype(np.float32)
-        return np.concatenate([v, states], 1) if with_state else v
+    def inputs(
+        rows: Mapping[str, np.ndarray], images: np.ndarray, states: np.ndarray, objects: np.ndarray
+    ) -> dict[str, tuple[np.ndarray, float]]:
+        out: dict[str, tuple[np.ndarray, float]] = {}
+        if "blind" in rows:
+            out["blind"] = (states[rows["blind"]], 0.0)
+        if "oracle" in rows:
+            r = rows["oracle"]
+            out["oracle"] = (np.concatenate([states[r], objects[r]], 1), 0.0)
+        wanted = {n: r for n, r in rows.items() if n in image_sets}
+        if wanted:
+            assert online is not None
+            for n, (v, seconds) in online.vectors(wanted, images, state=states).items():
+                v = v.reshape(len(wanted[n]), -1).astype(np.float32)
+                out[n] = (np.concatenate([v, states[wanted[n]]], 1) if with_state else v, seconds)
+        return out
 
-    return features, tuple(sorted({INGEST, *online.stage_names}))
+    return inputs, stages
 
 
 def row_stages(recorded: dict[str, Any], names: Sequence[str]) -> dict[str, str | None]:
@@ -446,48 +463,101 @@ def default_horizon(lengths: np.ndarray) -> int:
     return int(min(HORIZON_CAP, HORIZON_FACTOR * int(lengths.max())))
 
 
-def evaluate_feature_set(
-    feature_set: str,
-    seed: int,
-    checkpoints: list[Checkpoint],
-    envs: Sequence[RolloutEnv],
-    featurize: Featurizer,
-    protocol: Protocol,
-    log: Callable[[str, Outcome], None],
-) -> SeedResult:
-    """Screen every checkpoint on the shared scenes, then the best on fresh ones."""
-    t0 = time.perf_counter()
-    screen_base, fresh_base = (b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE))
-    screen = [Scene(screen_base, e) for e in range(protocol.screen)]
-    jobs = [Job(("screen", c.step), c.policy, s) for s in screen for c in checkpoints]
-    done = run_lockstep(envs, jobs, featurize, lambda o: log(feature_set, o))
-    wins = {c.step: sum(o.success for o in done if o.job.key == ("screen", c.step)) for c in checkpoints}
-    chosen = max(checkpoints, key=lambda c: (wins[c.step], c.step))
-    fresh = [Job(("fresh", chosen.step), chosen.policy, Scene(fresh_base, e)) for e in range(protocol.fresh)]
-    shifted = [
-        Job(("fresh", chosen.step, name), chosen.policy, Scene(fresh_base, e, name))
-        for name in protocol.shifts
-        for e in range(protocol.fresh)
-    ]
-    fresh_done = run_lockstep(envs, fresh + shifted, featurize, lambda o: log(feature_set, o))
-    by_scene = {(o.job.scene.shift, o.job.scene.index): o.success for o in fresh_done}
-    steps = sum(o.steps for o in done + fresh_done)
-    fresh_done = [o for o in fresh_done if o.job.scene.shift is None]
-    return SeedResult(
-        feature_set=feature_set,
-        seed=seed,
-        checkpoint_steps=[c.step for c in checkpoints],
-        screen_successes=[wins[c.step] for c in checkpoints],
-        screen_episodes=protocol.screen,
-        chosen_step=chosen.step,
-        fresh_successes=sum(o.success for o in fresh_done),
-        fresh_episodes=protocol.fresh,
-        success_steps=sorted(o.steps for o in fresh_done if o.success),
-        train_loss=chosen.loss,
-        seconds_per_step=(time.perf_counter() - t0) / max(1, steps),
-        shift_outcomes={n: [by_scene[(n, e)] for e in range(protocol.fresh)] for n in protocol.shifts},
-        fresh_outcomes=[by_scene[(None, e)] for e in range(protocol.fresh)],
-    )
+class SeedRun:
+    """Every feature set of one seed, rolled out together (`run_lockstep`): screening every
+    checkpoint on the shared scenes, then the best one on fresh scenes, under each shift too. A set
+    whose screening is done queues its fresh scenes at once, and a set whose fresh scenes are done is
+    handed to `finished` at once (its row saved), so a kill loses only the rows still running. Sets
+    run in the order given: an environment takes the first set's waiting episodes first."""
+
+    def __init__(
+        self,
+        seed: int,
+        checkpoints: Mapping[str, list[Checkpoint]],
+        protocol: Protocol,
+        log: Callable[[str, Outcome], None],
+        finished: Callable[[SeedResult], None],
+    ) -> None:
+        self.seed, self.checkpoints, self.protocol = seed, checkpoints, protocol
+        self.log, self.finished = log, finished
+        self.rank = {n: i for i, n in enumerate(checkpoints)}
+        self.screen_base, self.fresh_base = (
+            b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE)
+        )
+        self.outcomes: dict[str, list[Outcome]] = {n: [] for n in checkpoints}
+        self.waiting = {n: len(c) * protocol.screen for n, c in checkpoints.items()}
+        self.chosen: dict[str, Checkpoint] = {}
+
+    def jobs(self) -> list[Job]:
+        return [
+            Job(("screen", c.step), c.policy, Scene(self.screen_base, e), n, self.rank[n])
+            for n, ckpts in self.checkpoints.items()
+            for e in range(self.protocol.screen)
+            for c in ckpts
+        ]
+
+    def run(self, envs: Sequence[RolloutEnv], inputs: BatchInputs) -> None:
+        run_lockstep(envs, self.jobs(), inputs, self.done)
+
+    def done(self, o: Outcome) -> list[Job]:
+        name = o.job.inputs
+        self.log(name, o)
+        self.outcomes[name].append(o)
+        self.waiting[name] -= 1
+        if self.waiting[name]:
+            return []
+        if name in self.chosen:
+            self.finished(self.result(name))
+            return []
+        wins = self.wins(name)
+        chosen = max(self.checkpoints[name], key=lambda c: (wins[c.step], c.step))
+        self.chosen[name] = chosen
+        p = self.protocol
+        fresh = [
+            Job(
+                ("fresh", chosen.step, shift),
+                chosen.policy,
+                Scene(self.fresh_base, e, shift),
+                name,
+                self.rank[name],
+            )
+            for shift in (None, *p.shifts)
+            for e in range(p.fresh)
+        ]
+        self.waiting[name] = len(fresh)
+        return fresh
+
+    def wins(self, name: str) -> dict[int, int]:
+        return {
+            c.step: sum(o.success for o in self.outcomes[name] if o.job.key == ("screen", c.step))
+            for c in self.checkpoints[name]
+        }
+
+    def result(self, name: str) -> SeedResult:
+        done = self.outcomes[name]
+        wins, chosen = self.wins(name), self.chosen[name]
+        by_scene = {
+            (o.job.scene.shift, o.job.scene.index): o.success for o in done if o.job.key[0] == "fresh"
+        }
+        fresh = [o for o in done if o.job.key[0] == "fresh" and o.job.scene.shift is None]
+        steps = sum(o.steps for o in done)
+        return SeedResult(
+            feature_set=name,
+            seed=self.seed,
+            checkpoint_steps=[c.step for c in self.checkpoints[name]],
+            screen_successes=[wins[c.step] for c in self.checkpoints[name]],
+            screen_episodes=self.protocol.screen,
+            chosen_step=chosen.step,
+            fresh_successes=sum(o.success for o in fresh),
+            fresh_episodes=self.protocol.fresh,
+            success_steps=sorted(o.steps for o in fresh if o.success),
+            train_loss=chosen.loss,
+            seconds_per_step=sum(o.seconds for o in done) / max(1, steps),
+            shift_outcomes={
+                n: [by_scene[(n, e)] for e in range(self.protocol.fresh)] for n in self.protocol.shifts
+            },
+            fresh_outcomes=[by_scene[(None, e)] for e in range(self.protocol.fresh)],
+        )
 
 
 # --- finished rows on disk: a killed or time-limited suite carries on where it stopped ------------
@@ -606,11 +676,7 @@ def eval_bc(
     # stage overrides reach the online features too: execution-only ones (attend.backbone.device=cuda)
     # change how they run, result-defining ones must equal the store's (OnlineFeatures checks)
     online_overrides = [o for o in overrides if o.split(".", 1)[0].strip() in config.stage_params]
-    featurizers, input_stages = {}, {}
-    for n in sets:
-        featurizers[n], input_stages[n] = featurizer(
-            store, SOURCES.get(n, n), protocol.with_state, online_overrides
-        )
+    inputs, input_stages = rollout_inputs(store, sets, protocol.with_state, online_overrides)
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
     n_ckpt = len(protocol.train.checkpoint_steps())
@@ -650,13 +716,13 @@ def eval_bc(
                     "seconds",
                 ]
             )
-        seed_now, row_now = [0], [""]
+        seed_now, row_of = [0], {}
 
         def log(name: str, o: Outcome) -> None:
             phase, step = o.job.key[:2]
             scene = o.job.scene
             row = [
-                row_now[0],
+                row_of[name],
                 name,
                 seed_now[0],
                 phase,
@@ -672,11 +738,21 @@ def eval_bc(
             bar.update(1)
             bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
 
+        def finished(r: SeedResult) -> None:
+            save_row(out_dir, row_of[r.feature_set], r)
+            report.results.append(r)
+            bar.write(
+                f"{r.feature_set} seed {r.seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "
+                f"{r.checkpoint_steps}; step {r.chosen_step} on fresh scenes "
+                f"{r.fresh_successes}/{r.fresh_episodes}"
+            )
+
         try:
             for seed in protocol.seed_range:
                 seed_now[0] = seed
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
                 data = all_frames.select(episode_rows(fs, chosen))
+                checkpoints: dict[str, list[Checkpoint]] = {}
                 for name in sets:
                     key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
                     done = load_row(out_dir, key)
@@ -688,26 +764,21 @@ def eval_bc(
                             f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
                         )
                         continue
-                    row_now[0] = key
+                    row_of[name] = key
                     t1 = time.perf_counter()
-                    ckpts = fit_policies(name, data, seed, protocol, slots=bound_slots)
+                    checkpoints[name] = fit_policies(name, data, seed, protocol, slots=bound_slots)
                     report.seconds_train += time.perf_counter() - t1
                     bar.write(
                         f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
-                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in ckpts)
+                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in checkpoints[name])
                     )
-                    r = evaluate_feature_set(name, seed, ckpts, envs, featurizers[name], protocol, log)
-                    save_row(out_dir, key, r)
-                    report.results.append(r)
-                    bar.write(
-                        f"{name} seed {seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "
-                        f"{r.checkpoint_steps}; step {r.chosen_step} on fresh scenes "
-                        f"{r.fresh_successes}/{r.fresh_episodes}"
-                    )
+                if checkpoints:
+                    SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
         finally:
             bar.close()
             for env in envs:
                 env.close()
+    report.results.sort(key=lambda r: (r.seed, sets.index(r.feature_set)))  # sets finish in any order
     report.seconds = time.perf_counter() - t0
     report.cpu_seconds = time.process_time() - cpu0
     csv_path, png_path = write_outputs(report, out_dir)

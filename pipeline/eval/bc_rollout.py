@@ -12,13 +12,16 @@ demonstration's scene:
 `run_lockstep` steps N environments together: each step renders N frames,
 computes their features in one batch (the backbone is the cost, and a batch
 is 1.5-3x cheaper per frame than single frames on CPU) and asks each job's
-policy for its action. An environment whose episode ends takes the next job.
+policy for its action. An environment whose episode ends takes the next job,
+of any feature set, so eval-bc runs every feature set of a seed together.
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -171,8 +174,24 @@ class RolloutEnv:
         self.env.close()
 
 
-# Features of a batch of observations: (images (B,H,W,3) u8, states (B,S), object states (B,O)) -> (B,D)
+# Policy inputs of a mixed batch: ({input name: rows of the batch}, images (B,H,W,3) u8, states (B,S),
+# object states (B,O)) -> {input name: ((len(rows), D) inputs, seconds of that input's own work)}
+BatchInputs = Callable[
+    [Mapping[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], dict[str, tuple[np.ndarray, float]]
+]
+# Features of a batch of observations that all read one input: (images, states, objects) -> (B, D)
 Featurizer = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+def one_input(featurize: Featurizer) -> BatchInputs:
+    """`BatchInputs` for jobs that all read the same input (their `Job.inputs` is ignored)."""
+
+    def inputs(
+        rows: Mapping[str, np.ndarray], images: np.ndarray, states: np.ndarray, objects: np.ndarray
+    ) -> dict[str, tuple[np.ndarray, float]]:
+        return {n: (featurize(images[r], states[r], objects[r]), 0.0) for n, r in rows.items()}
+
+    return inputs
 
 
 @dataclass(frozen=True)
@@ -180,6 +199,8 @@ class Job:
     key: Any  # the caller's label, e.g. (checkpoint, phase)
     policy: Any  # has act((B, D)) -> (B, A)
     scene: Scene
+    inputs: str = ""  # which input the policy reads (a feature set)
+    rank: int = 0  # queued jobs start lowest rank first, then in the order they were queued
 
 
 @dataclass(frozen=True)
@@ -187,53 +208,80 @@ class Outcome:
     job: Job
     success: bool
     steps: int
-    seconds: float  # wall time of the episode's steps, shared batches split evenly
+    seconds: float  # wall time of the episode's steps: its environment's, and its share of each batch
 
 
 def run_lockstep(
-    envs: Sequence[RolloutEnv], jobs: Sequence[Job], featurize: Featurizer, on_done: Callable[[Outcome], None]
+    envs: Sequence[RolloutEnv],
+    jobs: Iterable[Job],
+    featurize: BatchInputs,
+    on_done: Callable[[Outcome], Iterable[Job] | None],
 ) -> list[Outcome]:
-    """Every job's episode, `len(envs)` at a time; outcomes in completion order."""
-    queue: Iterator[Job] = iter(jobs)
+    """Every job's episode, `len(envs)` at a time; outcomes in completion order.
+
+    `on_done` may return more jobs (a policy whose screening finished has its fresh scenes to run):
+    they join the queue, so no environment idles while any job waits, whichever input it reads. A
+    batch's inputs come from one `featurize` call for all its jobs, so feature sets that share work
+    (the backbone) share it over the whole batch. An episode's seconds are its environment's steps
+    plus, per batch, the seconds of its input's own work split over that input's rows and the rest
+    (the policies, what `featurize` shares) split over every row.
+    """
+    queue: list[tuple[int, int, Job]] = []
+    order = itertools.count()
+
+    def push(new: Iterable[Job] | None) -> None:
+        for job in new or ():
+            heapq.heappush(queue, (job.rank, next(order), job))
+
     active: dict[int, tuple[Job, dict[str, np.ndarray], int, float]] = {}
     outcomes: list[Outcome] = []
+    push(jobs)
 
-    def start(i: int) -> None:
-        job = next(queue, None)
-        if job is None:
-            active.pop(i, None)
-            return
-        active[i] = (job, envs[i].reset(job.scene), 0, 0.0)
+    def fill() -> None:
+        for i in range(len(envs)):
+            if i not in active and queue:
+                job = heapq.heappop(queue)[2]
+                active[i] = (job, envs[i].reset(job.scene), 0, 0.0)
 
-    for i in range(len(envs)):
-        start(i)
+    fill()
     while active:
         t0 = time.perf_counter()
         idx = sorted(active)
         images = np.stack([active[i][1]["observation.image"] for i in idx])
         states = np.stack([np.asarray(active[i][1]["observation.state"], np.float32) for i in idx])
         objects = np.stack([envs[i].object_state() for i in idx])
-        x = np.asarray(featurize(images, states, objects), np.float32)
-        actions = np.zeros((len(idx), 0), np.float32)
-        by_policy: dict[int, list[int]] = {}
+        by_input: dict[str, list[int]] = {}
         for j, i in enumerate(idx):
-            by_policy.setdefault(id(active[i][0].policy), []).append(j)
-        for rows in by_policy.values():
-            a = active[idx[rows[0]]][0].policy.act(x[rows])
-            if actions.shape[1] == 0:
-                actions = np.zeros((len(idx), a.shape[1]), np.float32)
-            actions[rows] = a
-        share = (time.perf_counter() - t0) / len(idx)
+            by_input.setdefault(active[i][0].inputs, []).append(j)
+        rows = {n: np.asarray(r) for n, r in by_input.items()}
+        inputs = featurize(rows, images, states, objects)
+        actions: np.ndarray | None = None
+        own = np.zeros(len(idx))
+        for n, r in rows.items():
+            x, seconds = inputs[n]
+            x = np.asarray(x, np.float32)
+            own[r] = seconds / len(r)
+            by_policy: dict[int, list[int]] = {}
+            for k, j in enumerate(r):
+                by_policy.setdefault(id(active[idx[j]][0].policy), []).append(k)
+            for ks in by_policy.values():
+                a = active[idx[r[ks[0]]]][0].policy.act(x[ks])
+                if actions is None:
+                    actions = np.zeros((len(idx), a.shape[1]), np.float32)
+                actions[r[ks]] = a
+        assert actions is not None
+        share = own + (time.perf_counter() - t0 - own.sum()) / len(idx)
         for j, i in enumerate(idx):
             job, _, t, secs = active[i]
             t1 = time.perf_counter()
             obs, ok, over = envs[i].step(actions[j])
-            t, secs = t + 1, secs + share + time.perf_counter() - t1
+            t, secs = t + 1, secs + share[j] + time.perf_counter() - t1
             if over:
                 outcome = Outcome(job, ok, t, secs)
                 outcomes.append(outcome)
-                on_done(outcome)
-                start(i)
+                del active[i]
+                push(on_done(outcome))
             else:
                 active[i] = (job, obs, t, secs)
+        fill()
     return outcomes

@@ -8,7 +8,13 @@ import zarr
 from fixtures_data import build_tiny_once, moto_s3, register_builtin
 
 from pipeline.cli import main
-from pipeline.consumers.online import OnlineFeatures, apply_overrides, config_from_store, feature_array
+from pipeline.consumers.online import (
+    OnlineFeatures,
+    OnlineFeatureSets,
+    apply_overrides,
+    config_from_store,
+    feature_array,
+)
 from pipeline.engine.config import ConfigError, build_config
 from pipeline.engine.dataset_source import open_source
 from pipeline.engine.registry import all_stages
@@ -100,6 +106,42 @@ def test_soft_compact_sees_the_same_input_online_and_stored(shapes_store):
     online = OnlineFeatures(store, "soft_geom").vectors(raw["image"], state=raw["state"])
     np.testing.assert_array_equal(projection.transform(online), projection.transform(stored))
     assert projection.transform(stored).shape == (6, projection.out_dim)
+
+
+def test_one_batch_mixing_feature_sets_gives_each_frame_its_sets_stored_vector(shapes_store):
+    """eval-bc's batch mixes the environments of every feature set: each frame gets its own set's
+    stored vector, two labels may read one set, and a set with no frames in the batch is left out.
+    The shared stages run once: the backbone twice (with and without the rollout), not per set."""
+    import pipeline.consumers.online as online_module
+
+    store, source = shapes_store
+    raw = source.read(0, 6)
+    labels = {
+        "soft": "soft",
+        "geom": "soft_geom",
+        "compact": "soft_geom",
+        "cls": "flat_cls",
+        "pool": "flat_pool",
+    }
+    sets = OnlineFeatureSets(store, {**labels, "where": "soft_where"})
+    rows = {"soft": [4, 0], "geom": [1], "compact": [1, 5], "cls": [2, 3], "pool": [5], "where": []}
+    calls = []
+    real = online_module.call_stage
+
+    def counted(stage, *a, **kw):
+        calls.append(stage.name)
+        return real(stage, *a, **kw)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(online_module, "call_stage", counted)
+        got = sets.vectors(rows, raw["image"], state=raw["state"])
+    assert set(got) == set(labels)  # "where" had no frames
+    root = zarr.open_group(str(store), mode="r")
+    for label, (vectors, seconds) in got.items():
+        stored = root[feature_array(labels[label])][...]
+        np.testing.assert_array_equal(vectors, stored[rows[label]], err_msg=label)
+        assert seconds > 0
+    assert calls.count("attend") == 2 and calls.count("ingest") == 1 and calls.count("bind") == 1
 
 
 def test_flat_sets_skip_the_rollout(shapes_store):

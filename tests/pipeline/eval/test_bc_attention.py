@@ -9,7 +9,7 @@ import pytest
 import torch
 from fixtures_data import register_builtin
 
-from pipeline.eval.bc import Protocol, eval_bc, featurizer, fit_policies, store_data
+from pipeline.eval.bc import Protocol, eval_bc, fit_policies, rollout_inputs, store_data
 from pipeline.eval.bc_policy import AttentionPoolPolicy, TrainSettings, train_policy
 
 SETS = ["ingest.size=112", "run.chunk_frames=16"]
@@ -123,10 +123,10 @@ def test_flat_attn_trains_on_the_stored_tokens_the_rollout_computes(attn_run):
     assert all(isinstance(c.policy, AttentionPoolPolicy) for c in ckpts)
     assert ckpts[-1].loss < ckpts[0].loss
 
-    online, stages = featurizer(tmp / "s.zarr", "attend/feats", with_state=True, overrides=SETS[:1])
-    assert stages == ("attend", "ingest")  # flat_attn's rows are keyed by these fingerprints only
+    online, stages = rollout_inputs(tmp / "s.zarr", ["flat_attn"], with_state=True, overrides=SETS[:1])
+    assert stages["flat_attn"] == ("attend", "ingest")  # flat_attn's rows are keyed by these only
     images, states = np.asarray(fs.array("frames/image")[:4]), data.state[:4]
-    x = online(images, states, np.zeros((4, 0), np.float32))
+    x, _ = online({"flat_attn": np.arange(4)}, images, states, np.zeros((4, 0), np.float32))["flat_attn"]
     stored = data.inputs("flat_attn", with_state=True)[:4]
     assert x.shape == stored.shape
     # 112 px: a different batch size moves some float16 values by a rounding step (docs/eval.md)

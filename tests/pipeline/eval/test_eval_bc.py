@@ -13,7 +13,7 @@ from fixtures_data import register_builtin
 from pipeline.core.errors import ConfigError
 from pipeline.eval.bc import Protocol, eval_bc, simulator_for, supported_datasets
 from pipeline.eval.bc_policy import TrainSettings, train_policy
-from pipeline.eval.bc_rollout import Job, RolloutEnv, Scene, run_lockstep
+from pipeline.eval.bc_rollout import Job, RolloutEnv, Scene, one_input, run_lockstep
 
 pytestmark = pytest.mark.integration
 
@@ -96,7 +96,9 @@ def test_oracle_policy_drives_the_nail(hammer_ds):
     envs = [RolloutEnv("mw_hammer", horizon=200) for _ in range(2)]
     try:
         jobs = [Job("oracle", policy, Scene(0, i)) for i in range(2)]  # dataset seed 0: attempts 0, 1
-        out = run_lockstep(envs, jobs, lambda images, s, o: np.concatenate([s, o], 1), lambda o: None)
+        out = run_lockstep(
+            envs, jobs, one_input(lambda images, s, o: np.concatenate([s, o], 1)), lambda o: None
+        )
     finally:
         for env in envs:
             env.close()
@@ -112,13 +114,61 @@ def test_lockstep_gives_the_episodes_one_environment_gives(hammer_ds):
     def run(n_envs: int):
         envs = [RolloutEnv("mw_hammer", horizon=25) for _ in range(n_envs)]
         try:
-            out = run_lockstep(envs, jobs, lambda images, s, o: s, lambda o: None)
+            out = run_lockstep(envs, jobs, one_input(lambda images, s, o: s), lambda o: None)
         finally:
             for env in envs:
                 env.close()
         return sorted((o.job.key, o.success, o.steps) for o in out)
 
     assert run(1) == run(2)
+
+
+def test_lockstep_mixes_inputs_in_one_batch_and_runs_the_jobs_a_finished_episode_queues():
+    """Jobs of two inputs share every batch, each policy gets its own input's rows, and jobs that
+    `on_done` returns run in rank order on the freed environments."""
+
+    class Policy:
+        def __init__(self, width: int):
+            self.width, self.seen = width, 0
+
+        def act(self, x: np.ndarray) -> np.ndarray:
+            assert x.shape[1] == self.width
+            self.seen += len(x)
+            return np.zeros((len(x), 4), np.float32)
+
+    batches: list[dict[str, int]] = []
+
+    def inputs(rows, images, states, objects):
+        batches.append({n: len(r) for n, r in rows.items()})
+        return {
+            n: (states[r] if n == "state" else np.concatenate([states[r], objects[r]], 1), 0.001)
+            for n, r in rows.items()
+        }
+
+    envs = [RolloutEnv("mw_hammer", horizon=3) for _ in range(2)]
+    width = envs[0].reset(Scene(7, 0))["observation.state"].shape[0]
+    small, wide = Policy(width), Policy(width + envs[0].object_state().shape[0])
+    jobs = [
+        Job(("first", 0), small, Scene(7, 0), "state", rank=1),
+        Job(("first", 1), wide, Scene(7, 1), "both", 1),
+    ]
+    queued = [
+        Job(("later", 2), small, Scene(7, 2), "state", 2),
+        Job(("sooner", 3), wide, Scene(7, 3), "both", 0),
+    ]
+
+    def done(o):
+        return queued if o.job.key == ("first", 1) else None
+
+    try:
+        out = run_lockstep(envs, jobs, inputs, done)
+    finally:
+        for env in envs:
+            env.close()
+    assert [o.job.key[0] for o in out] == ["first", "first", "sooner", "later"]
+    assert all(o.steps == 3 and o.seconds > 0 for o in out)
+    assert batches[0] == {"state": 1, "both": 1} and len(batches) == 6  # 3 steps of 2 jobs, twice
+    assert small.seen == wide.seen == 6
 
 
 def test_unsupported_dataset_names_the_supported_ones(hammer_registry):
@@ -268,19 +318,23 @@ TINY_SUITE = Protocol(
 
 
 def _record_rows(monkeypatch, calls: list[str], stop_at: list[str]) -> None:
-    """Record in `calls` each row eval-bc computes; a row named in `stop_at` raises KeyboardInterrupt
-    (a Ctrl-C while it runs)."""
+    """Record in `calls` each row eval-bc computes (trains); the first fresh episode of a row named in
+    `stop_at` raises KeyboardInterrupt (a Ctrl-C while it runs, the rows before it saved)."""
     import pipeline.eval.bc as bc
 
-    real = bc.evaluate_feature_set
+    real_fit, real_done = bc.fit_policies, bc.SeedRun.done
 
-    def recorded(name, *a, **kw):
+    def fit(name, *a, **kw):
         calls.append(name)
-        if name in stop_at:
-            raise KeyboardInterrupt
-        return real(name, *a, **kw)
+        return real_fit(name, *a, **kw)
 
-    monkeypatch.setattr(bc, "evaluate_feature_set", recorded)
+    def done(self, o):
+        if o.job.inputs in stop_at and o.job.key[0] == "fresh":
+            raise KeyboardInterrupt
+        return real_done(self, o)
+
+    monkeypatch.setattr(bc, "fit_policies", fit)
+    monkeypatch.setattr(bc.SeedRun, "done", done)
 
 
 def _suite(tmp, out, protocol: Protocol = TINY_SUITE, overrides: tuple[str, ...] = ()):
