@@ -196,7 +196,9 @@ def add_parser(subparsers) -> None:
         help="run seeds N..N+seeds-1 (default 0): a suite's seeds split over runs or machines, "
         "whose rows join in one --out folder",
     )
-    b.add_argument("--screen", type=int, help="shared scenes per checkpoint (default 3; --quick 2)")
+    b.add_argument(
+        "--screen", type=int, help="shared scenes per checkpoint (default 3; none with one checkpoint)"
+    )
     b.add_argument("--fresh", type=int, help="fresh scenes for the chosen checkpoint (default 15; --quick 8)")
     b.add_argument(
         "--horizon", type=int, help="episode step limit (default 3 x the longest demo, at most 500)"
@@ -216,11 +218,19 @@ def add_parser(subparsers) -> None:
     )
     b.add_argument("--shift-strength", type=float, help="scales every shift's range, in (0, 1] (default 1)")
     b.add_argument("--train-steps", type=int, help="gradient steps per policy (default 20000; --quick 5000)")
-    b.add_argument("--checkpoints", type=int, help="checkpoints screened per policy (default 3; --quick 2)")
+    b.add_argument(
+        "--checkpoints",
+        type=int,
+        help="checkpoints screened per policy (default 3; --quick 1, so no screening)",
+    )
     b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
     b.add_argument("--no-calibration", action="store_true", help="leave out the blind and oracle rows")
     b.add_argument("--no-state", action="store_true", help="feature only, no proprioception (paper eq. 2)")
-    b.add_argument("--quick", action="store_true", help="one seed, fewer steps and scenes: under 20 min")
+    b.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke check: one seed, one checkpoint at 5k steps, 8 fresh scenes (docs/eval.md)",
+    )
     b.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a parameter")
     b.add_argument("--out", help="output folder (default data/eval/<dataset>)")
     b.add_argument("--no-progress", action="store_true")

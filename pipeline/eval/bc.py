@@ -21,9 +21,10 @@ The protocol follows R3M's evaluation, which the paper follows, where it matters
   a weak representation; the table says so.
 
 Rollouts step `envs` environments in lockstep and batch the backbone across them
-(`pipeline.eval.bc_rollout`). Image feature sets go through `pipeline.consumers.online`, the
-runner's stage code with the store's fit state; soft sets skip the CRF, flat
-sets skip the rollout too. Outputs under data/eval/<dataset>/: bc.csv (one row
+(`pipeline.eval.bc_rollout`); every feature set of a seed rolls out together (`SeedRun`), so a
+batch mixes them and they share its backbone forward. Image feature sets go through
+`pipeline.consumers.online`, the runner's stage code with the store's fit state; soft sets skip
+the CRF, flat sets skip the rollout too. Outputs under data/eval/<dataset>/: bc.csv (one row
 per feature set and seed), bc_episodes.csv (every episode, with its steps),
 bc.png.
 """
@@ -113,9 +114,20 @@ class Protocol:
 
     @classmethod
     def quick(cls, **kw: Any) -> Protocol:
-        """One seed, two checkpoints of 5k steps, 2 + 8 scenes: a check in under 20 minutes."""
-        base = cls(seeds=1, screen=2, fresh=8, train=TrainSettings(steps=5000, checkpoints=2))
+        """One seed, one checkpoint at 5k steps (so no screening), 8 fresh scenes: a smoke check
+        in under 20 minutes (docs/eval.md, "Expected times")."""
+        base = cls(seeds=1, screen=2, fresh=8, train=TrainSettings(steps=5000, checkpoints=1))
         return dataclasses.replace(base, **kw)
+
+    @property
+    def screened(self) -> bool:
+        """Whether the checkpoints are screened: with one there is nothing to choose, so none is."""
+        return self.train.checkpoints > 1
+
+    @property
+    def screen_episodes(self) -> int:
+        """Screening episodes per feature set and seed."""
+        return len(self.train.checkpoint_steps()) * self.screen if self.screened else 0
 
     def check(self) -> None:
         if min(self.seeds, self.screen, self.fresh, self.envs) < 1 or (
@@ -166,7 +178,7 @@ class SeedResult:
 
     @property
     def best_screen(self) -> int:
-        return max(self.screen_successes)
+        return max(self.screen_successes, default=0)
 
     @property
     def fresh_rate(self) -> float:
@@ -277,6 +289,7 @@ class BCReport:
             rs = self.of(fs)
             rate, lo, hi = self.fresh(fs)
             best, _, _ = self.best_of_checkpoints(fs)
+            screened = sum(r.screen_episodes for r in rs) > 0
             steps = [s for r in rs for s in r.success_steps]
             rows.append(
                 (
@@ -284,7 +297,7 @@ class BCReport:
                     f"{rate:.1f}",
                     f"[{lo:.1f}, {hi:.1f}]",
                     "/".join(f"{100 * r.fresh_rate:.0f}" for r in rs),
-                    f"{best:.1f}",
+                    f"{best:.1f}" if screened else "-",
                     "/".join(str(r.chosen_step) for r in rs),
                     f"{np.median(steps):.0f}, {max(steps)}" if steps else "-",
                     f"{np.mean([r.seconds_per_step for r in rs]):.3f}",
@@ -293,8 +306,12 @@ class BCReport:
         seeds = len({r.seed for r in self.results})
         lines = [
             f"Behaviour cloning, {self.dataset}: {self.demos} demos, {seeds} seed(s); per seed "
-            f"{len(p.train.checkpoint_steps())} checkpoints x {p.screen} shared scenes, then the best on "
-            f"{p.fresh} fresh scenes; horizon {self.horizon} steps; input: feature"
+            + (
+                f"{len(p.train.checkpoint_steps())} checkpoints x {p.screen} shared scenes, then the best on "
+                if p.screened
+                else "one checkpoint (nothing to screen) on "
+            )
+            + f"{p.fresh} fresh scenes; horizon {self.horizon} steps; input: feature"
             f"{' + state' if p.with_state else ''}",
             *aligned(rows),
             "fresh scenes % = successes of the chosen checkpoint on scenes it was not chosen on (unbiased); "
@@ -485,10 +502,13 @@ class SeedRun:
             b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE)
         )
         self.outcomes: dict[str, list[Outcome]] = {n: [] for n in checkpoints}
-        self.waiting = {n: len(c) * protocol.screen for n, c in checkpoints.items()}
+        self.waiting = dict.fromkeys(checkpoints, protocol.screen_episodes)
         self.chosen: dict[str, Checkpoint] = {}
 
     def jobs(self) -> list[Job]:
+        """Every set's screening episodes; with one checkpoint (nothing to choose), its fresh ones."""
+        if not self.protocol.screened:
+            return [j for n, ckpts in self.checkpoints.items() for j in self.fresh_jobs(n, ckpts[-1])]
         return [
             Job(("screen", c.step), c.policy, Scene(self.screen_base, e), n, self.rank[n])
             for n, ckpts in self.checkpoints.items()
@@ -496,21 +516,8 @@ class SeedRun:
             for c in ckpts
         ]
 
-    def run(self, envs: Sequence[RolloutEnv], inputs: BatchInputs) -> None:
-        run_lockstep(envs, self.jobs(), inputs, self.done)
-
-    def done(self, o: Outcome) -> list[Job]:
-        name = o.job.inputs
-        self.log(name, o)
-        self.outcomes[name].append(o)
-        self.waiting[name] -= 1
-        if self.waiting[name]:
-            return []
-        if name in self.chosen:
-            self.finished(self.result(name))
-            return []
-        wins = self.wins(name)
-        chosen = max(self.checkpoints[name], key=lambda c: (wins[c.step], c.step))
+    def fresh_jobs(self, name: str, chosen: Checkpoint) -> list[Job]:
+        """The chosen checkpoint's fresh scenes, unshifted and under each shift."""
         self.chosen[name] = chosen
         p = self.protocol
         fresh = [
@@ -526,6 +533,22 @@ class SeedRun:
         ]
         self.waiting[name] = len(fresh)
         return fresh
+
+    def run(self, envs: Sequence[RolloutEnv], inputs: BatchInputs) -> None:
+        run_lockstep(envs, self.jobs(), inputs, self.done)
+
+    def done(self, o: Outcome) -> list[Job]:
+        name = o.job.inputs
+        self.log(name, o)
+        self.outcomes[name].append(o)
+        self.waiting[name] -= 1
+        if self.waiting[name]:
+            return []
+        if name in self.chosen:
+            self.finished(self.result(name))
+            return []
+        wins = self.wins(name)
+        return self.fresh_jobs(name, max(self.checkpoints[name], key=lambda c: (wins[c.step], c.step)))
 
     def wins(self, name: str) -> dict[int, int]:
         return {
@@ -545,8 +568,8 @@ class SeedRun:
             feature_set=name,
             seed=self.seed,
             checkpoint_steps=[c.step for c in self.checkpoints[name]],
-            screen_successes=[wins[c.step] for c in self.checkpoints[name]],
-            screen_episodes=self.protocol.screen,
+            screen_successes=[wins[c.step] for c in self.checkpoints[name]] if self.protocol.screened else [],
+            screen_episodes=self.protocol.screen if self.protocol.screened else 0,
             chosen_step=chosen.step,
             fresh_successes=sum(o.success for o in fresh),
             fresh_episodes=self.protocol.fresh,
@@ -679,8 +702,7 @@ def eval_bc(
     inputs, input_stages = rollout_inputs(store, sets, protocol.with_state, online_overrides)
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
-    n_ckpt = len(protocol.train.checkpoint_steps())
-    per_set = n_ckpt * protocol.screen + protocol.fresh * (1 + len(protocol.shifts))
+    per_set = protocol.screen_episodes + protocol.fresh * (1 + len(protocol.shifts))
     echo(
         f"eval-bc {dataset}: {len(sets)} feature sets x seeds {protocol.first_seed}..{protocol.seed_range[-1]} x "
         f"{per_set} episodes "
@@ -741,9 +763,13 @@ def eval_bc(
         def finished(r: SeedResult) -> None:
             save_row(out_dir, row_of[r.feature_set], r)
             report.results.append(r)
+            screening = (
+                f"screening {r.screen_successes}/{r.screen_episodes} at steps {r.checkpoint_steps}; "
+                if r.screen_episodes
+                else ""
+            )
             bar.write(
-                f"{r.feature_set} seed {r.seed}: screening {r.screen_successes}/{r.screen_episodes} at steps "
-                f"{r.checkpoint_steps}; step {r.chosen_step} on fresh scenes "
+                f"{r.feature_set} seed {r.seed}: {screening}step {r.chosen_step} on fresh scenes "
                 f"{r.fresh_successes}/{r.fresh_episodes}"
             )
 

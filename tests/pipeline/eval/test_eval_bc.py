@@ -216,7 +216,7 @@ def test_command_line_protocol():
     assert default.with_state and default.train.steps == 20_000 and default.train.batch_size == 32
     quick = bc_protocol(parser().parse_args(["eval-bc", "--quick", "--fresh", "5", "--no-state"]))
     assert quick.seeds == 1 and quick.fresh == 5 and quick.train.steps == Protocol.quick().train.steps
-    assert not quick.with_state
+    assert not quick.with_state and not quick.screened and quick.screen_episodes == 0
     steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
     assert steps.train.checkpoint_steps() == [100, 200, 300]
     assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
@@ -350,6 +350,31 @@ def _suite(tmp, out, protocol: Protocol = TINY_SUITE, overrides: tuple[str, ...]
         progress=False,
         echo=lambda s: None,
     )
+
+
+def test_one_checkpoint_goes_straight_to_the_fresh_scenes(hammer_registry):
+    """With one checkpoint there is nothing to choose (--quick): no screening episode runs, and the
+    table says so instead of a best-of-checkpoints rate."""
+    tmp = hammer_registry
+    lines: list[str] = []
+    out = tmp / "out_one_ckpt"
+    report = eval_bc(
+        "bc_hammer",
+        store=tmp / "s.zarr",
+        protocol=TINY_SUITE,
+        feature_sets=["flat_cls"],
+        overrides=SETS,
+        out_dir=out,
+        progress=False,
+        echo=lines.append,
+    )
+    episodes = list(csv.DictReader((out / "bc_episodes.csv").open()))
+    assert {e["phase"] for e in episodes} == {"fresh"} and len(episodes) == 3 * TINY_SUITE.fresh
+    assert all(r.screen_episodes == 0 and r.screen_successes == [] for r in report.results)
+    table = report.table()
+    assert table in "\n".join(lines) and "one checkpoint (nothing to screen) on 2 fresh scenes" in table
+    row = next(line for line in table.splitlines() if line.startswith("flat_cls")).split()
+    assert row[5] == "-"  # best-of-ckpt %: after the name, the rate, the interval (2) and the seed
 
 
 def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registry, monkeypatch):
