@@ -33,9 +33,10 @@ refused, naming the reader, the array and the parameters to build with instead.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 import typing
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Container, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -197,6 +198,7 @@ class OnlineFeatures:
             )
         self._check_per_episode(per_episode, active)
         self.stages = self._needed(target, by_name, active)
+        self.stage_names = tuple(s.name for s in self.stages)  # registry order
         self._check_published()
         self.config = _without_unread_rollout(self.config, self.stages)
         root = self.store.root_group() if any(s.fit for s in self.stages) else None
@@ -273,9 +275,15 @@ class OnlineFeatures:
                     "run `soft features` on it first"
                 )
 
-    @property
-    def stage_names(self) -> list[str]:
-        return [s.name for s in self.stages]
+    def call(
+        self, stage: Stage, read: Callable[[str], np.ndarray], present: Container[str], frames: int
+    ) -> dict[str, np.ndarray]:
+        """`stage` on `frames` frames with this store's parameters and fit state: its reads, and the
+        optional reads its parameters use that are `present`, each got by `read`."""
+        params, state = self.config.params(stage.name), self.state.get(stage.name, {})
+        wanted = [*stage.reads, *(r for r in stage.optional_used(params) if r in present)]
+        inputs = {r: read(r) for r in wanted}
+        return call_stage(stage, params, inputs, state, frames, f"an online batch of {frames} frames")
 
     def compute(self, source: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         """The output and every array it is computed from, for a batch of raw frames.
@@ -287,10 +295,7 @@ class OnlineFeatures:
         arrays = source_arrays(source)
         b = len(arrays[SOURCE_PREFIX + "image"])
         for s in self.stages:
-            params, state = self.config.params(s.name), self.state.get(s.name, {})
-            inputs = {r: arrays[r] for r in s.reads}
-            inputs.update({r: arrays[r] for r in s.optional_used(params) if r in arrays})
-            arrays.update(call_stage(s, params, inputs, state, b, f"an online batch of {b} frames"))
+            arrays.update(self.call(s, arrays.__getitem__, arrays, b))
         # a needed stage's other writes may lack a skipped optional read (describe's pixel geometry
         # without the CRF): only the arrays the output is computed from are returned
         return {k: v for k, v in arrays.items() if k in self.arrays}
@@ -373,7 +378,7 @@ class OnlineFeatureSets:
         where = {label: dict.fromkeys(arrays, ()) for label in rows}
         seconds = dict.fromkeys(rows, 0.0)
 
-        def take(label: str, name: str, at: np.ndarray) -> np.ndarray:
+        def take(label: str, name: str, *, at: np.ndarray) -> np.ndarray:
             held, values = done[where[label][name]]
             return values[name][np.searchsorted(held, at)]
 
@@ -386,12 +391,9 @@ class OnlineFeatureSets:
                     groups.setdefault(key, []).append(label)
             for key, members in groups.items():
                 at = np.unique(np.concatenate([rows[m] for m in members]))
-                online, first = self.online[members[0]], members[0]
-                params, state = online.config.params(s.name), online.state.get(s.name, {})
-                wanted = [*s.reads, *(r for r in s.optional_used(params) if r in where[first])]
-                inputs = {r: take(first, r, at) for r in wanted}
+                first = members[0]
                 t0 = time.perf_counter()
-                out = call_stage(s, params, inputs, state, len(at), f"an online batch of {len(at)} frames")
+                out = self.online[first].call(s, functools.partial(take, first, at=at), where[first], len(at))
                 dt = time.perf_counter() - t0
                 done[key] = (at, out)
                 for m in members:
@@ -399,7 +401,7 @@ class OnlineFeatureSets:
                     where[m].update(dict.fromkeys(out, key))
                     seconds[m] += dt * len(rows[m]) / len(at)
         return {
-            label: (take(label, self.online[label].output, r), seconds[label]) for label, r in rows.items()
+            label: (take(label, self.online[label].output, at=r), seconds[label]) for label, r in rows.items()
         }
 
 

@@ -379,12 +379,23 @@ class TrainingData:
         )
 
     def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
-        if feature_set == "blind":
-            return self.state
-        if feature_set == "oracle":
-            return np.concatenate([self.state, self.objects], 1)
-        f = self.features[feature_set]
-        return np.concatenate([f, self.state], 1) if with_state else f
+        return policy_input(feature_set, with_state, self.state, self.objects, self.features.get(feature_set))
+
+
+def policy_input(
+    feature_set: str,
+    with_state: bool,
+    state: np.ndarray,
+    objects: np.ndarray,
+    features: np.ndarray | None,
+) -> np.ndarray:
+    """A policy's (frames, D) input: one rule for the demos it is trained on and the frames it acts on."""
+    if feature_set == "blind":
+        return state
+    if feature_set == "oracle":
+        return np.concatenate([state, objects], 1)
+    assert features is not None, feature_set
+    return np.concatenate([features, state], 1) if with_state else features
 
 
 def fit_policies(
@@ -449,18 +460,13 @@ def rollout_inputs(
     def inputs(
         rows: Mapping[str, np.ndarray], images: np.ndarray, states: np.ndarray, objects: np.ndarray
     ) -> dict[str, tuple[np.ndarray, float]]:
-        out: dict[str, tuple[np.ndarray, float]] = {}
-        if "blind" in rows:
-            out["blind"] = (states[rows["blind"]], 0.0)
-        if "oracle" in rows:
-            r = rows["oracle"]
-            out["oracle"] = (np.concatenate([states[r], objects[r]], 1), 0.0)
         wanted = {n: r for n, r in rows.items() if n in image_sets}
-        if wanted:
-            assert online is not None
-            for n, (v, seconds) in online.vectors(wanted, images, state=states).items():
-                v = v.reshape(len(wanted[n]), -1).astype(np.float32)
-                out[n] = (np.concatenate([v, states[wanted[n]]], 1) if with_state else v, seconds)
+        computed = online.vectors(wanted, images, state=states) if online and wanted else {}
+        out: dict[str, tuple[np.ndarray, float]] = {}
+        for n, r in rows.items():
+            v, seconds = computed.get(n, (None, 0.0))
+            v = None if v is None else v.reshape(len(r), -1).astype(np.float32)
+            out[n] = (policy_input(n, with_state, states[r], objects[r], v), seconds)
         return out
 
     return inputs, stages

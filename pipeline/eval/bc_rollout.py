@@ -179,19 +179,6 @@ class RolloutEnv:
 BatchInputs = Callable[
     [Mapping[str, np.ndarray], np.ndarray, np.ndarray, np.ndarray], dict[str, tuple[np.ndarray, float]]
 ]
-# Features of a batch of observations that all read one input: (images, states, objects) -> (B, D)
-Featurizer = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
-
-
-def one_input(featurize: Featurizer) -> BatchInputs:
-    """`BatchInputs` for jobs that all read the same input (their `Job.inputs` is ignored)."""
-
-    def inputs(
-        rows: Mapping[str, np.ndarray], images: np.ndarray, states: np.ndarray, objects: np.ndarray
-    ) -> dict[str, tuple[np.ndarray, float]]:
-        return {n: (featurize(images[r], states[r], objects[r]), 0.0) for n, r in rows.items()}
-
-    return inputs
 
 
 @dataclass(frozen=True)

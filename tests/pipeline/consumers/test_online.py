@@ -153,12 +153,12 @@ def test_flat_sets_skip_the_rollout(shapes_store):
 def test_only_needed_stages_run_and_fit_state_is_the_stores(shapes_store):
     store, _ = shapes_store
     online = OnlineFeatures(store, "soft")  # refine changes no array bind/vector is made from
-    assert online.stage_names == ["ingest", "attend", "background", "cluster", "describe", "bind"]
+    assert online.stage_names == ("ingest", "attend", "background", "cluster", "describe", "bind")
     assert "describe/slots" in online.arrays and "describe/centroid" not in online.arrays
     g = zarr.open_group(str(store), mode="r")
     np.testing.assert_array_equal(online.state["bind"]["reference"], g["bind/fit/reference"][...])
     np.testing.assert_array_equal(online.state["background"]["bg_keys"], g["background/fit/bg_keys"][...])
-    assert OnlineFeatures(store, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+    assert OnlineFeatures(store, "flat_cls").stage_names == ("ingest", "attend", "flat_cls")
 
 
 def test_config_rebuilt_from_store(shapes_store):
@@ -228,7 +228,7 @@ def test_motion_is_left_out_online_unless_cluster_uses_it(shapes_store, tmp_path
                 OnlineFeatures(copy, "soft")
         else:
             assert "motion" not in OnlineFeatures(copy, "soft").stage_names
-        assert OnlineFeatures(copy, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+        assert OnlineFeatures(copy, "flat_cls").stage_names == ("ingest", "attend", "flat_cls")
 
 
 def test_any_per_episode_stage_is_left_out_and_a_store_needing_it_refused(shapes_store, monkeypatch):
@@ -242,7 +242,7 @@ def test_any_per_episode_stage_is_left_out_and_a_store_needing_it_refused(shapes
     store, _ = shapes_store
     stages = tuple(dataclasses.replace(s, fit_per_episode=s.name == "background") for s in all_stages())
     monkeypatch.setattr(online_module, "all_stages", lambda: stages)
-    assert OnlineFeatures(store, "flat_cls").stage_names == ["ingest", "attend", "flat_cls"]
+    assert OnlineFeatures(store, "flat_cls").stage_names == ("ingest", "attend", "flat_cls")
     with pytest.raises(
         ConfigError,
         match=r"stage cluster reading background/keep, which bind/vector is computed from; stage "

@@ -13,7 +13,7 @@ from fixtures_data import register_builtin
 from pipeline.core.errors import ConfigError
 from pipeline.eval.bc import Protocol, eval_bc, simulator_for, supported_datasets
 from pipeline.eval.bc_policy import TrainSettings, train_policy
-from pipeline.eval.bc_rollout import Job, RolloutEnv, Scene, one_input, run_lockstep
+from pipeline.eval.bc_rollout import BatchInputs, Job, RolloutEnv, Scene, run_lockstep
 
 pytestmark = pytest.mark.integration
 
@@ -78,6 +78,15 @@ def test_train_screen_fresh_and_outputs(hammer_registry):
 
     with pytest.raises(ConfigError, match="has 1 episodes"):
         eval_bc("bc_hammer", store=tmp / "s.zarr", protocol=Protocol(demos=2), overrides=SETS, progress=False)
+
+
+def one_input(featurize) -> BatchInputs:
+    """Inputs for jobs that all read one input: featurize(images, states, objects) -> (B, D)."""
+
+    def inputs(rows, images, states, objects):
+        return {n: (featurize(images[r], states[r], objects[r]), 0.0) for n, r in rows.items()}
+
+    return inputs
 
 
 def _demo_xy(root):
