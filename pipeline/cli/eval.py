@@ -51,6 +51,7 @@ def bc_protocol(args: argparse.Namespace):
         "fresh": args.fresh,
         "horizon": args.horizon,
         "envs": args.envs,
+        "train_workers": args.train_workers,
         "scene_offset": args.scene_offset,
         "shifts": tuple(s.strip() for s in args.shift.split(",") if s.strip()) if args.shift else None,
         "shift_strength": args.shift_strength,
@@ -205,6 +206,11 @@ def add_parser(subparsers) -> None:
     )
     b.add_argument("--envs", type=int, help="environments stepped in lockstep (default 8)")
     b.add_argument(
+        "--train-workers",
+        type=int,
+        help="processes fitting a seed's policies side by side (default 2; 1: in this process)",
+    )
+    b.add_argument(
         "--scene-offset",
         type=int,
         help="shift the screening and fresh scene bases by N (default 0): a confirmation on scenes "
@@ -221,7 +227,7 @@ def add_parser(subparsers) -> None:
     b.add_argument(
         "--checkpoints",
         type=int,
-        help="checkpoints screened per policy (default 3; --quick 1, so no screening)",
+        help="checkpoints screened per policy (default 2; --quick 1, so no screening)",
     )
     b.add_argument("--feature-sets", default="soft,soft_geom,flat_cls,flat_pool", help="comma-separated")
     b.add_argument("--no-calibration", action="store_true", help="leave out the blind and oracle rows")

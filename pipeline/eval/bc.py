@@ -34,8 +34,11 @@ from __future__ import annotations
 import csv
 import dataclasses
 import functools
+import multiprocessing
+import os
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -94,11 +97,14 @@ class Protocol:
     # several runs or machines; every row is keyed by its own seed, so the rows join into one report.
     first_seed: int = 0
     # Sized so the default (4 feature sets + 2 calibration rows, 3 seeds) fits in 2 hours on 2 CPU cores
-    # at the measured ~0.15 s (soft) / ~0.12 s (flat) per rollout step: docs/eval.md.
+    # with 2 checkpoints and 2 fitting processes, measured on 2026-12-25: docs/eval.md.
     screen: int = 3  # scenes per checkpoint, shared by checkpoints and feature sets
     fresh: int = 15  # scenes for the chosen checkpoint
     horizon: int | None = None  # None: HORIZON_FACTOR x the longest demo, at most HORIZON_CAP
     envs: int = 8  # environments stepped in lockstep
+    # Processes that fit a seed's policies side by side (1: in this one). A fit is one torch thread,
+    # so on 2 cores 2 halve the training's wall time, with the same weights (tested).
+    train_workers: int = 2
     # Added to both scene bases: a confirmation run on scenes no earlier run (or choice) has seen.
     scene_offset: int = 0
     with_state: bool = True
@@ -130,10 +136,12 @@ class Protocol:
         return len(self.train.checkpoint_steps()) * self.screen if self.screened else 0
 
     def check(self) -> None:
-        if min(self.seeds, self.screen, self.fresh, self.envs) < 1 or (
+        if min(self.seeds, self.screen, self.fresh, self.envs, self.train_workers) < 1 or (
             self.demos is not None and self.demos < 1
         ):
-            raise ConfigError("eval-bc: demos, seeds, screen and fresh episodes and envs must be >= 1")
+            raise ConfigError(
+                "eval-bc: demos, seeds, screen and fresh episodes, envs and train workers must be >= 1"
+            )
         if self.train.steps < 1 or self.train.checkpoints < 1:
             raise ConfigError("eval-bc: --train-steps and --checkpoints must be >= 1")
         if self.first_seed < 0:
@@ -378,6 +386,11 @@ class TrainingData:
             self.shapes,
         )
 
+    def only(self, feature_set: str) -> TrainingData:
+        """The frames with one feature set's features: what a fit of that set reads."""
+        keep = {n: f for n, f in self.features.items() if n == feature_set}
+        return dataclasses.replace(self, features=keep)
+
     def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
         return policy_input(feature_set, with_state, self.state, self.objects, self.features.get(feature_set))
 
@@ -416,6 +429,44 @@ def fit_policies(
     projected = np.concatenate([projection.transform(raw), x[:, raw.shape[1] :]], 1)
     ckpts = train_policy(projected, data.action, seed, protocol.train)
     return [Checkpoint(c.step, ProjectedPolicy(projection, c.policy, raw.shape[1]), c.loss) for c in ckpts]
+
+
+class PolicyFits:
+    """Fits a seed's policies, side by side in `workers` processes when there is more than one.
+
+    The processes are started ("spawn": no thread state is forked from a process that runs torch) at
+    the first seed with two policies to fit, and kept for the later seeds. Each fit seeds torch and
+    numpy itself and runs one torch thread, so a worker gives the weights this process would.
+    """
+
+    def __init__(self, workers: int) -> None:
+        self.workers = workers
+        self.pool: ProcessPoolExecutor | None = None
+
+    def fit(
+        self, names: Sequence[str], data: TrainingData, seed: int, protocol: Protocol, slots: int
+    ) -> Iterator[tuple[str, list[Checkpoint]]]:
+        """(name, checkpoints) of each of `names`, in that order, as each finishes."""
+        if self.workers < 2 or len(names) < 2:
+            for name in names:
+                yield name, fit_policies(name, data, seed, protocol, slots)
+            return
+        if self.pool is None:
+            self.pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        futures = [
+            self.pool.submit(fit_policies, name, data.only(name), seed, protocol, slots) for name in names
+        ]
+        try:
+            for name, future in zip(names, futures, strict=True):
+                yield name, future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+            self.pool = None
 
 
 def store_data(fs: Any, config: Any, feature_sets: Sequence[str]) -> TrainingData:
@@ -606,13 +657,13 @@ def row_key(
 ) -> str:
     """Everything that defines one (feature set, seed) row: the dataset, the fingerprints of the
     stages its input is computed from (`row_stages`), the protocol (not `seeds` and `first_seed`,
-    which only say which rows, nor `envs`, which only batches the same episodes), the demos and the
-    horizon."""
+    which only say which rows, nor `envs` and `train_workers`, which only batch the same episodes and
+    spread the same fits over processes), the demos and the horizon."""
     import hashlib
     import json
 
     spec = dataclasses.asdict(protocol)
-    for which_rows in ("seeds", "first_seed", "envs"):
+    for which_rows in ("seeds", "first_seed", "envs", "train_workers"):
         spec.pop(which_rows)
     spec.update(demos=demos, horizon=horizon)
     body = {
@@ -678,7 +729,7 @@ def eval_bc(
     from pipeline.engine.config import build_config
     from pipeline.engine.registry import all_stages
 
-    t0, cpu0 = time.perf_counter(), time.process_time()
+    t0, cpu0 = time.perf_counter(), cpu_seconds()
     protocol = protocol or Protocol()
     protocol.check()
     config = build_config(dataset, list(all_stages()), list(overrides))
@@ -745,6 +796,7 @@ def eval_bc(
                 ]
             )
         seed_now, row_of = [0], {}
+        fits = PolicyFits(protocol.train_workers)
 
         def log(name: str, o: Outcome) -> None:
             phase, step = o.job.key[:2]
@@ -785,6 +837,7 @@ def eval_bc(
                 chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
                 data = all_frames.select(episode_rows(fs, chosen))
                 checkpoints: dict[str, list[Checkpoint]] = {}
+                to_fit = []
                 for name in sets:
                     key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
                     done = load_row(out_dir, key)
@@ -797,26 +850,35 @@ def eval_bc(
                         )
                         continue
                     row_of[name] = key
-                    t1 = time.perf_counter()
-                    checkpoints[name] = fit_policies(name, data, seed, protocol, slots=bound_slots)
-                    report.seconds_train += time.perf_counter() - t1
+                    to_fit.append(name)
+                t1 = time.perf_counter()
+                for name, fitted in fits.fit(to_fit, data, seed, protocol, bound_slots):
+                    checkpoints[name] = fitted
                     bar.write(
                         f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
-                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in checkpoints[name])
+                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in fitted)
                     )
+                report.seconds_train += time.perf_counter() - t1
                 if checkpoints:
                     SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
         finally:
             bar.close()
+            fits.close()
             for env in envs:
                 env.close()
     report.results.sort(key=lambda r: (r.seed, sets.index(r.feature_set)))  # sets finish in any order
     report.seconds = time.perf_counter() - t0
-    report.cpu_seconds = time.process_time() - cpu0
+    report.cpu_seconds = cpu_seconds() - cpu0  # the fitting processes' too: they have ended
     csv_path, png_path = write_outputs(report, out_dir)
     echo(report.table())
     echo(f"wrote {csv_path}, {out_dir / 'bc_episodes.csv'} and {png_path}")
     return report
+
+
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its ended children (the fitting processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
 
 
 def write_outputs(report: BCReport, out_dir: Path) -> tuple[Path, Path]:

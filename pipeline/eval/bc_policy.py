@@ -31,7 +31,9 @@ class TrainSettings:
     steps: int = 20_000
     batch_size: int = 32
     lr: float = 1e-3
-    checkpoints: int = 3  # kept at steps/c, 2 steps/c, ..., steps
+    # kept at steps/c, 2 steps/c, ..., steps. Two, as the shift suites use: on mw_hammer screening chose
+    # the earlier one in 1 of 29 rows, and a third costs 3 more screening episodes a row (docs/eval.md)
+    checkpoints: int = 2
 
     def checkpoint_steps(self) -> list[int]:
         n = max(1, min(self.checkpoints, self.steps))

@@ -7,11 +7,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 import zarr
 from fixtures_data import register_builtin
 
 from pipeline.core.errors import ConfigError
-from pipeline.eval.bc import Protocol, eval_bc, simulator_for, supported_datasets
+from pipeline.eval.bc import PolicyFits, Protocol, TrainingData, eval_bc, simulator_for, supported_datasets
 from pipeline.eval.bc_policy import TrainSettings, train_policy
 from pipeline.eval.bc_rollout import BatchInputs, Job, RolloutEnv, Scene, run_lockstep
 
@@ -231,6 +232,7 @@ def test_command_line_protocol():
     assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
     split = bc_protocol(parser().parse_args(["eval-bc", "--first-seed", "2", "--seeds", "1"]))
     assert list(split.seed_range) == [2]
+    assert bc_protocol(parser().parse_args(["eval-bc", "--train-workers", "1"])).train_workers == 1
 
 
 def test_protocol_refuses_what_cannot_run():
@@ -240,6 +242,8 @@ def test_protocol_refuses_what_cannot_run():
         Protocol(horizon=501).check()
     with pytest.raises(ConfigError, match="must be >= 1"):
         Protocol(fresh=0).check()
+    with pytest.raises(ConfigError, match="train workers must be >= 1"):
+        Protocol(train_workers=0).check()
     Protocol(scene_offset=997).check()  # 3 seeds: screening bases up to 1999, fresh from 2997
     with pytest.raises(ConfigError, match="scene-offset must be in 0..997"):
         Protocol(scene_offset=998).check()
@@ -321,9 +325,44 @@ def test_command_line_shift_protocol():
         bc_protocol(parser().parse_args(["eval-bc", "--shift", "fog"])).check()
 
 
+# one fitting process: the resume tests patch fit_policies, which a spawned worker would not see
 TINY_SUITE = Protocol(
-    demos=1, seeds=1, screen=1, fresh=2, horizon=2, envs=2, train=TrainSettings(steps=10, checkpoints=1)
+    demos=1,
+    seeds=1,
+    screen=1,
+    fresh=2,
+    horizon=2,
+    envs=2,
+    train_workers=1,
+    train=TrainSettings(steps=10, checkpoints=1),
 )
+
+
+def test_policies_fitted_side_by_side_are_the_ones_fitted_here():
+    """Two worker processes give each policy the weights this process gives it, in the order asked."""
+    rng = np.random.default_rng(0)
+    data = TrainingData(
+        action=rng.uniform(-1, 1, (40, 4)).astype(np.float32),
+        state=rng.normal(size=(40, 5)).astype(np.float32),
+        objects=rng.normal(size=(40, 3)).astype(np.float32),
+        features={"flat_cls": rng.normal(size=(40, 8)).astype(np.float32)},
+    )
+    protocol = Protocol(train=TrainSettings(steps=60, checkpoints=2, hidden=(16,)))
+    names = ["oracle", "flat_cls", "blind"]
+    here = dict(PolicyFits(1).fit(names, data, 3, protocol, 0))
+    fits = PolicyFits(2)
+    try:
+        apart = list(fits.fit(names, data, 3, protocol, 0))
+        assert fits.pool is not None  # it did run in the workers
+    finally:
+        fits.close()
+    assert [n for n, _ in apart] == names
+    for name, ckpts in apart:
+        assert [c.step for c in ckpts] == [c.step for c in here[name]] == [30, 60]
+        for a, b in zip(ckpts, here[name], strict=True):
+            assert a.loss == b.loss, name
+            for (k, x), y in zip(a.policy.state_dict().items(), b.policy.state_dict().values(), strict=True):
+                assert torch.equal(x, y), (name, k)
 
 
 def _record_rows(monkeypatch, calls: list[str], stop_at: list[str]) -> None:
