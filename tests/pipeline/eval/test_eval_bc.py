@@ -425,6 +425,82 @@ def test_one_checkpoint_goes_straight_to_the_fresh_scenes(hammer_registry):
     assert row[5] == "-"  # best-of-ckpt %: after the name, the rate, the interval (2) and the seed
 
 
+# The child of the kill -9 test: `soft eval-bc`, with save_row wrapped so that the run says so on
+# stdout after its first finished row is on disk and then waits; the test kills it on that line (an
+# event, not a deadline), so the kill always lands after one row and before the next.
+KILLABLE_EVAL = """
+import sys, time
+import pipeline.eval.bc as bc
+saved = bc.save_row
+
+def save_then_wait(out_dir, key, result):
+    saved(out_dir, key, result)
+    print("saved", result.feature_set, flush=True)
+    time.sleep(600)
+
+bc.save_row = save_then_wait
+from pipeline.cli import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def test_a_suite_killed_with_sigkill_keeps_its_finished_row(hammer_registry, monkeypatch):
+    """kill -9 of `soft eval-bc` right after its first row is saved: no handler runs, the row file is
+    whole, and the re-run reuses it and computes only the other row."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import pipeline.eval.bc as bc
+
+    tmp = hammer_registry
+    out = tmp / "out_sigkill"
+    p, t = TINY_SUITE, TINY_SUITE.train
+    args = ["eval-bc", "--dataset", "bc_hammer", "--store", str(tmp / "s.zarr"), "--out", str(out)]
+    args += ["--feature-sets", "soft_geom,flat_cls", "--no-calibration", "--no-progress"]
+    for flag, value in [
+        ("--demos", p.demos),
+        ("--seeds", p.seeds),
+        ("--screen", p.screen),
+        ("--fresh", p.fresh),
+        ("--horizon", p.horizon),
+        ("--envs", p.envs),
+        ("--train-workers", p.train_workers),
+        ("--train-steps", t.steps),
+        ("--checkpoints", t.checkpoints),
+    ]:
+        args += [flag, str(value)]
+    for s_ in SETS:
+        args += ["--set", s_]
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLABLE_EVAL, *args],
+        env=dict(os.environ),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    line = ""
+    for line in proc.stdout:  # until the first row is saved (or the run ends without one)
+        if line.startswith("saved"):
+            break
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert line.startswith("saved"), proc.stderr.read()[-2000:]
+    assert proc.returncode == -signal.SIGKILL
+    killed_in = line.split()[1]
+    saved = list((out / "rows").glob("*.json"))
+    assert len(saved) == 1 and not list((out / "rows").glob("*.tmp"))
+    first = bc.load_row(out, saved[0].stem)
+    assert first is not None and first.feature_set == killed_in
+
+    calls: list[str] = []
+    _record_rows(monkeypatch, calls, [])
+    report = _suite(tmp, out)
+    assert calls == [n for n in ("soft_geom", "flat_cls") if n != killed_in] and report.rows_reused == 1
+    assert report.of(killed_in)[0] == first
+
+
 def test_a_killed_suite_resumes_without_recomputing_finished_rows(hammer_registry, monkeypatch):
     """The run stops (Ctrl-C) during its second row; the re-run reuses the first row from disk,
     computes only the others, and a changed protocol computes everything again."""
