@@ -131,8 +131,9 @@ class Protocol:
         return self.train.checkpoints > 1
 
     @property
-    def screen_episodes(self) -> int:
-        """Screening episodes per feature set and seed."""
+    def screen_episodes_per_row(self) -> int:
+        """Screening episodes of a row (feature set and seed), over all its checkpoints. A row's
+        `SeedResult.screen_episodes` is per checkpoint."""
         return len(self.train.checkpoint_steps()) * self.screen if self.screened else 0
 
     def check(self) -> None:
@@ -559,7 +560,7 @@ class SeedRun:
             b + protocol.scene_offset + seed for b in (SCREEN_BASE, FRESH_BASE)
         )
         self.outcomes: dict[str, list[Outcome]] = {n: [] for n in checkpoints}
-        self.waiting = dict.fromkeys(checkpoints, protocol.screen_episodes)
+        self.waiting = dict.fromkeys(checkpoints, protocol.screen_episodes_per_row)
         self.chosen: dict[str, Checkpoint] = {}
 
     def jobs(self) -> list[Job]:
@@ -759,7 +760,7 @@ def eval_bc(
     inputs, input_stages = rollout_inputs(store, sets, protocol.with_state, online_overrides)
     out_dir = out_dir or EVAL_DIR / dataset
     out_dir.mkdir(parents=True, exist_ok=True)
-    per_set = protocol.screen_episodes + protocol.fresh * (1 + len(protocol.shifts))
+    per_set = protocol.screen_episodes_per_row + protocol.fresh * (1 + len(protocol.shifts))
     echo(
         f"eval-bc {dataset}: {len(sets)} feature sets x seeds {protocol.first_seed}..{protocol.seed_range[-1]} x "
         f"{per_set} episodes "

@@ -226,7 +226,7 @@ def test_command_line_protocol():
     assert default.with_state and default.train.steps == 20_000 and default.train.batch_size == 32
     quick = bc_protocol(parser().parse_args(["eval-bc", "--quick", "--fresh", "5", "--no-state"]))
     assert quick.seeds == 1 and quick.fresh == 5 and quick.train.steps == Protocol.quick().train.steps
-    assert not quick.with_state and not quick.screened and quick.screen_episodes == 0
+    assert not quick.with_state and not quick.screened and quick.screen_episodes_per_row == 0
     steps = bc_protocol(parser().parse_args(["eval-bc", "--train-steps", "300", "--checkpoints", "3"]))
     assert steps.train.checkpoint_steps() == [100, 200, 300]
     assert bc_protocol(parser().parse_args(["eval-bc", "--scene-offset", "100"])).scene_offset == 100
