@@ -39,6 +39,7 @@ import os
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -459,7 +460,14 @@ class PolicyFits:
         ]
         try:
             for name, future in zip(names, futures, strict=True):
-                yield name, future.result()
+                try:
+                    fitted = future.result()
+                except BrokenProcessPool as e:  # killed (out of memory?): no traceback comes back
+                    raise RuntimeError(
+                        f"eval-bc: the process fitting {name} (seed {seed}) ended abruptly ({e}); "
+                        "--train-workers 1 fits in this process"
+                    ) from e
+                yield name, fitted
         finally:
             for future in futures:
                 future.cancel()
