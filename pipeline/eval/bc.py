@@ -206,7 +206,7 @@ class BCReport:
     seconds: float = 0.0
     seconds_pipeline: float = 0.0
     seconds_train: float = 0.0
-    cpu_seconds: float = 0.0  # process CPU time (all threads): wall times swing with the machine's load
+    cpu_seconds: float = 0.0  # CPU time of every thread and fitting process: wall times swing with load
     rows_reused: int = 0  # (feature set, seed) rows an earlier run had finished
 
     def feature_sets(self) -> list[str]:
