@@ -473,20 +473,22 @@ def test_a_suite_killed_with_sigkill_keeps_its_finished_row(hammer_registry, mon
         args += [flag, str(value)]
     for s_ in SETS:
         args += ["--set", s_]
-    proc = subprocess.Popen(
-        [sys.executable, "-c", KILLABLE_EVAL, *args],
-        env=dict(os.environ),
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    line = ""
-    for line in proc.stdout:  # until the first row is saved (or the run ends without one)
-        if line.startswith("saved"):
-            break
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
-    assert line.startswith("saved"), proc.stderr.read()[-2000:]
+    errors = tmp / "sigkill_child.err"  # a file, not a pipe: a pipe nobody reads can fill and block
+    with errors.open("w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", KILLABLE_EVAL, *args],
+            env=dict(os.environ),
+            stdout=subprocess.PIPE,
+            stderr=err,
+            text=True,
+        )
+        line = ""
+        for line in proc.stdout:  # until the first row is saved (or the run ends without one)
+            if line.startswith("saved"):
+                break
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    assert line.startswith("saved"), errors.read_text()[-2000:]
     assert proc.returncode == -signal.SIGKILL
     killed_in = line.split()[1]
     saved = list((out / "rows").glob("*.json"))
