@@ -14,6 +14,7 @@ import contextlib
 import functools
 import os
 import threading
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -29,6 +30,7 @@ from pipeline.models.devices import resolve_device
 
 FACETS = ("token", "key", "query", "value")
 QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
+PRECISIONS = ("float32", "bfloat16")
 
 
 @dataclass(frozen=True)
@@ -46,11 +48,18 @@ class BackboneParams:
         help="where converted embedded weights are cached (default $SOFT_CACHE_DIR or ~/.cache/soft-features)",
         fingerprint=False,
     )
+    precision: Literal["float32", "bfloat16"] = param(
+        "float32",
+        help="the forward's arithmetic: bfloat16 runs it under autocast, about 2x faster on CPUs with "
+        "AVX512-BF16 or AMX and on GPUs, at a relative error of about 1% (docs/attend.md, Speed)",
+    )
 
     def __post_init__(self) -> None:
         backbone_info(self.name)  # unknown name -> error listing the names
         if self.input_size < 0:
             raise ValueError(f"input_size must be >= 0, got {self.input_size}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)
@@ -95,7 +104,30 @@ class _Loaded:
 def _load(bp: BackboneParams) -> _Loaded:
     model, info = load_backbone(bp.name, bp.weights, bp.input_size or None, bp.cache_dir)
     device = resolve_device(bp.device)
+    if bp.precision == "bfloat16" and device.type == "cpu" and not cpu_has_bfloat16():
+        warnings.warn(
+            "attend: backbone.precision=bfloat16 on a CPU without native bfloat16 (AVX512-BF16 or AMX): "
+            "torch emulates it, which is slower than float32; set backbone.precision=float32",
+            stacklevel=2,
+        )
     return _Loaded(model.to(device), info, device, threading.Lock())
+
+
+def cpu_has_bfloat16() -> bool:
+    """Whether this CPU computes bfloat16 natively (oneDNN's check), so autocast pays off."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def forward_precision(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
+    """The backbone forward's arithmetic. bfloat16 keeps float32 weights and runs matmuls and
+    convolutions in bfloat16 (torch.autocast); the hooks hand float32 on (attention.capture), so
+    the rollout and everything after the forward stay float32."""
+    if precision == "float32":
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
 
 
 def has_attention(config: Any) -> bool:
@@ -151,8 +183,11 @@ def vit_outputs(
         raise ValueError(f"layer {p.layer} out of range for {info.name} ({n_blocks} blocks)")
     pre = info.num_prefix_tokens
     qkv_layers = {last} | ({layer} if p.facet != "token" else set())
-    with capture(model, qkv_layers=qkv_layers, token_layers={last, layer}) as cap:
-        out = model.forward_features(x)
+    with (
+        capture(model, qkv_layers=qkv_layers, token_layers={last, layer}) as cap,
+        forward_precision(x.device, p.backbone.precision),
+    ):
+        out = model.forward_features(x).float()
     gh, gw = x.shape[-2] // info.patch_size, x.shape[-1] // info.patch_size
     b = x.shape[0]
 
@@ -186,17 +221,20 @@ def vit_outputs(
     return res
 
 
-def cnn_outputs(model: torch.nn.Module, x: torch.Tensor) -> dict[str, torch.Tensor]:
+def cnn_outputs(model: torch.nn.Module, x: torch.Tensor, p: Params) -> dict[str, torch.Tensor]:
     """ConvNeXt (SOFT*): last-stage feature map as patches; it also serves as keys (the ODIN
     and flat-pool baselines read keys), the pooled head feature as CLS token."""
-    fmap = model.forward_features(x)  # (B,C,gh,gw)
+    with forward_precision(x.device, p.backbone.precision):
+        fmap = model.forward_features(x)  # (B,C,gh,gw)
+        cls = model.forward_head(fmap, pre_logits=True).float()
+    fmap = fmap.float()
     b, _, gh, gw = fmap.shape
     feats = fmap.flatten(2).transpose(1, 2)
     norms = feats.norm(dim=-1)
     return {
         "attend/feats": feats,
         "attend/keys": feats,
-        "attend/cls_token": model.forward_head(fmap, pre_logits=True).float(),
+        "attend/cls_token": cls,
         "attend/token_norms": norms.float(),
         "attend/artifact": torch.zeros_like(norms, dtype=torch.bool),
         "attend/grid_shape": torch.tensor([gh, gw], dtype=torch.int16).expand(b, 2),
@@ -225,7 +263,7 @@ def compute(params: Params, inputs: Any, state: Any = None) -> dict[str, np.ndar
             x = preprocess(
                 frames[start : start + params.batch_size], info, params.backbone.input_size, loaded.device
             )
-            out = vit_outputs(model, info, x, params) if info.has_attention else cnn_outputs(model, x)
+            out = vit_outputs(model, info, x, params) if info.has_attention else cnn_outputs(model, x, params)
             for k, v in out.items():
                 parts.setdefault(k, []).append(v.to(DTYPES_TORCH[k]).cpu().numpy())
     if not parts:  # an empty chunk: nothing to compute, shapes unknown

@@ -81,13 +81,13 @@ def capture(
     def on_qkv(i: int, heads: int):
         def hook(_m, _inp, out):
             b, t, _ = out.shape
-            cap.qkv[i] = out.reshape(b, t, 3, heads, -1)
+            cap.qkv[i] = out.float().reshape(b, t, 3, heads, -1)  # float32 under autocast too
 
         return hook
 
     def on_block(i: int):
         def hook(_m, _inp, out):
-            cap.tokens[i] = out
+            cap.tokens[i] = out.float()
 
         return hook
 
