@@ -3,7 +3,8 @@
 The bare forward is `model.forward_features` on already-normalised tensors with
 timm's fused attention; the stage adds what SOFT needs: uint8 -> normalised
 input, unfused attention with hooks on every layer, rollout over all layers,
-artifact handling and the float16 numpy outputs. Goal: ratio >= 0.85.
+artifact handling and the float16 numpy outputs. Goal: ratio >= 0.85. The last row is the
+stage with `backbone.precision=bfloat16` (the forward under autocast; docs/attend.md).
 
     .venv/bin/python benchmarks/bench_attend.py [--frames 64] [--batch-size 16] [--device auto]
 """
@@ -74,7 +75,9 @@ def main() -> None:
         compute(p, {"frames/image": frames}, {})
 
     no_rollout = dataclasses.replace(params, rollout_dtype="none")
-    t = bench({"bare": bare, "stage": stage, "norollout": lambda: stage(no_rollout)}, args.repeats, device)
+    bf16 = dataclasses.replace(params, backbone=dataclasses.replace(params.backbone, precision="bfloat16"))
+    fns = {"bare": bare, "stage": stage, "norollout": lambda: stage(no_rollout), "bf16": lambda: stage(bf16)}
+    t = bench(fns, args.repeats, device)
     name = (
         torch.cuda.get_device_name(device)
         if device.type == "cuda"
@@ -88,6 +91,7 @@ def main() -> None:
         ("bare", "bare timm forward_features"),
         ("stage", "attend stage"),
         ("norollout", "attend, rollout off"),
+        ("bf16", "attend, bfloat16 forward"),
     ):
         wall, cpu = t[key]
         print(

@@ -218,3 +218,44 @@ def test_embedded_backbone_on_two_frames(tmp_path) -> None:
     inside = np.zeros((16, 16), bool)
     inside[5:11, 3:8] = True
     assert cls[inside].mean() > cls[~inside].mean()
+
+
+def _cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    a, b = a.reshape(-1, a.shape[-1]).astype(np.float32), b.reshape(-1, b.shape[-1]).astype(np.float32)
+    return (a * b).sum(1) / np.maximum(np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1), 1e-12)
+
+
+@pytest.mark.parametrize("name", ["dino_vits16", "convnext_t"])
+def test_bfloat16_forward_stays_close_to_float32(weights, name) -> None:
+    bp = BackboneParams(name=name, weights=str(weights(name)))
+    x = frames(2, 64, 64, seed=5)
+    full = run(Params(backbone=bp), x)
+    half = run(Params(backbone=BackboneParams(name=name, weights=bp.weights, precision="bfloat16")), x)
+    assert set(half) == set(full)
+    for key, arr in half.items():
+        SPECS[key].check(arr)  # stored dtypes do not follow the forward's
+    assert not np.array_equal(half["attend/feats"], full["attend/feats"])  # it did run in bfloat16
+    assert _cosine(half["attend/feats"], full["attend/feats"]).min() > 0.98
+    assert _cosine(half["attend/keys"], full["attend/keys"]).min() > 0.98
+    if "attend/rollout" in full:
+        np.testing.assert_allclose(
+            half["attend/rollout"].astype(np.float32), full["attend/rollout"].astype(np.float32), atol=0.02
+        )
+
+
+def test_precision_is_checked_and_fingerprinted() -> None:
+    from pipeline.engine.config import fingerprint_params
+
+    with pytest.raises(ValueError, match="precision must be one of float32, bfloat16, got 'float16'"):
+        BackboneParams(precision="float16")
+    assert fingerprint_params(BackboneParams(precision="bfloat16")) != fingerprint_params(BackboneParams())
+
+
+def test_bfloat16_on_a_cpu_without_it_warns(weights, monkeypatch) -> None:
+    import stages.attend as attend
+
+    monkeypatch.setattr(attend, "cpu_has_bfloat16", lambda: False)
+    attend._load.cache_clear()  # a cached load would not warn again
+    path = str(weights("dino_vits16"))
+    with pytest.warns(UserWarning, match="without native bfloat16.*backbone.precision=float32"):
+        attend._load(BackboneParams(name="dino_vits16", weights=path, device="cpu", precision="bfloat16"))

@@ -329,3 +329,20 @@ def test_online_on_an_s3_store(tiny_store, monkeypatch, tmp_path):
         np.testing.assert_array_equal(
             _online_vectors(url, "flat_cls", raw), _online_vectors(tiny_store, "flat_cls", raw)
         )
+
+
+def test_a_bfloat16_store_gives_the_same_vectors_online(shapes_store, tmp_path):
+    """`attend.backbone.precision` is read back from the store: a bfloat16 store's vectors come out
+    of the online path bit for bit, one frame at a time, and differ from the float32 store's."""
+    fp32_store, source = shapes_store
+    config = build_config("tiny_shapes", list(all_stages()), [*SETS, "attend.backbone.precision=bfloat16"])
+    store = tmp_path / "bf16.zarr"
+    run(config, store, source, progress=False, echo=lambda s: None)
+    raw = source.read(0, 6)
+    online = OnlineFeatures(store, "soft_geom")
+    assert online.config.params("attend").backbone.precision == "bfloat16"
+    got = np.stack([online.vector(raw["image"][i], raw["state"][i]) for i in range(6)])
+    stored = zarr.open_group(str(store), mode="r")[feature_array("soft_geom")][...]
+    np.testing.assert_array_equal(got, stored)
+    cls = zarr.open_group(str(store), mode="r")["attend/cls_token"][...]
+    assert not np.array_equal(cls, zarr.open_group(str(fp32_store), mode="r")["attend/cls_token"][...])
