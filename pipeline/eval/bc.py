@@ -77,6 +77,7 @@ from pipeline.eval.bc_rollout import (
     simulator_for,
     supported_datasets,
 )
+from pipeline.eval.bc_tokens import TokenInputs, TokenTable, token_dir
 from pipeline.eval.common import up_to_date_store
 from pipeline.eval.intervals import mcnemar_exact, wilson
 
@@ -376,7 +377,8 @@ class TrainingData:
     action: np.ndarray
     state: np.ndarray
     objects: np.ndarray
-    features: dict[str, np.ndarray]  # flattened to (frames, values)
+    # flattened to (frames, values); a token set's (bc_inputs.TOKEN_SETS) stay on disk (bc_tokens)
+    features: dict[str, np.ndarray | TokenTable]
     shapes: dict[str, tuple[int, ...]] = field(default_factory=dict)  # per frame, before flattening
 
     def select(self, rows: np.ndarray) -> TrainingData:
@@ -384,7 +386,7 @@ class TrainingData:
             self.action[rows],
             self.state[rows],
             self.objects[rows],
-            {n: f[rows] for n, f in self.features.items()},
+            {n: f.select(rows) if isinstance(f, TokenTable) else f[rows] for n, f in self.features.items()},
             self.shapes,
         )
 
@@ -393,8 +395,11 @@ class TrainingData:
         keep = {n: f for n, f in self.features.items() if n == feature_set}
         return dataclasses.replace(self, features=keep)
 
-    def inputs(self, feature_set: str, with_state: bool) -> np.ndarray:
-        return policy_input(feature_set, with_state, self.state, self.objects, self.features.get(feature_set))
+    def inputs(self, feature_set: str, with_state: bool) -> np.ndarray | TokenInputs:
+        features = self.features.get(feature_set)
+        if isinstance(features, TokenTable):  # policy_input's columns, a minibatch at a time
+            return TokenInputs(features, self.state if with_state else None)
+        return policy_input(feature_set, with_state, self.state, self.objects, features)
 
 
 def policy_input(
@@ -478,19 +483,46 @@ class PolicyFits:
             self.pool = None
 
 
-def store_data(fs: Any, config: Any, feature_sets: Sequence[str]) -> TrainingData:
-    """Every frame's policy inputs and actions, read from the store once per evaluation."""
+def store_data(
+    fs: Any, config: Any, feature_sets: Sequence[str], tokens_dir: Path | None = None, progress: bool = False
+) -> TrainingData:
+    """Every frame's policy inputs and actions, read from the store once per evaluation. A token
+    set's patch tokens are copied into `tokens_dir` (bc_tokens) instead of memory."""
     objects = np.zeros((fs.n_frames, 0), np.float32)
     if "oracle" in feature_sets:
         objects = object_states(config, fs.n_frames, np.asarray(fs.array("frames/episode_index")))
-    arrays = {n: fs.array(SOURCES.get(n, n)) for n in feature_sets if n not in CALIBRATION_SETS}
+    features: dict[str, np.ndarray | TokenTable] = {}
+    shapes: dict[str, tuple[int, ...]] = {}
+    for name in (n for n in feature_sets if n not in CALIBRATION_SETS):
+        source = SOURCES.get(name, name)
+        if name in TOKEN_SETS:
+            if tokens_dir is None:
+                raise ValueError(f"store_data: {name} needs a directory for its tokens (tokens_dir)")
+            features[name] = store_tokens(fs, fs.array_name(source), tokens_dir / f"{name}.npy", progress)
+            shapes[name] = features[name].frame_shape
+        else:
+            a = fs.array(source)
+            features[name], shapes[name] = (
+                np.asarray(a, np.float32).reshape(fs.n_frames, -1),
+                tuple(a.shape[1:]),
+            )
     return TrainingData(
         action=np.asarray(fs.array("frames/action"), np.float32),
         state=np.asarray(fs.array("frames/state"), np.float32),
         objects=objects,
-        features={n: np.asarray(a, np.float32).reshape(fs.n_frames, -1) for n, a in arrays.items()},
-        shapes={n: tuple(a.shape[1:]) for n, a in arrays.items()},
+        features=features,
+        shapes=shapes,
     )
+
+
+def store_tokens(fs: Any, name: str, path: Path, progress: bool) -> TokenTable:
+    """Every frame of store array `name` copied to `path`, a block at a time, with a progress bar."""
+    from tqdm.auto import tqdm
+
+    with tqdm(
+        total=fs.n_frames, unit="frame", desc=f"tokens {name}", disable=not progress, leave=False
+    ) as bar:
+        return TokenTable.write(path, fs.n_frames, lambda a, b: fs.rows(name, np.arange(a, b)), bar.update)
 
 
 def episode_rows(fs: Any, episodes: Sequence[int]) -> np.ndarray:
@@ -778,103 +810,109 @@ def eval_bc(
     envs = [
         RolloutEnv(simulator, horizon, protocol.shift_strength) for _ in range(min(protocol.envs, per_set))
     ]
-    all_frames = store_data(fs, config, sets)
-    bound_slots = np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
-    bar = tqdm(total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress)
-    recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
-    fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
-    episodes_csv = out_dir / "bc_episodes.csv"
-    fresh_log = not episodes_csv.exists()
-    # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
-    with episodes_csv.open("a", newline="") as log_file:
-        log_w = csv.writer(log_file)
-        if fresh_log:
-            log_w.writerow(
-                [
-                    "row",
-                    "feature_set",
-                    "seed",
-                    "phase",
-                    "checkpoint_step",
-                    "scene_base",
-                    "scene",
-                    "shift",
-                    "success",
-                    "steps",
-                    "seconds",
+    # token sets train on patch tokens copied to disk, removed at the end (bc_tokens)
+    with token_dir(out_dir, any(n in TOKEN_SETS for n in sets)) as tokens_dir:
+        all_frames = store_data(fs, config, sets, tokens_dir, progress)
+        bound_slots = (
+            np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
+        )
+        bar = tqdm(
+            total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress
+        )
+        recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
+        fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
+        episodes_csv = out_dir / "bc_episodes.csv"
+        fresh_log = not episodes_csv.exists()
+        # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
+        with episodes_csv.open("a", newline="") as log_file:
+            log_w = csv.writer(log_file)
+            if fresh_log:
+                log_w.writerow(
+                    [
+                        "row",
+                        "feature_set",
+                        "seed",
+                        "phase",
+                        "checkpoint_step",
+                        "scene_base",
+                        "scene",
+                        "shift",
+                        "success",
+                        "steps",
+                        "seconds",
+                    ]
+                )
+            seed_now, row_of = [0], {}
+            fits = PolicyFits(protocol.train_workers)
+
+            def log(name: str, o: Outcome) -> None:
+                phase, step = o.job.key[:2]
+                scene = o.job.scene
+                row = [
+                    row_of[name],
+                    name,
+                    seed_now[0],
+                    phase,
+                    step,
+                    scene.base,
+                    scene.index,
+                    scene.shift or "",
+                    int(o.success),
+                    o.steps,
                 ]
-            )
-        seed_now, row_of = [0], {}
-        fits = PolicyFits(protocol.train_workers)
+                log_w.writerow([*row, f"{o.seconds:.2f}"])
+                log_file.flush()
+                bar.update(1)
+                bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
 
-        def log(name: str, o: Outcome) -> None:
-            phase, step = o.job.key[:2]
-            scene = o.job.scene
-            row = [
-                row_of[name],
-                name,
-                seed_now[0],
-                phase,
-                step,
-                scene.base,
-                scene.index,
-                scene.shift or "",
-                int(o.success),
-                o.steps,
-            ]
-            log_w.writerow([*row, f"{o.seconds:.2f}"])
-            log_file.flush()
-            bar.update(1)
-            bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
+            def finished(r: SeedResult) -> None:
+                save_row(out_dir, row_of[r.feature_set], r)
+                report.results.append(r)
+                screening = (
+                    f"screening {r.screen_successes}/{r.screen_episodes} at steps {r.checkpoint_steps}; "
+                    if r.screen_episodes
+                    else ""
+                )
+                bar.write(
+                    f"{r.feature_set} seed {r.seed}: {screening}step {r.chosen_step} on fresh scenes "
+                    f"{r.fresh_successes}/{r.fresh_episodes}"
+                )
 
-        def finished(r: SeedResult) -> None:
-            save_row(out_dir, row_of[r.feature_set], r)
-            report.results.append(r)
-            screening = (
-                f"screening {r.screen_successes}/{r.screen_episodes} at steps {r.checkpoint_steps}; "
-                if r.screen_episodes
-                else ""
-            )
-            bar.write(
-                f"{r.feature_set} seed {r.seed}: {screening}step {r.chosen_step} on fresh scenes "
-                f"{r.fresh_successes}/{r.fresh_episodes}"
-            )
-
-        try:
-            for seed in protocol.seed_range:
-                seed_now[0] = seed
-                chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
-                data = all_frames.select(episode_rows(fs, chosen))
-                checkpoints: dict[str, list[Checkpoint]] = {}
-                to_fit = []
-                for name in sets:
-                    key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
-                    done = load_row(out_dir, key)
-                    if done is not None:  # finished by an earlier run with the same definition
-                        report.results.append(done)
-                        report.rows_reused += 1
-                        bar.update(per_set)
+            try:
+                for seed in protocol.seed_range:
+                    seed_now[0] = seed
+                    chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
+                    data = all_frames.select(episode_rows(fs, chosen))
+                    checkpoints: dict[str, list[Checkpoint]] = {}
+                    to_fit = []
+                    for name in sets:
+                        key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
+                        done = load_row(out_dir, key)
+                        if done is not None:  # finished by an earlier run with the same definition
+                            report.results.append(done)
+                            report.rows_reused += 1
+                            bar.update(per_set)
+                            bar.write(
+                                f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
+                            )
+                            continue
+                        row_of[name] = key
+                        to_fit.append(name)
+                    t1 = time.perf_counter()
+                    for name, fitted in fits.fit(to_fit, data, seed, protocol, bound_slots):
+                        checkpoints[name] = fitted
                         bar.write(
-                            f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
+                            f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
+                            + ", ".join(f"{c.step}: {c.loss:.4f}" for c in fitted)
                         )
-                        continue
-                    row_of[name] = key
-                    to_fit.append(name)
-                t1 = time.perf_counter()
-                for name, fitted in fits.fit(to_fit, data, seed, protocol, bound_slots):
-                    checkpoints[name] = fitted
-                    bar.write(
-                        f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
-                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in fitted)
-                    )
-                report.seconds_train += time.perf_counter() - t1
-                if checkpoints:
-                    SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
-        finally:
-            bar.close()
-            fits.close()
-            for env in envs:
-                env.close()
+                    report.seconds_train += time.perf_counter() - t1
+                    if checkpoints:
+                        SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
+            finally:
+                bar.close()
+                fits.close()
+                for env in envs:
+                    env.close()
     report.results.sort(key=lambda r: (r.seed, sets.index(r.feature_set)))  # sets finish in any order
     report.seconds = time.perf_counter() - t0
     report.cpu_seconds = cpu_seconds() - cpu0  # the fitting processes' too: they have ended

@@ -20,6 +20,7 @@ import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -107,6 +108,17 @@ class AttentionPoolPolicy(Policy):
         return self.net(torch.cat([pooled.flatten(1), x[:, n:]], 1))
 
 
+class InputRows(Protocol):
+    """Training inputs too large to hold as one array (bc_tokens.TokenInputs): a minibatch at a time."""
+
+    @property
+    def width(self) -> int: ...
+
+    def __len__(self) -> int: ...
+
+    def take(self, idx: np.ndarray) -> np.ndarray: ...
+
+
 @dataclass
 class Checkpoint:
     step: int
@@ -115,23 +127,31 @@ class Checkpoint:
 
 
 def train_policy(
-    x: np.ndarray,
+    x: np.ndarray | InputRows,
     y: np.ndarray,
     seed: int,
     settings: TrainSettings,
     model: Callable[[int, int, Sequence[int]], Policy] = Policy,
 ) -> list[Checkpoint]:
     """Fit g on (x, y) with squared error; the checkpoints in step order (eval mode). `model` builds
-    g from (input width, action width, hidden), e.g. an `AttentionPoolPolicy` bound to its tokens."""
+    g from (input width, action width, hidden), e.g. an `AttentionPoolPolicy` bound to its tokens.
+    `x` is an array, or `InputRows` that give each minibatch (the same draws, so the same fit)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    x = np.asarray(x, np.float32)
+    if isinstance(x, np.ndarray | list):
+        xt = torch.from_numpy(np.asarray(x, np.float32))
+        width, batch_of = xt.shape[1], xt.__getitem__
+    else:
+        width, rows = x.width, x
+        batch_of = lambda idx: torch.from_numpy(rows.take(idx.numpy()))  # noqa: E731
     y = np.asarray(y, np.float32)
     if len(x) < 2:
         raise ValueError(f"train_policy: {len(x)} training frames; BatchNorm needs at least 2")
-    policy = model(x.shape[1], y.shape[1], settings.hidden)
+    if len(x) != len(y):
+        raise ValueError(f"train_policy: {len(x)} input rows but {len(y)} actions")
+    policy = model(width, y.shape[1], settings.hidden)
     opt = torch.optim.Adam(policy.parameters(), lr=settings.lr)
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+    yt = torch.from_numpy(y)
     keep = set(settings.checkpoint_steps())
     out: list[Checkpoint] = []
     recent: list[float] = []
@@ -144,7 +164,7 @@ def train_policy(
         policy.train()
         for step in range(1, settings.steps + 1):
             idx = torch.from_numpy(rng.integers(0, len(x), size=batch))
-            loss = torch.nn.functional.mse_loss(policy(xt[idx]), yt[idx])
+            loss = torch.nn.functional.mse_loss(policy(batch_of(idx)), yt[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()

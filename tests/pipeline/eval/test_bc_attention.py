@@ -115,8 +115,10 @@ def test_flat_attn_trains_on_the_stored_tokens_the_rollout_computes(attn_run):
 
     tmp = attn_run[0]
     fs = FeatureStore(tmp / "s.zarr")
-    data = store_data(fs, None, ["flat_attn"])  # the config is read for the oracle only
+    (tmp / "tokens").mkdir(exist_ok=True)
+    data = store_data(fs, None, ["flat_attn"], tmp / "tokens")  # the config is read for the oracle only
     tokens, dim = data.shapes["flat_attn"]
+    assert not list((tmp / "out").glob(".tokens-*"))  # the run removed its copy of the tokens
     assert (tokens, dim) == (64, 384)  # 112 px / 14 = 8 x 8 patches of DINOv2-S/14
     protocol = Protocol(train=TrainSettings(steps=300, checkpoints=3))
     ckpts = fit_policies("flat_attn", data, seed=0, protocol=protocol, slots=0)
@@ -127,7 +129,7 @@ def test_flat_attn_trains_on_the_stored_tokens_the_rollout_computes(attn_run):
     assert stages["flat_attn"] == ("attend", "ingest")  # flat_attn's rows are keyed by these only
     images, states = np.asarray(fs.array("frames/image")[:4]), data.state[:4]
     x, _ = online({"flat_attn": np.arange(4)}, images, states, np.zeros((4, 0), np.float32))["flat_attn"]
-    stored = data.inputs("flat_attn", with_state=True)[:4]
+    stored = data.inputs("flat_attn", with_state=True).take(np.arange(4))
     assert x.shape == stored.shape
     # 112 px: a different batch size moves some float16 values by a rounding step (docs/eval.md)
     np.testing.assert_allclose(x, stored, rtol=1e-2, atol=2e-2)

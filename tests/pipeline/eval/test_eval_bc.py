@@ -15,6 +15,7 @@ from pipeline.core.errors import ConfigError
 from pipeline.eval.bc import PolicyFits, Protocol, TrainingData, eval_bc, simulator_for, supported_datasets
 from pipeline.eval.bc_policy import TrainSettings, train_policy
 from pipeline.eval.bc_rollout import BatchInputs, Job, RolloutEnv, Scene, run_lockstep
+from pipeline.eval.bc_tokens import TokenTable
 
 pytestmark = pytest.mark.integration
 
@@ -338,17 +339,21 @@ TINY_SUITE = Protocol(
 )
 
 
-def test_policies_fitted_side_by_side_are_the_ones_fitted_here():
-    """Two worker processes give each policy the weights this process gives it, in the order asked."""
+def test_policies_fitted_side_by_side_are_the_ones_fitted_here(tmp_path):
+    """Two worker processes give each policy the weights this process gives it, in the order asked;
+    a token set's workers read the tokens from the file this process wrote (bc_tokens)."""
     rng = np.random.default_rng(0)
+    tokens = rng.normal(size=(60, 3, 4)).astype(np.float16)
+    table = TokenTable.write(tmp_path / "t.npy", 60, lambda a, b: tokens[a:b], lambda n: None)
     data = TrainingData(
-        action=rng.uniform(-1, 1, (40, 4)).astype(np.float32),
-        state=rng.normal(size=(40, 5)).astype(np.float32),
-        objects=rng.normal(size=(40, 3)).astype(np.float32),
-        features={"flat_cls": rng.normal(size=(40, 8)).astype(np.float32)},
-    )
+        action=rng.uniform(-1, 1, (60, 4)).astype(np.float32),
+        state=rng.normal(size=(60, 5)).astype(np.float32),
+        objects=rng.normal(size=(60, 3)).astype(np.float32),
+        features={"flat_cls": rng.normal(size=(60, 8)).astype(np.float32), "flat_attn": table},
+        shapes={"flat_cls": (8,), "flat_attn": (3, 4)},
+    ).select(np.arange(50, 10, -1))  # a seed's demos, in its order
     protocol = Protocol(train=TrainSettings(steps=60, checkpoints=2, hidden=(16,)))
-    names = ["oracle", "flat_cls", "blind"]
+    names = ["oracle", "flat_cls", "flat_attn", "blind"]
     here = dict(PolicyFits(1).fit(names, data, 3, protocol, 0))
     fits = PolicyFits(2)
     try:
