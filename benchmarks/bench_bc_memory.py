@@ -33,21 +33,21 @@ from pipeline.eval.bc import PolicyFits, Protocol, episode_rows, store_data
 from pipeline.eval.bc_policy import TrainSettings
 from pipeline.eval.bc_tokens import token_dir
 
-store, demos, steps, workers, scratch = sys.argv[1:]
+store, demos, steps, workers, scratch, *sets = sys.argv[1:]
 fs = FeatureStore(Path(store))
 demos = int(demos) or len(fs.episode_ids)
 with token_dir(Path(scratch)) as tokens_dir:
-    all_frames = store_data(fs, None, ["flat_attn", "flat_cls"], tokens_dir)
+    all_frames = store_data(fs, None, sets, tokens_dir)
     chosen = [int(e) for e in np.random.default_rng(0).permutation(fs.episode_ids)[:demos]]
     data = all_frames.select(episode_rows(fs, chosen))
     fits = PolicyFits(int(workers))
     protocol = Protocol(train=TrainSettings(steps=int(steps), checkpoints=1))
     try:
-        for name, ckpts in fits.fit(["flat_attn", "flat_cls"], data, 0, protocol, 0):
+        for name, ckpts in fits.fit(sets, data, 0, protocol, 0):
             print(f"fitted {name}: loss {ckpts[-1].loss:.4f}", flush=True)
     finally:
         fits.close()
-print(f"frames {fs.n_frames} {len(data.action)} {demos}", *data.shapes["flat_attn"])
+print(f"frames {fs.n_frames} {len(data.action)} {demos}", *data.shapes.get("flat_attn", (0, 0)))
 """
 
 
@@ -85,6 +85,30 @@ def main() -> None:
         store = up_to_date_store(config, None, progress=True, echo=print, retention="all")
     scratch = Path("data/bench/bc_memory")
     scratch.mkdir(parents=True, exist_ok=True)
+    print(
+        f"{store}: every store frame's training data read, {args.steps} steps, {args.workers} fitting processes"
+    )
+    rows = [
+        ("flat_cls beside blind (no tokens)", ["flat_cls", "blind"]),
+        ("flat_attn beside flat_cls", ["flat_attn", "flat_cls"]),
+    ]
+    base = None
+    for label, sets in rows:
+        m = measure(store, sets, args, scratch)
+        base = base if base is not None else m["anon"]
+        print(f"{label}: {m['demos']} demos ({m['train']} of {m['frames']} frames); {m['losses']}")
+        if m["tokens"]:
+            print(f"  their flat_attn tokens ({m['tokens']} x {m['dim']}), float16 : {m['token_mb']:8.0f} MB")
+        print(
+            f"  peak private memory, all processes summed  : {m['anon'] / 2**20:8.0f} MB"
+            + (f" (+{(m['anon'] - base) / 2**20:.0f} MB over the first row)" if m["tokens"] else "")
+        )
+        print(f"  peak resident memory (libraries, mapped files too): {m['rss'] / 2**20:8.0f} MB")
+        print(f"  wall {m['wall']:.0f} s, CPU {m['cpu']:.0f} s (the child and its fitting processes)")
+
+
+def measure(store: Path, sets: list[str], args: argparse.Namespace, scratch: Path) -> dict:
+    """Peaks of one child's process tree while it reads the data and fits `sets`."""
     t0 = time.perf_counter()
     child = subprocess.Popen(
         [
@@ -96,6 +120,7 @@ def main() -> None:
             str(args.steps),
             str(args.workers),
             str(scratch),
+            *sets,
         ],
         stdout=subprocess.PIPE,
         text=True,
@@ -112,16 +137,21 @@ def main() -> None:
     out = child.stdout.read() if child.stdout else ""
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"the fitting child failed (exit {os.waitstatus_to_exitcode(status)}):\n{out}")
-    wall = time.perf_counter() - t0
-    cpu = usage.ru_utime + usage.ru_stime
-    frames, train_frames, demos, tokens, dim = (int(v) for v in out.split("frames", 1)[1].split())
-    token_mb = train_frames * tokens * dim * 2 / 2**20
-    print(out.split("frames", 1)[0].rstrip())
-    print(f"{store}: {frames} frames; fitted on {demos} demos ({train_frames} frames), {args.steps} steps")
-    print(f"  their flat_attn tokens ({tokens} x {dim}), float16 : {token_mb:8.0f} MB")
-    print(f"  peak private memory, all processes summed  : {peak_anon / 2**20:8.0f} MB")
-    print(f"  peak resident memory (with mapped tokens)  : {peak_rss / 2**20:8.0f} MB")
-    print(f"  wall {wall:.0f} s, CPU {cpu:.0f} s (the child and its fitting processes)")
+    head, tail = out.split("frames", 1)
+    frames, train, demos, tokens, dim = (int(v) for v in tail.split())
+    return {
+        "wall": time.perf_counter() - t0,
+        "cpu": usage.ru_utime + usage.ru_stime,
+        "anon": peak_anon,
+        "rss": peak_rss,
+        "frames": frames,
+        "train": train,
+        "demos": demos,
+        "tokens": tokens,
+        "dim": dim,
+        "token_mb": train * tokens * dim * 2 / 2**20,
+        "losses": ", ".join(line.removeprefix("fitted ") for line in head.strip().splitlines()),
+    }
 
 
 if __name__ == "__main__":
