@@ -810,17 +810,23 @@ def eval_bc(
     envs = [
         RolloutEnv(simulator, horizon, protocol.shift_strength) for _ in range(min(protocol.envs, per_set))
     ]
+    recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
+    fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
+
+    def key_of(name: str, seed: int) -> str:
+        return row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
+
+    # a set whose every row is finished is not read (a resumed suite does not copy its tokens again)
+    to_read = [n for n in sets if any(load_row(out_dir, key_of(n, s)) is None for s in protocol.seed_range)]
     # token sets train on patch tokens copied to disk, removed at the end (bc_tokens)
-    with token_dir(out_dir, any(n in TOKEN_SETS for n in sets)) as tokens_dir:
-        all_frames = store_data(fs, config, sets, tokens_dir, progress)
+    with token_dir(out_dir, any(n in TOKEN_SETS for n in to_read)) as tokens_dir:
+        all_frames = store_data(fs, config, to_read, tokens_dir, progress)
         bound_slots = (
             np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
         )
         bar = tqdm(
             total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress
         )
-        recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
-        fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
         episodes_csv = out_dir / "bc_episodes.csv"
         fresh_log = not episodes_csv.exists()
         # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
@@ -886,7 +892,7 @@ def eval_bc(
                     checkpoints: dict[str, list[Checkpoint]] = {}
                     to_fit = []
                     for name in sets:
-                        key = row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
+                        key = key_of(name, seed)
                         done = load_row(out_dir, key)
                         if done is not None:  # finished by an earlier run with the same definition
                             report.results.append(done)

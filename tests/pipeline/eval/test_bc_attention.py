@@ -73,9 +73,9 @@ def attn_run(tmp_path_factory):
         shifts=("distractors",),
     )
     lines: list[str] = []
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
-        report = eval_bc(
+
+    def run():
+        return eval_bc(
             "bc_attn_hammer",
             store=tmp / "s.zarr",
             protocol=protocol,
@@ -86,12 +86,16 @@ def attn_run(tmp_path_factory):
             progress=False,
             echo=lines.append,
         )
-        yield tmp, report, "\n".join(lines)
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SOFT_DATASETS", str(tmp / "reg"))
+        report = run()
+        yield tmp, report, "\n".join(lines), run
 
 
 @pytest.mark.integration
 def test_flat_attn_rolls_out_online_and_reports_its_row(attn_run):
-    tmp, report, text = attn_run
+    tmp, report, text, _ = attn_run
     assert report.feature_sets() == ["flat_attn", "flat_cls"]
     (row,) = report.of("flat_attn")
     assert row.checkpoint_steps == [10, 20] and row.train_loss > 0
@@ -134,3 +138,21 @@ def test_flat_attn_trains_on_the_stored_tokens_the_rollout_computes(attn_run):
     # 112 px: a different batch size moves some float16 values by a rounding step (docs/eval.md)
     np.testing.assert_allclose(x, stored, rtol=1e-2, atol=2e-2)
     assert ckpts[-1].policy.act(x).shape == (4, data.action.shape[1])
+
+
+@pytest.mark.integration
+def test_a_resumed_run_copies_no_tokens_for_finished_rows(attn_run, monkeypatch):
+    """Every row finished: the re-run reuses them, and neither reads nor copies the patch tokens."""
+    import pipeline.eval.bc as bc
+
+    copied: list[str] = []
+    real = bc.store_tokens
+    monkeypatch.setattr(bc, "store_tokens", lambda fs, name, *a: copied.append(name) or real(fs, name, *a))
+    report = attn_run[3]()
+    assert report.rows_reused == 2 and copied == []
+    # flat_attn's row removed: that run copies the tokens (and only for it), then removes them
+    (row,) = [p for p in (attn_run[0] / "out" / bc.ROWS_DIR).glob("*.json") if '"flat_attn"' in p.read_text()]
+    row.unlink()
+    report = attn_run[3]()
+    assert report.rows_reused == 1 and copied == ["attend/feats"] and row.is_file()
+    assert not list((attn_run[0] / "out").glob(".tokens-*"))
