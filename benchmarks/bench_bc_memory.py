@@ -52,17 +52,16 @@ print(f"frames {fs.n_frames} {len(data.action)} {demos}", *data.shapes.get("flat
 
 
 def private_and_resident(root: psutil.Process) -> tuple[int, int]:
-    """(sum of RssAnon, sum of RSS) in bytes over `root` and its descendants."""
+    """(sum of private, sum of resident) bytes over `root` and its descendants; private is resident
+    less the shared pages (mapped files, libraries): RssAnon."""
     anon = rss = 0
     for p in [root, *root.children(recursive=True)]:
         try:
-            fields = dict(
-                line.split(":", 1) for line in Path(f"/proc/{p.pid}/status").read_text().splitlines()
-            )
-        except (OSError, psutil.Error):
+            m = p.memory_info()
+        except psutil.Error:
             continue  # ended between the listing and the read
-        anon += int(fields.get("RssAnon", "0 kB").split()[0]) * 1024
-        rss += int(fields.get("VmRSS", "0 kB").split()[0]) * 1024
+        anon += m.rss - m.shared
+        rss += m.rss
     return anon, rss
 
 

@@ -17,7 +17,7 @@ import threading
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 import torch
@@ -30,7 +30,8 @@ from pipeline.models.devices import resolve_device
 
 FACETS = ("token", "key", "query", "value")
 QKV_INDEX = {"query": 0, "key": 1, "value": 2}  # order inside timm's fused qkv projection
-PRECISIONS = ("float32", "bfloat16")
+Precision = Literal["float32", "bfloat16"]
+PRECISIONS = get_args(Precision)
 
 
 @dataclass(frozen=True)
@@ -48,10 +49,10 @@ class BackboneParams:
         help="where converted embedded weights are cached (default $SOFT_CACHE_DIR or ~/.cache/soft-features)",
         fingerprint=False,
     )
-    precision: Literal["float32", "bfloat16"] = param(
+    precision: Precision = param(
         "float32",
-        help="the forward's arithmetic: bfloat16 runs it under autocast, about 2x faster on CPUs with "
-        "AVX512-BF16 or AMX and on GPUs, at a relative error of about 1% (docs/attend.md, Speed)",
+        help="the forward's arithmetic: bfloat16 runs it under autocast, 1.8x less CPU a frame on a CPU "
+        "with AVX512-BF16 and 4.4x slower on one without; features within 1-2% (docs/attend.md)",
     )
 
     def __post_init__(self) -> None:

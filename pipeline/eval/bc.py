@@ -812,14 +812,39 @@ def eval_bc(
     ]
     recorded = dict(fs.attrs.get("stages", {}))  # the snapshot fs reads (Icechunk too)
     fingerprints = {n: row_stages(recorded, input_stages[n]) for n in sets}
-
-    def key_of(name: str, seed: int) -> str:
-        return row_key(dataset, fingerprints[name], protocol, demos, horizon, name, seed)
-
+    keys = {
+        (n, seed): row_key(dataset, fingerprints[n], protocol, demos, horizon, n, seed)
+        for n in sets
+        for seed in protocol.seed_range
+    }
+    done_rows = {k: load_row(out_dir, key) for k, key in keys.items()}  # finished by an earlier run
     # a set whose every row is finished is not read (a resumed suite does not copy its tokens again)
-    to_read = [n for n in sets if any(load_row(out_dir, key_of(n, s)) is None for s in protocol.seed_range)]
-    # token sets train on patch tokens copied to disk, removed at the end (bc_tokens)
-    with token_dir(out_dir, any(n in TOKEN_SETS for n in to_read)) as tokens_dir:
+    to_read = [n for n in sets if any(done_rows[n, seed] is None for seed in protocol.seed_range)]
+    episodes_csv = out_dir / "bc_episodes.csv"
+    fresh_log = not episodes_csv.exists()
+    # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row.
+    # Token sets train on patch tokens copied to disk, removed at the end (bc_tokens).
+    with (
+        episodes_csv.open("a", newline="") as log_file,
+        token_dir(out_dir, any(n in TOKEN_SETS for n in to_read)) as tokens_dir,
+    ):
+        log_w = csv.writer(log_file)
+        if fresh_log:
+            log_w.writerow(
+                [
+                    "row",
+                    "feature_set",
+                    "seed",
+                    "phase",
+                    "checkpoint_step",
+                    "scene_base",
+                    "scene",
+                    "shift",
+                    "success",
+                    "steps",
+                    "seconds",
+                ]
+            )
         all_frames = store_data(fs, config, to_read, tokens_dir, progress)
         bound_slots = (
             np.asarray(fs.array("bind/present")).shape[1] if any(n in FITTED_SETS for n in sets) else 0
@@ -827,98 +852,76 @@ def eval_bc(
         bar = tqdm(
             total=len(sets) * protocol.seeds * per_set, unit="ep", desc="eval-bc", disable=not progress
         )
-        episodes_csv = out_dir / "bc_episodes.csv"
-        fresh_log = not episodes_csv.exists()
-        # appended to: a resumed run keeps the episodes of the rows it reuses; `row` names the row
-        with episodes_csv.open("a", newline="") as log_file:
-            log_w = csv.writer(log_file)
-            if fresh_log:
-                log_w.writerow(
-                    [
-                        "row",
-                        "feature_set",
-                        "seed",
-                        "phase",
-                        "checkpoint_step",
-                        "scene_base",
-                        "scene",
-                        "shift",
-                        "success",
-                        "steps",
-                        "seconds",
-                    ]
-                )
-            seed_now, row_of = [0], {}
-            fits = PolicyFits(protocol.train_workers)
+        seed_now, row_of = [0], {}
+        fits = PolicyFits(protocol.train_workers)
 
-            def log(name: str, o: Outcome) -> None:
-                phase, step = o.job.key[:2]
-                scene = o.job.scene
-                row = [
-                    row_of[name],
-                    name,
-                    seed_now[0],
-                    phase,
-                    step,
-                    scene.base,
-                    scene.index,
-                    scene.shift or "",
-                    int(o.success),
-                    o.steps,
-                ]
-                log_w.writerow([*row, f"{o.seconds:.2f}"])
-                log_file.flush()
-                bar.update(1)
-                bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
+        def log(name: str, o: Outcome) -> None:
+            phase, step = o.job.key[:2]
+            scene = o.job.scene
+            row = [
+                row_of[name],
+                name,
+                seed_now[0],
+                phase,
+                step,
+                scene.base,
+                scene.index,
+                scene.shift or "",
+                int(o.success),
+                o.steps,
+            ]
+            log_w.writerow([*row, f"{o.seconds:.2f}"])
+            log_file.flush()
+            bar.update(1)
+            bar.set_postfix_str(f"{name} seed {seed_now[0]} {phase}")
 
-            def finished(r: SeedResult) -> None:
-                save_row(out_dir, row_of[r.feature_set], r)
-                report.results.append(r)
-                screening = (
-                    f"screening {r.screen_successes}/{r.screen_episodes} at steps {r.checkpoint_steps}; "
-                    if r.screen_episodes
-                    else ""
-                )
-                bar.write(
-                    f"{r.feature_set} seed {r.seed}: {screening}step {r.chosen_step} on fresh scenes "
-                    f"{r.fresh_successes}/{r.fresh_episodes}"
-                )
+        def finished(r: SeedResult) -> None:
+            save_row(out_dir, row_of[r.feature_set], r)
+            report.results.append(r)
+            screening = (
+                f"screening {r.screen_successes}/{r.screen_episodes} at steps {r.checkpoint_steps}; "
+                if r.screen_episodes
+                else ""
+            )
+            bar.write(
+                f"{r.feature_set} seed {r.seed}: {screening}step {r.chosen_step} on fresh scenes "
+                f"{r.fresh_successes}/{r.fresh_episodes}"
+            )
 
-            try:
-                for seed in protocol.seed_range:
-                    seed_now[0] = seed
-                    chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
-                    data = all_frames.select(episode_rows(fs, chosen))
-                    checkpoints: dict[str, list[Checkpoint]] = {}
-                    to_fit = []
-                    for name in sets:
-                        key = key_of(name, seed)
-                        done = load_row(out_dir, key)
-                        if done is not None:  # finished by an earlier run with the same definition
-                            report.results.append(done)
-                            report.rows_reused += 1
-                            bar.update(per_set)
-                            bar.write(
-                                f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
-                            )
-                            continue
-                        row_of[name] = key
-                        to_fit.append(name)
-                    t1 = time.perf_counter()
-                    for name, fitted in fits.fit(to_fit, data, seed, protocol, bound_slots):
-                        checkpoints[name] = fitted
+        try:
+            for seed in protocol.seed_range:
+                seed_now[0] = seed
+                chosen = [int(e) for e in np.random.default_rng(seed).permutation(fs.episode_ids)[:demos]]
+                data = all_frames.select(episode_rows(fs, chosen))
+                checkpoints: dict[str, list[Checkpoint]] = {}
+                to_fit = []
+                for name in sets:
+                    key, done = keys[name, seed], done_rows[name, seed]
+                    if done is not None:  # finished by an earlier run with the same definition
+                        report.results.append(done)
+                        report.rows_reused += 1
+                        bar.update(per_set)
                         bar.write(
-                            f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
-                            + ", ".join(f"{c.step}: {c.loss:.4f}" for c in fitted)
+                            f"{name} seed {seed}: reused the finished row {row_path(out_dir, key).name}"
                         )
-                    report.seconds_train += time.perf_counter() - t1
-                    if checkpoints:
-                        SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
-            finally:
-                bar.close()
-                fits.close()
-                for env in envs:
-                    env.close()
+                        continue
+                    row_of[name] = key
+                    to_fit.append(name)
+                t1 = time.perf_counter()
+                for name, fitted in fits.fit(to_fit, data, seed, protocol, bound_slots):
+                    checkpoints[name] = fitted
+                    bar.write(
+                        f"{name} seed {seed}: trained on {len(data.action)} frames of episodes {chosen}; loss "
+                        + ", ".join(f"{c.step}: {c.loss:.4f}" for c in fitted)
+                    )
+                report.seconds_train += time.perf_counter() - t1
+                if checkpoints:
+                    SeedRun(seed, checkpoints, protocol, log, finished).run(envs, inputs)
+        finally:
+            bar.close()
+            fits.close()
+            for env in envs:
+                env.close()
     report.results.sort(key=lambda r: (r.seed, sets.index(r.feature_set)))  # sets finish in any order
     report.seconds = time.perf_counter() - t0
     report.cpu_seconds = cpu_seconds() - cpu0  # the fitting processes' too: they have ended

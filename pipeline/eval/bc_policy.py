@@ -20,7 +20,7 @@ import copy
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -108,6 +108,7 @@ class AttentionPoolPolicy(Policy):
         return self.net(torch.cat([pooled.flatten(1), x[:, n:]], 1))
 
 
+@runtime_checkable
 class InputRows(Protocol):
     """Training inputs too large to hold as one array (bc_tokens.TokenInputs): a minibatch at a time."""
 
@@ -138,12 +139,12 @@ def train_policy(
     `x` is an array, or `InputRows` that give each minibatch (the same draws, so the same fit)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    if isinstance(x, np.ndarray | list):
-        xt = torch.from_numpy(np.asarray(x, np.float32))
-        width, batch_of = xt.shape[1], xt.__getitem__
-    else:
+    if isinstance(x, InputRows):
         width, rows = x.width, x
         batch_of = lambda idx: torch.from_numpy(rows.take(idx.numpy()))  # noqa: E731
+    else:
+        xt = torch.from_numpy(np.asarray(x, np.float32))
+        width, batch_of = xt.shape[1], xt.__getitem__
     y = np.asarray(y, np.float32)
     if len(x) < 2:
         raise ValueError(f"train_policy: {len(x)} training frames; BatchNorm needs at least 2")

@@ -15,10 +15,13 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+import socket
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
+
+from pipeline.store.lock import holder_alive
 
 WRITE_FRAMES = 256  # frames read from the store and written at a time: ~50 MB of float16 at 224 px
 DIR_PREFIX = ".tokens-"
@@ -43,17 +46,17 @@ class TokenTable:
         read: Callable[[int, int], np.ndarray],
         progress: Callable[[int], None],
     ) -> TokenTable:
-        """Write frames [0, n_frames) as read(start, stop) gives them, WRITE_FRAMES at a time."""
-        first = np.asarray(read(0, min(n_frames, WRITE_FRAMES)))
-        out = np.lib.format.open_memmap(
-            path, mode="w+", dtype=first.dtype, shape=(n_frames, *first.shape[1:])
-        )
-        out[: len(first)] = first
-        progress(len(first))
-        for start in range(len(first), n_frames, WRITE_FRAMES):
+        """Write frames [0, n_frames) as read(start, stop) gives them, WRITE_FRAMES at a time; the
+        file takes the first block's dtype and frame shape."""
+        out = None
+        for start in range(0, n_frames, WRITE_FRAMES):
             block = np.asarray(read(start, min(n_frames, start + WRITE_FRAMES)))
+            if out is None:
+                out = np.lib.format.open_memmap(path, "w+", block.dtype, (n_frames, *block.shape[1:]))
             out[start : start + len(block)] = block
             progress(len(block))
+        if out is None:
+            raise ValueError(f"{path}: no frames to write")
         out.flush()
         del out
         return cls(path)
@@ -110,14 +113,14 @@ class TokenInputs:
         return x if self.state is None else np.concatenate([x, self.state[idx].astype(np.float32)], 1)
 
 
-def _alive(pid: int) -> bool:
+def _owner_alive(path: Path, pid: int) -> bool:
+    """Whether process `pid` that made `path` still runs (store.lock's test). The dir's mtime stands
+    for the owner's start, so a recycled pid, whose process started later, counts as gone."""
     try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
+        started = path.stat().st_mtime
+    except FileNotFoundError:  # removed meanwhile by another run
         return True
-    return True
+    return holder_alive({"pid": pid, "host": socket.gethostname(), "started": started})
 
 
 @contextlib.contextmanager
@@ -131,7 +134,7 @@ def token_dir(parent: Path, wanted: bool = True) -> Iterator[Path | None]:
     parent.mkdir(parents=True, exist_ok=True)
     for stale in parent.glob(f"{DIR_PREFIX}*"):
         pid = stale.name.removeprefix(DIR_PREFIX)
-        if pid.isdigit() and int(pid) != os.getpid() and not _alive(int(pid)):
+        if pid.isdigit() and int(pid) != os.getpid() and not _owner_alive(stale, int(pid)):
             shutil.rmtree(stale, ignore_errors=True)
     path = parent / f"{DIR_PREFIX}{os.getpid()}"
     path.mkdir(exist_ok=True)

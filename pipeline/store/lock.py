@@ -15,7 +15,8 @@ class LockError(RuntimeError):
     """Another live process holds the store."""
 
 
-def _holder_alive(info: dict) -> bool:
+def holder_alive(info: dict) -> bool:
+    """Whether the process `info` names (pid, host, start time) still runs; another host's counts as alive."""
     if info.get("host") != socket.gethostname():
         return True  # cannot check another machine: assume alive, the message names it
     pid = int(info.get("pid", -1))
@@ -34,7 +35,7 @@ def live_holder(path: Path) -> dict | None:
         info = json.loads(path.read_text() or "{}")
     except (OSError, json.JSONDecodeError):
         return None
-    return info if info and _holder_alive(info) else None
+    return info if info and holder_alive(info) else None
 
 
 def held_since(info: dict) -> str:
