@@ -113,30 +113,44 @@ class TokenInputs:
         return x if self.state is None else np.concatenate([x, self.state[idx].astype(np.float32)], 1)
 
 
-def _owner_alive(path: Path, pid: int) -> bool:
-    """Whether process `pid` that made `path` still runs (store.lock's test). The dir's mtime stands
-    for the owner's start, so a recycled pid, whose process started later, counts as gone."""
+def dir_name(host: str, pid: int) -> str:
+    """`.tokens-<host>-<pid>`: runs on several machines may share one output folder (`--first-seed`),
+    and a pid alone is unique on one machine only."""
+    return f"{DIR_PREFIX}{host}-{pid}"
+
+
+def dir_owner(name: str) -> tuple[str, int] | None:
+    """(host, pid) of a token dir's name; None for a name this module did not make."""
+    host, _, pid = name.removeprefix(DIR_PREFIX).rpartition("-")
+    return (host, int(pid)) if host and pid.isdigit() else None
+
+
+def _owner_alive(path: Path, host: str, pid: int) -> bool:
+    """Whether process `pid` on `host` that made `path` still runs (store.lock's test: another
+    host's counts as alive). The dir's mtime stands for the owner's start, so a recycled pid, whose
+    process started later, counts as gone."""
     try:
         started = path.stat().st_mtime
     except FileNotFoundError:  # removed meanwhile by another run
         return True
-    return holder_alive({"pid": pid, "host": socket.gethostname(), "started": started})
+    return holder_alive({"pid": pid, "host": host, "started": started})
 
 
 @contextlib.contextmanager
 def token_dir(parent: Path, wanted: bool = True) -> Iterator[Path | None]:
     """A directory for this process's token files under `parent` (None when not `wanted`), removed
-    afterwards. A killed run (kill -9) cannot remove its own; the next one removes those whose
-    process is gone."""
+    afterwards. A killed run (kill -9) cannot remove its own; the next one on its machine removes
+    those whose process is gone. Another machine's are never touched."""
     if not wanted:
         yield None
         return
     parent.mkdir(parents=True, exist_ok=True)
+    me = (socket.gethostname(), os.getpid())
     for stale in parent.glob(f"{DIR_PREFIX}*"):
-        pid = stale.name.removeprefix(DIR_PREFIX)
-        if pid.isdigit() and int(pid) != os.getpid() and not _owner_alive(stale, int(pid)):
+        owner = dir_owner(stale.name)
+        if owner is not None and owner != me and not _owner_alive(stale, *owner):
             shutil.rmtree(stale, ignore_errors=True)
-    path = parent / f"{DIR_PREFIX}{os.getpid()}"
+    path = parent / dir_name(*me)
     path.mkdir(exist_ok=True)
     try:
         yield path

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import socket
 import subprocess
 import sys
 
@@ -13,7 +14,7 @@ import torch
 
 import pipeline.eval.bc_tokens as bc_tokens
 from pipeline.eval.bc_policy import AttentionPoolPolicy, TrainSettings, train_policy
-from pipeline.eval.bc_tokens import TokenInputs, TokenTable, token_dir
+from pipeline.eval.bc_tokens import TokenInputs, TokenTable, dir_name, dir_owner, token_dir
 
 
 def tokens(n: int = 50, t: int = 4, d: int = 8, seed: int = 0) -> np.ndarray:
@@ -101,13 +102,14 @@ def test_the_token_dir_is_removed_and_a_dead_runs_dir_too(tmp_path):
     dead = subprocess.run(
         [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
     )
-    stale = tmp_path / f".tokens-{int(dead.stdout)}"
+    host = socket.gethostname()
+    stale = tmp_path / dir_name(host, int(dead.stdout))
     stale.mkdir()
     (stale / "flat_attn.npy").write_bytes(b"x")
-    live = tmp_path / f".tokens-{os.getppid()}"  # a running process's: left alone
+    live = tmp_path / dir_name(host, os.getppid())  # a running process's: left alone
     live.mkdir()
     with token_dir(tmp_path) as d:
-        assert d is not None and d.is_dir() and d.name == f".tokens-{os.getpid()}"
+        assert d is not None and d.is_dir() and d.name == dir_name(host, os.getpid())
         assert not stale.exists() and live.exists()
         (d / "flat_attn.npy").write_bytes(b"x")
     assert not d.exists()
@@ -117,3 +119,36 @@ def test_the_token_dir_is_removed_and_a_dead_runs_dir_too(tmp_path):
     with token_dir(tmp_path / "none", wanted=False) as d:
         assert d is None
     assert not (tmp_path / "none").exists()
+
+
+def test_another_machines_token_dir_is_left_alone_even_with_this_pid(tmp_path):
+    """Runs on two machines can share an output folder: a pid dead here, or this very pid, may be
+    a live run there."""
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    other = f"not-{socket.gethostname()}"
+    theirs = [tmp_path / dir_name(other, int(dead.stdout)), tmp_path / dir_name(other, os.getpid())]
+    for d in theirs:
+        d.mkdir()
+        (d / "flat_attn.npy").write_bytes(b"theirs")
+    with token_dir(tmp_path) as mine:
+        assert mine not in theirs
+        (mine / "flat_attn.npy").write_bytes(b"mine")
+        assert all((d / "flat_attn.npy").read_bytes() == b"theirs" for d in theirs)
+    assert all(d.exists() for d in theirs) and not mine.exists()
+
+
+@pytest.mark.parametrize(
+    ("name", "owner"),
+    [
+        (".tokens-lab-pc.example.org-123", ("lab-pc.example.org", 123)),
+        (".tokens-123", None),  # a pid without its host: not a name this module makes
+        (".tokens-host-", None),
+        (".tokens-notes", None),
+    ],
+)
+def test_a_token_dirs_owner_comes_from_its_name(name, owner):
+    assert dir_owner(name) == owner
+    if owner is not None:
+        assert dir_name(*owner) == name
