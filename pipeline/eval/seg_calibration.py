@@ -11,6 +11,12 @@ impossible target. These rows can:
     MaskCut oracle k        as many cuts as objects
     GT patches              the ground truth itself at patch resolution: the ceiling any
                             patch-level method can reach at this backbone's grid
+    GT patches + CRF at     the same through the CRF with its spatial widths at MaskCut's
+    MaskCut's scale         scale: MaskCut runs its CRF on frames resized to 480 px, where
+                            refine's widths (MaskCut's) were set, so on 224-px frames they
+                            are 2x wider than MaskCut's. SOFT's own masks hardly change with
+                            them, but the ground truth's small objects do: the ceiling is the
+                            higher of the two "GT patches + CRF" rows (docs/discovery.md)
 
 and one ablation, no oracle involved:
 
@@ -112,6 +118,15 @@ def maskcut_labels(
     )
 
 
+MASKCUT_FRAME = 480  # MaskCut's frame side for its CRF (CutLER maskcut.py, fixed_size)
+
+
+def at_maskcut_scale(p: refine.Params, height: int, width: int) -> refine.Params:
+    """`p` with its CRF widths scaled from MaskCut's 480-px frames to a (height, width) frame."""
+    f = max(height, width) / MASKCUT_FRAME
+    return dataclasses.replace(p, gauss_sxy=p.gauss_sxy * f, bilat_sxy=p.bilat_sxy * f)
+
+
 def crf_masks(images: np.ndarray, labels: np.ndarray, p: refine.Params) -> np.ndarray:
     """Pixel masks (F, H, W) from patch labels by `refine`'s dense CRF."""
     return np.stack([refine.crf_frame(images[i], labels[i], p) for i in range(labels.shape[0])])
@@ -153,5 +168,8 @@ def calibration_rows(
     add("SOFT oracle fg+k", soft_labels(affinity_source, oracle_fg, x.grid, cp, k))
     add("ODIN oracle k", odin_labels(x.keys, x.grid, params("odin"), k))
     add("MaskCut oracle k", maskcut_labels(x.keys, x.grid, params("maskcut"), k))
-    add("GT patches", np.where(truth.fg_fraction >= 0.5, truth.ids, 0))
+    gt_patches = np.where(truth.fg_fraction >= 0.5, truth.ids, 0)
+    add("GT patches", gt_patches)
+    maskcut_widths = at_maskcut_scale(rp, *x.images.shape[1:3])
+    rows.append(("GT patches + CRF at MaskCut's scale", crf_masks(x.images, gt_patches, maskcut_widths)))
     return rows

@@ -144,6 +144,11 @@ def test_scores_match_metrics_on_the_store(seg_run):
     assert [s.method for s in report.scores if not s.calibration] == ROWS
     calibration = [s.method for s in report.scores if s.calibration]
     assert "SOFT oracle k + CRF" in calibration and "GT patches (patch)" in calibration
+    assert calibration[-3:] == [
+        "GT patches (patch)",
+        "GT patches + CRF",
+        "GT patches + CRF at MaskCut's scale",
+    ]
     g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
     gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
     assert (gt != 0).any(axis=(1, 2)).all()  # every scored frame has objects to score

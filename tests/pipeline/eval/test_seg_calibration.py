@@ -3,9 +3,17 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
-from pipeline.eval.seg_calibration import maskcut_labels, odin_labels, patch_truth, soft_labels
-from stages import cluster, maskcut, odin
+from pipeline.eval.seg_calibration import (
+    at_maskcut_scale,
+    crf_masks,
+    maskcut_labels,
+    odin_labels,
+    patch_truth,
+    soft_labels,
+)
+from stages import cluster, maskcut, odin, refine
 
 
 def _gt() -> np.ndarray:
@@ -57,3 +65,25 @@ def test_baseline_oracle_k():
     assert lab.max() == 4  # objects + 1: ODIN's background is a segment too
     cuts = maskcut_labels(keys, (8, 8), maskcut.MaskCutParams(), np.array([2]))
     assert 1 <= cuts.max() <= 2
+
+
+def test_maskcut_scale_narrows_the_crf_widths_on_small_frames_only():
+    p = refine.Params()
+    small = at_maskcut_scale(p, 224, 160)
+    assert small.gauss_sxy == pytest.approx(p.gauss_sxy * 224 / 480)
+    assert small.bilat_sxy == pytest.approx(p.bilat_sxy * 224 / 480)
+    assert (small.bilat_srgb, small.confidence, small.n_iter) == (p.bilat_srgb, p.confidence, p.n_iter)
+    assert at_maskcut_scale(p, 480, 480) == p
+
+
+def test_a_faint_small_object_survives_the_crf_at_maskcut_scale_only():
+    """Why the ceiling has two CRF rows: refine's widths on a 224-px frame (2x MaskCut's) give a
+    faint three-patch object to the background that covers the rest of the frame."""
+    p = refine.Params()
+    for contrast, kept_by_refine in ((11, False), (25, True)):
+        image = np.full((1, 224, 224, 3), 120, np.uint8)
+        image[0, 98:112, 98:140] = 120 + contrast  # one patch high, three wide (14 px patches)
+        labels = np.zeros((1, 16, 16), np.int64)
+        labels[0, 7, 7:10] = 1
+        assert (crf_masks(image, labels, p) == 1).any() == kept_by_refine, contrast
+        assert (crf_masks(image, labels, at_maskcut_scale(p, 224, 224)) == 1).sum() >= 14 * 42 * 0.9
