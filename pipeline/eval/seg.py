@@ -17,6 +17,9 @@ ground truth's resolution (patch labels upsampled by nearest patch centre):
     ODIN + CRF      the same labels through SOFT's CRF (refine's parameters)
     MaskCut         maskcut/labels (iterative normalised cuts)
     MaskCut + CRF   likewise
+    MaskCut + its own CRF
+                    MaskCut's own refinement (CutLER's crf.py): refine's widths at
+                    MaskCut's 480-px frame scale, and its colour std 5 (refine's is 10)
 
 and, unless ``calibration=False``, the rows of `pipeline.eval.seg_calibration` (oracle k,
 oracle foreground, the patch-resolution ceiling).
@@ -67,10 +70,12 @@ from stages.track import tracked_masks
 
 METHODS: tuple[tuple[str, str], ...] = tuple(SEGMENTATIONS.items())
 TRACKED = ("SOFT tracked", "refine/masks+track/labels")  # the CRF masks with track ids
-# Baselines also scored after SOFT's CRF: (row name, patch-label array).
-CRF_BASELINES: tuple[tuple[str, str], ...] = (
-    ("ODIN + CRF", "odin/labels"),
-    ("MaskCut + CRF", "maskcut/labels"),
+# Baselines also scored after a CRF: (row name, patch-label array, MaskCut's own CRF rather than
+# SOFT's). MaskCut runs its CRF on 480-px frames with a narrower colour std, so that is a row too.
+CRF_BASELINES: tuple[tuple[str, str, bool], ...] = (
+    ("ODIN + CRF", "odin/labels", False),
+    ("MaskCut + CRF", "maskcut/labels", False),
+    ("MaskCut + its own CRF", "maskcut/labels", True),
 )
 SEGMENTATION_FITS = ("background",)  # fitted stages whose reference frames are never scored
 PAPER_COLUMNS = "the paper's Table I ARI is FG-ARI here and its MSC is FG-MSC (Genesis)"
@@ -323,9 +328,12 @@ def score_store(
     from pipeline.eval import seg_calibration as cal
 
     images = fs.rows("frames/image", rows)
-    for method, name in CRF_BASELINES:
+    soft_crf = params("refine")
+    maskcut_crf = cal.maskcut_own_crf(soft_crf, *images.shape[1:3])
+    for method, name, own_crf in CRF_BASELINES:
         if name in stored:
-            masks = cal.crf_masks(images, stored[name].astype(np.int64), params("refine"))
+            p = maskcut_crf if own_crf else soft_crf
+            masks = cal.crf_masks(images, stored[name].astype(np.int64), p)
             scores.append(_score(method, name, gt, masks, False))
     if calibration:
         grid = tuple(int(v) for v in fs.rows("attend/grid_shape", rows[:1])[0])

@@ -127,6 +127,18 @@ def at_maskcut_scale(p: refine.Params, height: int, width: int) -> refine.Params
     return dataclasses.replace(p, gauss_sxy=p.gauss_sxy * f, bilat_sxy=p.bilat_sxy * f)
 
 
+MASKCUT_SRGB = 5.0  # MaskCut's bilateral colour std (CutLER crf.py, Bi_RGB_STD); refine's is 10
+
+
+def maskcut_own_crf(p: refine.Params, height: int, width: int) -> refine.Params:
+    """MaskCut's own CRF on a (height, width) frame: its widths at its 480-px scale, its colour std.
+
+    refine's other weights, widths and iterations are CutLER's already; only the colour std was
+    tuned for SOFT (docs/discovery.md, "refine").
+    """
+    return dataclasses.replace(at_maskcut_scale(p, height, width), bilat_srgb=MASKCUT_SRGB)
+
+
 def crf_masks(images: np.ndarray, labels: np.ndarray, p: refine.Params) -> np.ndarray:
     """Pixel masks (F, H, W) from patch labels by `refine`'s dense CRF."""
     return np.stack([refine.crf_frame(images[i], labels[i], p) for i in range(labels.shape[0])])

@@ -26,11 +26,13 @@ from pipeline.eval.seg import (
     score_store,
     video_episodes,
 )
+from pipeline.eval.seg_calibration import crf_masks, maskcut_own_crf
+from stages import refine
 
 pytestmark = pytest.mark.integration
 
 SETS = ["ingest.size=112", "run.chunk_frames=4", "background.n_reference=2"]
-ROWS = [METHODS[0][0], TRACKED[0]] + [m for m, _ in METHODS[1:]] + [m for m, _ in CRF_BASELINES]
+ROWS = [METHODS[0][0], TRACKED[0]] + [m for m, _ in METHODS[1:]] + [m for m, _, _ in CRF_BASELINES]
 
 
 @pytest.fixture(scope="module")
@@ -164,6 +166,23 @@ def test_scores_match_metrics_on_the_store(seg_run):
         assert np.isnan(s.mean["fragmentation"]) or s.mean["fragmentation"] >= 1, s.method
     soft = report.scores[0]
     assert soft.mean["fg_msc"] > 0  # the CRF masks cover some shape
+
+
+def test_crf_baselines_use_soft_crf_and_maskcut_its_own(seg_run):
+    """ODIN and MaskCut through refine's CRF, and MaskCut once more through CutLER's own setting."""
+    report, tmp, _, _ = seg_run
+    g = zarr.open_group(str(tmp / "s.zarr"), mode="r")
+    images = g["frames/image"].get_orthogonal_selection((report.frames,))
+    gt = g["ground_truth/masks"].get_orthogonal_selection((report.frames,))
+    soft_crf = refine.Params()
+    rows = {s.method: s for s in report.scores}
+    for method, name, own_crf in CRF_BASELINES:
+        p = maskcut_own_crf(soft_crf, *images.shape[1:3]) if own_crf else soft_crf
+        labels = g[name].get_orthogonal_selection((report.frames,)).astype(np.int64)
+        ari, msc = _fg_scores(gt, crf_masks(images, labels, p))
+        assert rows[method].mean["fg_ari"] == pytest.approx(np.mean(ari)), method
+        assert rows[method].mean["fg_msc"] == pytest.approx(np.mean(msc)), method
+    assert [own for _, _, own in CRF_BASELINES].count(True) == 1
 
 
 def test_outputs_and_table(seg_run):

@@ -9,6 +9,7 @@ from pipeline.eval.seg_calibration import (
     at_maskcut_scale,
     crf_masks,
     maskcut_labels,
+    maskcut_own_crf,
     odin_labels,
     patch_truth,
     soft_labels,
@@ -74,6 +75,19 @@ def test_maskcut_scale_narrows_the_crf_widths_on_small_frames_only():
     assert small.bilat_sxy == pytest.approx(p.bilat_sxy * 224 / 480)
     assert (small.bilat_srgb, small.confidence, small.n_iter) == (p.bilat_srgb, p.confidence, p.n_iter)
     assert at_maskcut_scale(p, 480, 480) == p
+
+
+def test_maskcut_own_crf_is_its_scale_with_its_colour_std():
+    p = refine.Params()
+    own = maskcut_own_crf(p, 224, 224)
+    assert (own.gauss_sxy, own.bilat_sxy) == pytest.approx((p.gauss_sxy * 224 / 480, p.bilat_sxy * 224 / 480))
+    assert own.bilat_srgb == 5 != p.bilat_srgb  # CutLER crf.py's Bi_RGB_STD; refine's was tuned for SOFT
+    assert (own.confidence, own.n_iter, own.gauss_compat, own.bilat_compat) == (
+        p.confidence,
+        p.n_iter,
+        p.gauss_compat,
+        p.bilat_compat,
+    )
 
 
 def test_a_faint_small_object_survives_the_crf_at_maskcut_scale_only():
