@@ -16,6 +16,7 @@ flat_attn does (a fresh machine runs the pipeline once).
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -25,6 +26,7 @@ from pathlib import Path
 import psutil
 
 CHILD = r"""
+import json
 import sys
 from pathlib import Path
 import numpy as np
@@ -47,7 +49,9 @@ with token_dir(Path(scratch)) as tokens_dir:
             print(f"fitted {name}: loss {ckpts[-1].loss:.4f}", flush=True)
     finally:
         fits.close()
-print(f"frames {fs.n_frames} {len(data.action)} {demos}", *data.shapes.get("flat_attn", (0, 0)))
+tokens, dim = data.shapes.get("flat_attn", (0, 0))
+sizes = dict(frames=fs.n_frames, train=len(data.action), demos=demos, tokens=tokens, dim=dim)
+print("sizes", json.dumps(sizes), flush=True)
 """
 
 
@@ -136,20 +140,19 @@ def measure(store: Path, sets: list[str], args: argparse.Namespace, scratch: Pat
     out = child.stdout.read() if child.stdout else ""
     if os.waitstatus_to_exitcode(status) != 0:
         raise SystemExit(f"the fitting child failed (exit {os.waitstatus_to_exitcode(status)}):\n{out}")
-    head, tail = out.split("frames", 1)
-    frames, train, demos, tokens, dim = (int(v) for v in tail.split())
+    lines = out.splitlines()
+    sizes = [json.loads(line.removeprefix("sizes ")) for line in lines if line.startswith("sizes ")]
+    if len(sizes) != 1:
+        raise SystemExit(f"the fitting child printed no sizes line:\n{out}")
+    n = sizes[0]
     return {
         "wall": time.perf_counter() - t0,
         "cpu": usage.ru_utime + usage.ru_stime,
         "anon": peak_anon,
         "rss": peak_rss,
-        "frames": frames,
-        "train": train,
-        "demos": demos,
-        "tokens": tokens,
-        "dim": dim,
-        "token_mb": train * tokens * dim * 2 / 2**20,
-        "losses": ", ".join(line.removeprefix("fitted ") for line in head.strip().splitlines()),
+        **n,
+        "token_mb": n["train"] * n["tokens"] * n["dim"] * 2 / 2**20,
+        "losses": ", ".join(line.removeprefix("fitted ") for line in lines if line.startswith("fitted ")),
     }
 
 
