@@ -143,7 +143,7 @@ def measure(store: Path, sets: list[str], args: argparse.Namespace, scratch: Pat
     lines = out.splitlines()
     sizes = [json.loads(line.removeprefix("sizes ")) for line in lines if line.startswith("sizes ")]
     if len(sizes) != 1:
-        raise SystemExit(f"the fitting child printed no sizes line:\n{out}")
+        raise SystemExit(f"the fitting child printed {len(sizes)} sizes lines, not one:\n{out}")
     n = sizes[0]
     return {
         "wall": time.perf_counter() - t0,
